@@ -1,0 +1,127 @@
+"""arm/move, arm/syringe, arm/home, arm/stop, arm/state and arm/info.
+
+Joint values are URDF units (radians, metres for the plunger). The arm service converts them to
+servo degrees through the joint map and checks them against the limits before anything reaches
+the port.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from schemas.common import Message
+
+
+def _finite_joints(v: dict[str, float]) -> dict[str, float]:
+    for name, q in v.items():
+        if not math.isfinite(q):
+            raise ValueError(f"joint {name!r} is not a finite number")
+    return v
+
+
+class MoveRequest(Message):
+    """Move some or all joints to targets."""
+
+    joints: dict[str, float] = Field(
+        min_length=1, description="Target joint positions [rad, m] by URDF joint name."
+    )
+    duration_s: float | None = Field(
+        default=None,
+        gt=0,
+        description="Move time [s]; None = as fast as the firmware's speed limits allow.",
+    )
+    wait: bool = Field(
+        default=True, description="Reply only when the motion has finished (or faulted)."
+    )
+    timeout_s: float = Field(default=30.0, gt=0, description="Give up waiting after this [s].")
+
+    _v = field_validator("joints")(_finite_joints)
+
+
+class MoveReply(Message):
+    """What was sent, after the joint map, and where the arm ended."""
+
+    accepted: bool = Field(description="The firmware acknowledged the command.")
+    commanded: dict[str, float] = Field(description="Targets as sent [rad, m].")
+    servo_deg: dict[str, float] = Field(description="The same targets in servo degrees.")
+    reached: dict[str, float] | None = Field(
+        default=None, description="Joints as reported after the motion [rad, m] (with wait)."
+    )
+    elapsed_s: float = Field(description="Time from command to reply [s].")
+
+
+class SyringeRequest(Message):
+    """Aspirate or dispense a volume."""
+
+    action: Literal["aspirate", "dispense"] = Field(description="Draw liquid in or push it out.")
+    volume_ul: float = Field(gt=0, description="Volume [uL].")
+    wait: bool = Field(default=True, description="Reply when the plunger has stopped.")
+    timeout_s: float = Field(default=30.0, gt=0, description="Give up waiting after this [s].")
+
+    @field_validator("volume_ul")
+    @classmethod
+    def _finite(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError("volume must be finite")
+        return v
+
+
+class SyringeReply(Message):
+    """Plunger position and the volume held after the action."""
+
+    plunger_m: float = Field(description="Plunger joint position [m].")
+    held_ul: float = Field(description="Volume in the syringe now [uL].")
+    elapsed_s: float = Field(description="Time from command to reply [s].")
+
+
+class HomeRequest(Message):
+    """Go to the home pose."""
+
+    wait: bool = Field(default=True, description="Reply when the motion has finished.")
+    timeout_s: float = Field(default=30.0, gt=0, description="Give up waiting after this [s].")
+
+
+class StopRequest(Message):
+    """Hold where you are, at once."""
+
+
+class JointsReply(Message):
+    """Joints after home or stop."""
+
+    joints: dict[str, float] = Field(description="Joints as reported [rad, m].")
+
+
+class ArmState(Message):
+    """Published on arm/state at >= 10 Hz from the firmware's status reports."""
+
+    stamp: float = Field(description="Unix time of the report [s].")
+    connected: bool = Field(description="The serial link is up and synchronised.")
+    joints: dict[str, float] = Field(description="Joints as reached [rad, m].")
+    targets: dict[str, float] = Field(description="Current motion targets [rad, m].")
+    moving: bool = Field(description="Any channel still moving.")
+    fault: str | None = Field(default=None, description="Active fault, e.g. `device_fault: ...`.")
+    pulse_us: list[int] = Field(default_factory=list, description="Pulse width per channel [us].")
+    held_ul: float = Field(default=0.0, description="Volume in the syringe [uL].")
+
+
+class ChannelLimit(BaseModel):
+    """The limits of one joint as the arm service enforces them."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    joint: str = Field(description="URDF joint name.")
+    channel: int = Field(description="Servo channel on the Uno.")
+    lower: float = Field(description="Lower limit [rad or m].")
+    upper: float = Field(description="Upper limit [rad or m].")
+
+
+class ArmInfo(Message):
+    """Arm details (in `ServiceInfo.extra` of `arm/info`)."""
+
+    port: str = Field(description="Serial URL in use.")
+    connected: bool = Field(description="Link up.")
+    firmware: str | None = Field(default=None, description="Firmware banner/version.")
+    limits: list[ChannelLimit] = Field(description="Per-joint limits enforced by the service.")

@@ -1,0 +1,121 @@
+"""ik/solve, ik/fk and ik/info."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from schemas.common import ErrorReply, Message, Point3, Pose
+
+
+class Approach(BaseModel):
+    """Orientation constraint on the tool: its axis pointing down within a tolerance."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    axis_down: bool = Field(default=True, description="Require the tool axis to point down (-z).")
+    tolerance_rad: float = Field(
+        default=0.035, gt=0, description="Allowed angle between tool axis and -z [rad]."
+    )
+
+
+class SolveRequest(Message):
+    """Joint angles that put the tip at each target."""
+
+    targets: list[Point3] = Field(min_length=1, description="Target points, in the `base` frame.")
+    tip: str | None = Field(default=None, description="Tip link; None = the model's tip link.")
+    tolerance_m: float = Field(
+        default=1e-4, gt=0, description="A solution is accepted only within this distance [m]."
+    )
+    approach: Approach | None = Field(default=None, description="Optional orientation constraint.")
+    near: dict[str, float] | None = Field(
+        default=None,
+        description="Current joints [rad, m]: among valid answers, return the closest to these.",
+    )
+    allow_partial: bool = Field(
+        default=False,
+        description="With several targets: return per-target results instead of failing the whole "
+        "request with `unreachable` when some target cannot be reached.",
+    )
+
+    @field_validator("targets")
+    @classmethod
+    def _base_frame(cls, v: list[Point3]) -> list[Point3]:
+        for p in v:
+            if p.frame != "base":
+                raise ValueError(f"targets must be in the 'base' frame, got {p.frame!r}")
+        return v
+
+
+class IKSolution(BaseModel):
+    """A checked answer for one target."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    joints: dict[str, float] = Field(description="Joint positions [rad, m] by URDF joint name.")
+    reached: Point3 = Field(description="FK of `joints`: where the tip actually is.")
+    error_m: float = Field(description="Distance from reached to target [m].")
+    raw_error_m: float = Field(description="Error of the MDN prediction before refinement [m].")
+    mode: int = Field(description="Index of the mixture component that won.")
+    mode_weight: float = Field(description="Mixture weight of that component.")
+    approach_error_rad: float | None = Field(
+        default=None, description="Angle between tool axis and -z [rad], when asked."
+    )
+
+
+class IKResult(BaseModel):
+    """Per-target outcome: a solution or a typed error."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    target: Point3 = Field(description="The target as given.")
+    solution: IKSolution | None = Field(default=None, description="Set when reachable.")
+    error: ErrorReply | None = Field(default=None, description="Set when not (`unreachable`).")
+
+
+class SolveReply(Message):
+    """Results in the order of the targets."""
+
+    results: list[IKResult] = Field(description="One result per target.")
+    latency_ms: float = Field(description="Time spent solving [ms].")
+
+
+class FKRequest(Message):
+    """Link poses at given joints."""
+
+    joints: dict[str, float] = Field(description="Joint positions [rad, m]; missing joints = 0.")
+    links: list[str] | None = Field(
+        default=None, description="Links to report; None = the tip and the camera link."
+    )
+
+
+class FKReply(Message):
+    """Poses in the `base` frame."""
+
+    poses: dict[str, Pose] = Field(description="base_T_link for each requested link.")
+
+
+class JointInfo(BaseModel):
+    """One joint of the chain."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(description="URDF joint name.")
+    kind: Literal["revolute", "prismatic", "continuous"] = Field(description="URDF joint type.")
+    lower: float = Field(description="Lower limit [rad or m].")
+    upper: float = Field(description="Upper limit [rad or m].")
+    velocity: float | None = Field(default=None, description="Velocity limit [rad/s or m/s].")
+    masked: bool = Field(default=False, description="Does not move the tip (e.g. the plunger).")
+
+
+class IKInfo(Message):
+    """Robot and model description (also in `ServiceInfo.extra` of `ik/info`)."""
+
+    robot: str = Field(description="URDF robot name.")
+    urdf_sha256: str = Field(description="Hash of the URDF the model was trained on.")
+    base_link: str = Field(description="Root link (the `base` frame).")
+    tip_link: str = Field(description="Default tip link.")
+    joints: list[JointInfo] = Field(description="Joints of the chain in order.")
+    links: list[str] = Field(description="Links whose pose `ik/fk` can report.")
+    metrics: dict[str, float] = Field(default_factory=dict, description="Model evaluation figures.")

@@ -1,0 +1,452 @@
+"""The Zenoh bus: sessions from config, typed request/reply, image payloads.
+
+Every queryable of colonypick is declared with `serve` (JSON request -> JSON reply) or `serve_blob`
+(raw image bytes in the payload, the JSON header in the attachment). Both validate the request
+against its pydantic model, run the handler on a worker thread (never on Zenoh's callback thread)
+and always answer: a `ServiceError` becomes that typed error reply, a validation failure
+`invalid_request`, any other exception `internal`.
+
+Callers use `call` / `call_blob`, which return the reply model or raise exactly one of
+`RemoteError` (the service answered a typed error), `NoReply` (nobody serves the key),
+`CallTimeout` (a server matched but did not answer in time).
+
+Example::
+
+    with open_session(BusConfig(connect=["tcp/127.0.0.1:7447"])) as session:
+        reply = call(session, Keys().ik_info, Empty(), ServiceInfo, timeout_s=2.0)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Literal, TypeVar
+
+import zenoh
+from pydantic import BaseModel, Field, ValidationError, field_validator
+
+from schemas.common import ErrorCode, ErrorReply
+from schemas.keys import check_station
+
+log = logging.getLogger(__name__)
+
+JSON = "application/json"
+
+Req = TypeVar("Req", bound=BaseModel)
+Rep = TypeVar("Rep", bound=BaseModel)
+
+
+class BusConfig(BaseModel):
+    """How a process joins the Zenoh network."""
+
+    mode: Literal["peer", "client", "router"] = Field(
+        default="client",
+        description="Zenoh mode. Services are clients of a router by default (multicast is off, "
+        "so peers would not find each other without explicit endpoints).",
+    )
+    connect: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Endpoints to connect to, e.g. tcp/192.168.1.10:7447.",
+    )
+    listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
+    station: str = Field(default="local", description="Station name in every key.")
+    multicast_scouting: bool = Field(
+        default=False, description="Zenoh multicast scouting (off: lab networks and CI)."
+    )
+    shared_memory: bool = Field(
+        default=False, description="Zenoh shared-memory transport (off between containers)."
+    )
+    zenoh_config: str | None = Field(
+        default=None, description="Optional Zenoh JSON5 config file applied before these fields."
+    )
+
+    @field_validator("station")
+    @classmethod
+    def _station(cls, v: str) -> str:
+        return check_station(v)
+
+
+def zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """Build the `zenoh.Config` for `cfg`."""
+    conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
+    if (cfg.connect and cfg.mode != "router") or cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    if cfg.mode == "client":
+        # A client with an unreachable router must fail fast instead of retrying forever.
+        conf.insert_json5("connect/timeout_ms", "3000")
+        conf.insert_json5("connect/exit_on_failure", "true")
+    return conf
+
+
+class BusError(Exception):
+    """The Zenoh session could not be opened (router unreachable, bad endpoint)."""
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    """Open a Zenoh session; use it as a context manager so it is always closed.
+
+    Raises:
+        BusError: when Zenoh refuses the config or cannot reach the configured router.
+    """
+    try:
+        return zenoh.open(zenoh_config(cfg))
+    except Exception as exc:  # zenoh raises a plain ZError
+        raise BusError(
+            f"cannot open a Zenoh session ({cfg.mode}, connect={cfg.connect}): {exc}"
+        ) from exc
+
+
+class ServiceError(Exception):
+    """Raise in a handler to answer a typed error reply."""
+
+    def __init__(self, code: ErrorCode, message: str, details: dict[str, Any] | None = None):
+        super().__init__(f"{code}: {message}")
+        self.code: ErrorCode = code
+        self.message = message
+        self.details = details
+
+    def reply(self) -> ErrorReply:
+        """The error as a wire message."""
+        return ErrorReply(code=self.code, message=self.message, details=self.details)
+
+
+class CallError(Exception):
+    """Base of every failure of `call`."""
+
+
+class RemoteError(CallError):
+    """The service answered with a typed error."""
+
+    def __init__(self, key: str, error: ErrorReply):
+        super().__init__(f"{key}: {error.code}: {error.message}")
+        self.key = key
+        self.error = error
+
+    @property
+    def code(self) -> str:
+        """The error code of the reply."""
+        return self.error.code
+
+
+class NoReply(CallError):
+    """Nobody answered: no service serves the key (it is down or not started)."""
+
+
+class CallTimeout(CallError):
+    """A service matched the key but did not answer within the timeout."""
+
+
+def _to_bytes(z: zenoh.ZBytes | None) -> bytes | None:
+    return None if z is None else bytes(z.to_bytes())
+
+
+def _format_validation(exc: ValidationError) -> tuple[str, dict[str, Any]]:
+    errors = [
+        {"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"], "type": e["type"]}
+        for e in exc.errors(include_url=False, include_context=False, include_input=False)
+    ]
+    first = errors[0] if errors else {"loc": "", "msg": str(exc)}
+    loc = f"{first['loc']}: " if first["loc"] else ""
+    return f"invalid request: {loc}{first['msg']}", {"errors": errors}
+
+
+class Served:
+    """A declared queryable with its worker pool; `undeclare()` frees both."""
+
+    def __init__(self, queryable: Any, pool: ThreadPoolExecutor, key: str):
+        self._queryable = queryable
+        self._pool = pool
+        self.key = key
+
+    def undeclare(self) -> None:
+        """Stop serving and wait for running handlers."""
+        try:
+            self._queryable.undeclare()
+        except Exception:  # already undeclared with its session
+            log.debug("queryable %s already undeclared", self.key)
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _serve(
+    session: zenoh.Session,
+    key: str,
+    request_type: type[Req],
+    run: Callable[[Req, bytes | None], BaseModel | tuple[BaseModel, bytes]],
+    *,
+    blob: bool,
+    workers: int,
+) -> Served:
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"serve:{key}")
+
+    def answer_error(query: zenoh.Query, err: ErrorReply) -> None:
+        query.reply_err(err.model_dump_json(), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+    def work(query: zenoh.Query) -> None:
+        try:
+            payload = _to_bytes(query.payload)
+            attachment = _to_bytes(query.attachment)
+            header = attachment if blob else payload
+            data: bytes | None = payload if blob else None
+            try:
+                text = (header or b"{}").decode("utf-8")
+                req = request_type.model_validate_json(text)
+            except UnicodeDecodeError:
+                answer_error(
+                    query,
+                    ErrorReply(code="invalid_request", message="request header is not UTF-8 JSON"),
+                )
+                return
+            except ValidationError as exc:
+                message, details = _format_validation(exc)
+                answer_error(
+                    query, ErrorReply(code="invalid_request", message=message, details=details)
+                )
+                return
+            if blob and not data:
+                answer_error(
+                    query,
+                    ErrorReply(code="invalid_request", message="no image bytes in the payload"),
+                )
+                return
+            try:
+                out = run(req, data)
+            except ServiceError as exc:
+                answer_error(query, exc.reply())
+                return
+            except Exception as exc:
+                log.exception("handler of %s failed", key)
+                answer_error(
+                    query,
+                    ErrorReply(
+                        code="internal",
+                        message=f"{type(exc).__name__}: {exc}",
+                        details={"key": key},
+                    ),
+                )
+                return
+            if isinstance(out, tuple):
+                reply_model, reply_blob = out
+                query.reply(
+                    query.key_expr,
+                    reply_blob,
+                    attachment=reply_model.model_dump_json().encode(),
+                )
+            else:
+                query.reply(
+                    query.key_expr, out.model_dump_json(), encoding=zenoh.Encoding.APPLICATION_JSON
+                )
+        except Exception:
+            log.exception("could not reply on %s", key)
+        finally:
+            query.drop()
+
+    def on_query(query: zenoh.Query) -> None:
+        try:
+            pool.submit(work, query)
+        except RuntimeError:  # pool shut down while the session closes
+            query.drop()
+
+    queryable = session.declare_queryable(key, on_query)
+    log.debug("serving %s", key)
+    return Served(queryable, pool, key)
+
+
+def serve(
+    session: zenoh.Session,
+    key: str,
+    request_type: type[Req],
+    handler: Callable[[Req], BaseModel],
+    *,
+    workers: int = 1,
+) -> Served:
+    """Declare a queryable that validates JSON requests and always replies.
+
+    Args:
+        session: open Zenoh session.
+        key: key expression to serve (may contain wildcards, e.g. `colonypick/*/vision/segment`).
+        request_type: the pydantic model of the request.
+        handler: request -> reply model; raise `ServiceError` for a typed error.
+        workers: handler threads; 1 serialises the requests of this key.
+    """
+    return _serve(
+        session, key, request_type, lambda req, _b: handler(req), blob=False, workers=workers
+    )
+
+
+def serve_blob(
+    session: zenoh.Session,
+    key: str,
+    request_type: type[Req],
+    handler: Callable[[Req, bytes], BaseModel | tuple[BaseModel, bytes]],
+    *,
+    workers: int = 1,
+) -> Served:
+    """Declare a queryable whose requests carry raw bytes (an image) with a JSON header.
+
+    The request header is the query's attachment, the bytes its payload. The handler returns a reply
+    model (sent as JSON) or `(reply, bytes)` (bytes in the payload, the reply JSON in the
+    attachment).
+    """
+
+    def run(req: Req, data: bytes | None) -> BaseModel | tuple[BaseModel, bytes]:
+        assert data is not None
+        return handler(req, data)
+
+    return _serve(session, key, request_type, run, blob=True, workers=workers)
+
+
+def _get(
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | None,
+    attachment: bytes | None,
+    timeout_s: float,
+) -> tuple[zenoh.Sample, None] | tuple[None, bytes | None]:
+    if not timeout_s > 0:
+        raise ValueError("timeout_s must be > 0")
+    kwargs: dict[str, Any] = {"timeout": timeout_s}
+    if payload is not None:
+        kwargs["payload"] = payload
+    if attachment is not None:
+        kwargs["attachment"] = attachment
+    start = time.monotonic()
+    for reply in session.get(key, **kwargs):
+        if reply.ok is not None:
+            return reply.ok, None
+        return None, _to_bytes(reply.err.payload) if reply.err is not None else b""
+    elapsed = time.monotonic() - start
+    if elapsed >= timeout_s * 0.95:
+        raise CallTimeout(f"{key}: no reply within {timeout_s:.3g} s")
+    raise NoReply(f"{key}: no service answers this key")
+
+
+def _raise_err(key: str, err: bytes | None) -> None:
+    try:
+        error = ErrorReply.model_validate_json(err or b"")
+    except ValidationError:
+        text = (err or b"").decode("utf-8", "replace")
+        if text.strip().lower() == "timeout":
+            raise CallTimeout(f"{key}: no reply in time") from None
+        error = ErrorReply(code="internal", message=f"untyped error reply: {text}")
+    raise RemoteError(key, error)
+
+
+def _parse(key: str, reply_type: type[Rep], data: bytes | None) -> Rep:
+    try:
+        return reply_type.model_validate_json(data or b"")
+    except ValidationError as exc:
+        raise CallError(f"{key}: reply does not match {reply_type.__name__}: {exc}") from exc
+
+
+def call(
+    session: zenoh.Session,
+    key: str,
+    request: BaseModel,
+    reply_type: type[Rep],
+    timeout_s: float = 5.0,
+) -> Rep:
+    """Send `request` as JSON to `key` and return the validated reply.
+
+    Raises:
+        RemoteError: the service answered a typed error (see `.error.code`).
+        NoReply: no service serves `key`.
+        CallTimeout: a service matched but did not reply within `timeout_s`.
+        CallError: the reply did not match `reply_type`.
+    """
+    sample, err = _get(session, key, request.model_dump_json().encode(), None, timeout_s)
+    if sample is None:
+        _raise_err(key, err)
+    assert sample is not None
+    return _parse(key, reply_type, _to_bytes(sample.payload))
+
+
+def call_blob(
+    session: zenoh.Session,
+    key: str,
+    request: BaseModel,
+    reply_type: type[Rep],
+    timeout_s: float = 5.0,
+    blob: bytes | None = None,
+) -> tuple[Rep, bytes | None]:
+    """Like `call`, for endpoints that carry raw bytes in either direction.
+
+    With `blob`, the request header travels in the attachment and `blob` in the payload. The reply
+    is `(model, bytes)` when the service sent bytes (header in the attachment), else
+    `(model, None)`.
+    """
+    header = request.model_dump_json().encode()
+    if blob is None:
+        sample, err = _get(session, key, header, None, timeout_s)
+    else:
+        sample, err = _get(session, key, blob, header, timeout_s)
+    if sample is None:
+        _raise_err(key, err)
+    assert sample is not None
+    att = _to_bytes(sample.attachment)
+    payload = _to_bytes(sample.payload)
+    if att is not None:
+        return _parse(key, reply_type, att), payload
+    return _parse(key, reply_type, payload), None
+
+
+def publish(publisher: Any, message: BaseModel, blob: bytes | None = None) -> None:
+    """Publish a model as JSON, or `blob` with the model as the attachment."""
+    if blob is None:
+        publisher.put(message.model_dump_json(), encoding=zenoh.Encoding.APPLICATION_JSON)
+    else:
+        publisher.put(blob, attachment=message.model_dump_json().encode())
+
+
+def decode_sample(sample: zenoh.Sample, model: type[Rep]) -> tuple[Rep, bytes | None]:
+    """Decode a published sample: `(model, None)` for JSON, `(model, bytes)` for a blob."""
+    att = _to_bytes(sample.attachment)
+    payload = _to_bytes(sample.payload)
+    if att is not None:
+        return model.model_validate_json(att), payload
+    return model.model_validate_json(payload or b""), None
+
+
+class Latest:
+    """Keeps the newest sample of a subscription (a ring channel of one, decoded on read)."""
+
+    def __init__(self, session: zenoh.Session, key: str, model: type[Rep]):
+        self._model = model
+        self._lock = threading.Lock()
+        self._value: Any = None
+        self._stamp = 0.0
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        try:
+            value = decode_sample(sample, self._model)
+        except (ValidationError, ValueError):
+            log.warning("dropped a malformed sample on %s", sample.key_expr)
+            return
+        with self._lock:
+            self._value = value
+            self._stamp = time.monotonic()
+
+    def get(self, max_age_s: float | None = None) -> Any:
+        """The newest `(model, bytes | None)` or None if none, or older than `max_age_s`."""
+        with self._lock:
+            if self._value is None:
+                return None
+            if max_age_s is not None and time.monotonic() - self._stamp > max_age_s:
+                return None
+            return self._value
+
+    def close(self) -> None:
+        """Undeclare the subscriber."""
+        try:
+            self._sub.undeclare()
+        except Exception:
+            log.debug("subscriber already undeclared")

@@ -1,0 +1,346 @@
+"""The `colonypick` command.
+
+Top-level commands: `router`, `query`, `status`, `schemas`, `serve NAME`, and the groups each
+service contributes (`vision`, `ik`, `arm`, `camera`) plus `up`, `run` and `demo` from the
+orchestrator. Service modules are imported lazily so a machine with only some extras installed still
+runs the commands it has.
+
+Exit codes of `query`: 0 reply, 1 error reply, 2 no reply or timeout, 3 cannot connect.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from schemas.keys import PREFIX, SERVICES, Keys
+
+log = logging.getLogger(__name__)
+
+SERVE_NAMES = ("camera", "vision", "ik", "arm", "orchestrator")
+GROUP_MODULES = (
+    "services.vision.cli",
+    "services.ik.cli",
+    "services.arm.cli",
+    "services.camera.cli",
+)
+TOP_LEVEL_MODULE = "services.orchestrator.cli"
+
+EXIT_OK, EXIT_ERROR_REPLY, EXIT_NO_REPLY, EXIT_NO_CONNECT = 0, 1, 2, 3
+
+
+def add_bus_flags(parser: argparse.ArgumentParser) -> None:
+    """Add `--config`, `--connect`, `--listen`, `--mode`, `--station` unless already there."""
+    have = set(parser._option_string_actions)
+    if "--config" not in have:
+        parser.add_argument("--config", default=None, help="station YAML config file")
+    if "--connect" not in have:
+        parser.add_argument(
+            "--connect",
+            action="append",
+            default=None,
+            metavar="ENDPOINT",
+            help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        )
+    if "--listen" not in have:
+        parser.add_argument(
+            "--listen",
+            action="append",
+            default=None,
+            metavar="ENDPOINT",
+            help="endpoint to listen on",
+        )
+    if "--mode" not in have:
+        parser.add_argument("--mode", choices=["client", "peer"], default=None, help="Zenoh mode")
+    if "--station" not in have:
+        parser.add_argument("--station", default=None, help="station name (default: local)")
+
+
+def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The bus fields given on the command line, for `load_config(..., overrides=...)`."""
+    bus: dict[str, Any] = {}
+    for name in ("connect", "listen", "mode", "station"):
+        value = getattr(args, name, None)
+        if value is not None:
+            bus[name] = value
+    return {"bus": bus} if bus else {}
+
+
+def bus_config(args: argparse.Namespace, section: str = "bus") -> Any:
+    """The `BusConfig` for a command that is not a service (query, status, run)."""
+    from services.common.bus import BusConfig
+    from services.common.config import ServiceConfig, load_config
+
+    cfg = load_config(ServiceConfig, getattr(args, "config", None), section, bus_overrides(args))
+    return cfg.bus if isinstance(cfg.bus, BusConfig) else BusConfig.model_validate(cfg.bus)
+
+
+def _full_key(key: str, station: str) -> str:
+    if key.startswith(PREFIX + "/"):
+        return key
+    return f"{PREFIX}/{station}/{key.lstrip('/')}"
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """Run a Zenoh router in this process until SIGINT/SIGTERM."""
+    import zenoh
+
+    from services.common.bus import BusConfig, zenoh_config
+
+    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    cfg = BusConfig(mode="router", listen=listen, connect=args.connect or [])
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s [router] %(levelname)s %(message)s")
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    try:
+        session = zenoh.open(zenoh_config(cfg))
+    except Exception as exc:
+        print(f"error: cannot start the router on {listen}: {exc}", file=sys.stderr)
+        return EXIT_NO_CONNECT
+    with session:
+        print(f"colonypick router listening on {' '.join(listen)}", flush=True)
+        while not stop.is_set():
+            stop.wait(0.5)
+    return 0
+
+
+def _print_json(data: Any) -> None:
+    print(json.dumps(data, indent=2, sort_keys=False))
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    """Send one query and print the reply JSON."""
+    import zenoh
+
+    from services.common.bus import BusError, open_session
+
+    try:
+        cfg = bus_config(args)
+    except Exception as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NO_CONNECT
+    key = _full_key(args.key, cfg.station)
+    body = args.json if args.json is not None else "{}"
+    if body.startswith("@"):
+        body = Path(body[1:]).read_text()
+    blob = Path(args.file).read_bytes() if args.file else None
+    try:
+        session = open_session(cfg)
+    except BusError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NO_CONNECT
+    with session:
+        kwargs: dict[str, Any] = {"timeout": args.timeout}
+        if blob is not None:
+            kwargs["payload"] = blob
+            kwargs["attachment"] = body.encode()
+        else:
+            kwargs["payload"] = body.encode()
+        start = time.monotonic()
+        for reply in session.get(key, **kwargs):
+            if reply.ok is not None:
+                sample = reply.ok
+                att = sample.attachment
+                payload = bytes(sample.payload.to_bytes())
+                text = bytes(att.to_bytes()) if att is not None else payload
+                if att is not None and args.out:
+                    Path(args.out).write_bytes(payload)
+                try:
+                    _print_json(json.loads(text))
+                except ValueError:
+                    print(text.decode("utf-8", "replace"))
+                if att is not None and not args.out:
+                    print(
+                        f"({len(payload)} bytes of payload; save them with --out FILE)",
+                        file=sys.stderr,
+                    )
+                return EXIT_OK
+            err = bytes(reply.err.payload.to_bytes()) if reply.err is not None else b""
+            try:
+                _print_json(json.loads(err))
+                return EXIT_ERROR_REPLY
+            except ValueError:
+                message = err.decode("utf-8", "replace")
+                if message.strip().lower() == "timeout":
+                    print(f"error: no reply from {key} within {args.timeout} s", file=sys.stderr)
+                    return EXIT_NO_REPLY
+                _print_json({"code": "internal", "message": message})
+                return EXIT_ERROR_REPLY
+        elapsed = time.monotonic() - start
+        what = "timed out" if elapsed >= args.timeout * 0.95 else "no service answers"
+        print(f"error: {key}: {what}", file=sys.stderr)
+        _ = zenoh
+        return EXIT_NO_REPLY
+
+
+def live_services(session: Any, station: str, timeout_s: float = 1.0) -> list[dict[str, Any]]:
+    """Each live service of `station` (from liveliness tokens) with its `<service>/info`."""
+    from schemas.common import Empty, ServiceInfo
+    from schemas.keys import parse_alive
+    from services.common.bus import CallError, call
+
+    keys = Keys(station)
+    names: list[tuple[str, str]] = []
+    for reply in session.liveliness().get(keys.alive_all, timeout=timeout_s):
+        if reply.ok is not None:
+            parsed = parse_alive(str(reply.ok.key_expr))
+            if parsed and parsed not in names:
+                names.append(parsed)
+    out: list[dict[str, Any]] = []
+    for st, name in sorted(names):
+        entry: dict[str, Any] = {"service": name, "station": st, "alive": True}
+        try:
+            info = call(session, Keys(st).info(name), Empty(), ServiceInfo, timeout_s=timeout_s)
+            entry.update(info.model_dump(exclude={"schema_version"}))
+        except CallError as exc:
+            entry["info_error"] = str(exc)
+        out.append(entry)
+    return out
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    """List the live services of a station."""
+    from services.common.bus import BusError, open_session
+
+    try:
+        cfg = bus_config(args)
+        session = open_session(cfg)
+    except (BusError, Exception) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NO_CONNECT
+    with session:
+        services = live_services(session, cfg.station, args.timeout)
+    if args.json:
+        print(json.dumps({"station": cfg.station, "services": services}))
+        return 0
+    if not services:
+        print(f"station {cfg.station}: no live services")
+        return 0
+    print(f"station {cfg.station}:")
+    for s in services:
+        up = f"{s.get('uptime_s', 0):.0f} s" if "uptime_s" in s else "?"
+        print(f"  {s['service']:<13} host={s.get('host', '?')} pid={s.get('pid', '?')} up {up}")
+    missing = [n for n in SERVICES if n not in {s["service"] for s in services}]
+    if missing:
+        print(f"  not running: {', '.join(missing)}")
+    return 0
+
+
+def cmd_schemas(args: argparse.Namespace) -> int:
+    """Write the JSON Schema of every message model to a folder."""
+    from schemas.registry import ENDPOINTS, all_models
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    models = all_models()
+    for name, model in models.items():
+        (out / f"{name}.json").write_text(json.dumps(model.model_json_schema(), indent=2))
+    index = {
+        ep: {"request": req.__name__ if req else None, "reply": rep.__name__ if rep else None}
+        for ep, (req, rep) in ENDPOINTS.items()
+    }
+    (out / "endpoints.json").write_text(json.dumps(index, indent=2))
+    print(f"wrote {len(models)} schemas and endpoints.json to {out}")
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    """Run one service: `colonypick serve NAME`."""
+    try:
+        module = importlib.import_module(f"services.{args.name}.service")
+    except ImportError as exc:
+        print(
+            f"error: the {args.name} service is not available here ({exc}); "
+            f"install it with: pip install 'colonypick[{args.name}]'",
+            file=sys.stderr,
+        )
+        return 1
+    return int(module.main(args))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole command tree."""
+    parser = argparse.ArgumentParser(
+        prog="colonypick",
+        description="Colony picker: a hobby arm, a USB camera and a syringe, as Zenoh services.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("router", help="run a Zenoh router in-process")
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("query", help="send one query and print the reply JSON")
+    p.add_argument("key", help="key, e.g. ik/info or colonypick/local/ik/info")
+    p.add_argument("json", nargs="?", default=None, help="request JSON (or @file.json); default {}")
+    p.add_argument("--file", default=None, help="send this file's bytes as the payload (images)")
+    p.add_argument("--out", default=None, help="save a binary reply payload to this file")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply")
+    p.set_defaults(func=cmd_query)
+
+    p = sub.add_parser("status", help="list the live services of a station")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--timeout", type=float, default=1.0, help="seconds per query")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("schemas", help="export the JSON Schema of every message")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_schemas)
+
+    p = sub.add_parser("serve", help="run one service")
+    p.add_argument("name", choices=SERVE_NAMES)
+    p.add_argument("--sim", action="store_true", help="use the simulated device (arm, camera)")
+    p.set_defaults(func=cmd_serve)
+
+    for mod_name in GROUP_MODULES:
+        try:
+            importlib.import_module(mod_name).register(sub)
+        except ImportError as exc:
+            log.debug("command group %s unavailable: %s", mod_name, exc)
+    try:
+        importlib.import_module(TOP_LEVEL_MODULE).register_top_level(sub)
+    except ImportError as exc:
+        log.debug("up/run/demo unavailable: %s", exc)
+
+    for action in list(sub.choices.values()):
+        _add_flags_recursive(action)
+    return parser
+
+
+def _add_flags_recursive(parser: argparse.ArgumentParser) -> None:
+    children = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not children:
+        add_bus_flags(parser)
+        return
+    for group in children:
+        for child in group.choices.values():
+            _add_flags_recursive(child)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `colonypick` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.verbose:
+        logging.basicConfig(level=logging.DEBUG)
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

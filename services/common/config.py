@@ -1,0 +1,148 @@
+"""One YAML file for the whole station, one pydantic-settings model per service.
+
+The file has one section per service plus a shared `bus` section::
+
+    bus:
+      connect: [tcp/192.168.1.10:7447]
+      station: bench1
+    vision:
+      weights: /opt/colonypick/unet.pt
+    arm:
+      port: /dev/ttyACM0
+
+Environment variables override the file: `COLONYPICK_<SECTION>__<FIELD>` (nested fields with `__`),
+e.g. `COLONYPICK_ARM__PORT=/dev/ttyUSB0`, `COLONYPICK_BUS__STATION=bench2`; lists as JSON
+(`COLONYPICK_BUS__CONNECT='["tcp/10.0.0.2:7447"]'`). Command-line flags override both.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import Field, ValidationError
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from services.common.bus import BusConfig
+
+log = logging.getLogger(__name__)
+
+Cfg = TypeVar("Cfg", bound="ServiceConfig")
+
+
+class ConfigError(Exception):
+    """The config file or an override is invalid."""
+
+
+class ServiceConfig(BaseSettings):
+    """Base of every service's config: the bus plus the service's own fields."""
+
+    model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__")
+
+    bus: BusConfig = Field(default_factory=BusConfig, description="How to join the Zenoh network.")
+    log_level: str = Field(default="INFO", description="Python log level of the service.")
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        """Environment first, then the values read from the YAML file (passed as init kwargs)."""
+        return (env_settings, init_settings)
+
+
+def read_yaml(path: str | Path | None) -> dict[str, Any]:
+    """The parsed config file, or {} when there is none."""
+    if path is None:
+        return {}
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {p}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {p} is not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {p} must hold a mapping of sections")
+    return data
+
+
+def _env_bus_values() -> dict[str, Any]:
+    """`COLONYPICK_BUS__<FIELD>` values, which apply to every service's bus section."""
+    prefix = "COLONYPICK_BUS__"
+    out: dict[str, Any] = {}
+    for name, raw in os.environ.items():
+        if name.startswith(prefix):
+            try:
+                value = json.loads(raw)
+            except ValueError:
+                value = raw
+            if not isinstance(value, list | bool) and name.endswith(("CONNECT", "LISTEN")):
+                value = [raw]
+            out[name[len(prefix) :].lower()] = value if isinstance(value, list | bool) else raw
+    return out
+
+
+def load_config(
+    model: type[Cfg],
+    path: str | Path | None,
+    section: str,
+    overrides: dict[str, Any] | None = None,
+) -> Cfg:
+    """Load one service's config from the YAML file section, the environment and `overrides`.
+
+    Args:
+        model: the service's `ServiceConfig` subclass.
+        path: the YAML file, or None for defaults + environment.
+        section: the section of the file (and the env prefix `COLONYPICK_<SECTION>__`).
+        overrides: values from the command line (bus fields under the key `bus`), applied last.
+    """
+    data = read_yaml(path)
+    values: dict[str, Any] = dict(data.get(section) or {})
+    if "bus" in data:
+        values["bus"] = {**dict(data["bus"] or {}), **dict(values.get("bus") or {})}
+    env_bus = _env_bus_values()
+    if env_bus:
+        values["bus"] = {**dict(values.get("bus") or {}), **env_bus}
+    env_model: type[Cfg] = type(  # the model with this section's env prefix
+        model.__name__,
+        (model,),
+        {
+            "model_config": SettingsConfigDict(
+                **{**model.model_config, "env_prefix": f"COLONYPICK_{section.upper()}__"}
+            )
+        },
+    )
+    try:
+        merged = env_model(**values).model_dump()
+        for k, v in (overrides or {}).items():
+            if k == "bus" and isinstance(v, dict):
+                merged["bus"] = {**merged["bus"], **{a: b for a, b in v.items() if b is not None}}
+            elif v is not None:
+                merged[k] = v
+        # Validate the final values once more, without reading the environment again.
+        return _plain(model)(**merged)
+    except ValidationError as exc:
+        raise ConfigError(f"invalid [{section}] configuration: {exc}") from exc
+
+
+def _plain(model: type[Cfg]) -> type[Cfg]:
+    """`model` reading only its init arguments (no environment, no files)."""
+
+    def sources(
+        cls: type[BaseSettings],
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        **_: object,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        return (init_settings,)
+
+    return type(model.__name__, (model,), {"settings_customise_sources": classmethod(sources)})
