@@ -1,0 +1,149 @@
+"""`colonypick arm calibrate`: a guided joint-by-joint calibration of the joint map.
+
+For each joint the arm goes to two preset poses (the other joints at home). At each the user may
+jog the servo (``j+2``, ``j-0.5``: servo degrees) and then types the joint angle they measure
+(degrees; millimetres for the plunger), or presses Enter to accept the commanded value. From the
+two (servo angle, measured angle) pairs the joint's sign and offset are fitted (the scale too with
+``fit_scale``) and the map is saved. Everything is read from a text stream, so a script (or a
+test) can drive it: ``s`` skips a joint, ``q`` aborts without saving.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from typing import TextIO
+
+from services.arm.driver import ArmDriver
+from services.arm.jointmap import JointCalibration, JointMap
+
+log = logging.getLogger(__name__)
+
+PRESETS_DEG = (-30.0, 30.0)
+"""Preset joint angles of a revolute joint [deg], clipped to its limits."""
+PRESETS_MM = (2.0, 15.0)
+"""Preset positions of a prismatic joint [mm]."""
+
+
+class CalibrationAborted(Exception):
+    """The user typed ``q``."""
+
+
+def _display(cal: JointCalibration, q: float) -> float:
+    return math.degrees(q) if cal.type == "revolute" else q * 1000.0
+
+
+def _from_display(cal: JointCalibration, v: float) -> float:
+    return math.radians(v) if cal.type == "revolute" else v / 1000.0
+
+
+def fit(
+    cal: JointCalibration, points: list[tuple[float, float]], fit_scale: bool = False
+) -> JointCalibration:
+    """A new calibration from (servo_deg, measured q [rad or m]) pairs (at least two).
+
+    The sign follows the slope; the offset is the mean residual; the scale stays unless
+    ``fit_scale``.
+    """
+    if len(points) < 2:
+        raise ValueError("need two points")
+    (s1, q1), (s2, q2) = points[0], points[-1]
+    if abs(q2 - q1) < 1e-9:
+        raise ValueError("the two measured angles are the same: cannot tell the direction")
+    slope = (s2 - s1) / (q2 - q1)
+    sign = 1 if slope > 0 else -1
+    scale = abs(slope) if fit_scale else cal.scale
+    offset = sum(s - sign * scale * q for s, q in points) / len(points)
+    return cal.model_copy(update={"sign": sign, "offset_deg": offset, "scale": scale})
+
+
+def calibrate(
+    driver: ArmDriver,
+    joint_map: JointMap,
+    inp: TextIO,
+    out: Callable[[str], None],
+    joints: list[str] | None = None,
+    fit_scale: bool = False,
+    timeout_s: float = 20.0,
+) -> JointMap:
+    """Run the guided calibration; returns the new map (the caller saves it).
+
+    ``out`` prints one prompt or message. Raises `CalibrationAborted` on ``q`` or end of input.
+    """
+    jm = joint_map.model_copy(deep=True)
+    home = jm.home()
+    for name in joints or jm.names:
+        cal = jm.joints[name]
+        presets = PRESETS_DEG if cal.type == "revolute" else PRESETS_MM
+        unit = "deg" if cal.type == "revolute" else "mm"
+        lo, hi = cal.effective_limits()
+        points: list[tuple[float, float]] = []
+        out(f"== {name} (channel {cal.channel}) ==")
+        skipped = False
+        for p in presets:
+            q = min(max(_from_display(cal, p), lo), hi)
+            servo = cal.to_servo(q)
+            cdeg = round(servo * 100)
+            pose = {**home, name: q}
+            targets = jm.to_cdeg(pose)
+            targets[cal.channel] = cdeg
+            driver.move(targets)
+            driver.wait_idle(driver.reply_status_index, timeout_s)
+            while True:
+                out(
+                    f"{name}: commanded {_display(cal, q):.1f} {unit} "
+                    f"(servo {cdeg / 100:.2f} deg). "
+                    f"Jog with j+N / j-N (servo deg), then type the measured {unit} "
+                    "(Enter = as commanded, s = skip joint, q = quit):"
+                )
+                line = inp.readline()
+                if not line:
+                    raise CalibrationAborted("end of input")
+                text = line.strip()
+                if text == "q":
+                    raise CalibrationAborted("aborted by the user")
+                if text == "s":
+                    skipped = True
+                    break
+                if text.startswith("j"):
+                    try:
+                        step = float(text[1:])
+                    except ValueError:
+                        out(f"not a jog: {text!r}")
+                        continue
+                    cdeg = min(max(cdeg + round(step * 100), 0), 18000)
+                    try:
+                        driver.move({cal.channel: cdeg})
+                        driver.wait_idle(driver.reply_status_index, timeout_s)
+                    except Exception as exc:
+                        out(f"jog refused: {exc}")
+                    continue
+                try:
+                    measured = _from_display(cal, float(text)) if text else q
+                except ValueError:
+                    out(f"not a number: {text!r}")
+                    continue
+                points.append((cdeg / 100.0, measured))
+                break
+            if skipped:
+                break
+        if skipped:
+            out(f"{name}: skipped, calibration unchanged")
+            continue
+        try:
+            new = fit(cal, points, fit_scale=fit_scale)
+        except ValueError as exc:
+            out(f"{name}: {exc}; calibration unchanged")
+            continue
+        jm.joints[name] = new
+        out(
+            f"{name}: sign {new.sign:+d}, offset {new.offset_deg:.2f} deg, "
+            f"scale {new.scale:.4f} deg/{'rad' if cal.type == 'revolute' else 'm'}"
+        )
+        try:
+            driver.move(jm.to_cdeg(home))
+            driver.wait_idle(driver.reply_status_index, timeout_s)
+        except Exception as exc:
+            out(f"could not return {name} home with the new calibration: {exc}")
+    return JointMap.model_validate(jm.model_dump())

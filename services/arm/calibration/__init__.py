@@ -1,0 +1,1 @@
+"""Joint maps (calibration files) shipped with the arm service."""

@@ -1,0 +1,160 @@
+"""The `colonypick arm` command group: firmware build/sim, calibrate, selftest."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``arm firmware build|sim``, ``arm calibrate`` and ``arm selftest``."""
+    arm = subparsers.add_parser("arm", help="the arm: firmware, calibration, self-test")
+    sub = arm.add_subparsers(dest="arm_command", required=True)
+
+    fw = sub.add_parser("firmware", help="build the Uno firmware or run it in simavr")
+    fws = fw.add_subparsers(dest="firmware_command", required=True)
+    p = fws.add_parser("build", help="compile the firmware (and the simavr harness)")
+    p.add_argument("--no-sim", action="store_true", help="skip the simavr harness")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON last")
+    p.set_defaults(func=cmd_build)
+    p = fws.add_parser("sim", help="run the compiled firmware in simavr on a pseudo-terminal")
+    p.add_argument("--link", default=None, help="also point this symlink at the pty")
+    p.add_argument("--pulses", action="store_true", help="print measured pulse widths")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("calibrate", help="guided joint-by-joint calibration (reads stdin)")
+    _port_flags(p)
+    p.add_argument("--out", default=None, help="calibration file to write (default: --calibration)")
+    p.add_argument("--calibration", default=None, help="joint map to start from")
+    p.add_argument("--joints", default=None, help="comma-separated joints (default: all)")
+    p.add_argument("--fit-scale", action="store_true", help="fit the scale too (not only sign)")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("selftest", help="check link, limits and pulses end to end")
+    _port_flags(p)
+    p.add_argument("--calibration", default=None, help="joint map (default: the reference arm's)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON last")
+    p.set_defaults(func=cmd_selftest)
+
+
+def _port_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--port", default=None, help="serial URL (default: the arm config's port)")
+    g.add_argument("--sim", action="store_true", help="run the firmware in simavr")
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    """Build the firmware; print flash and RAM use."""
+    from services.arm.firmware import FLASH_BYTES, RAM_BYTES, FirmwareError, build
+
+    try:
+        res = build(with_sim=not args.no_sim)
+    except FirmwareError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"firmware: {res.hex}")
+    print(res.summary())
+    if res.sim is not None:
+        print(f"simavr harness: {res.sim}")
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "firmware_flash_bytes": res.flash_bytes,
+                    "firmware_ram_bytes": res.ram_bytes,
+                    "flash_fraction": round(res.flash_bytes / FLASH_BYTES, 4),
+                    "ram_fraction": round(res.ram_bytes / RAM_BYTES, 4),
+                }
+            )
+        )
+    return 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """Run the harness in the foreground (it prints ``pty PATH``); Ctrl-C stops it."""
+    import subprocess
+
+    from services.arm.firmware import FirmwareError, build
+
+    try:
+        res = build(with_sim=True)
+    except FirmwareError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    assert res.sim is not None
+    cmd = [str(res.sim)]
+    if args.pulses:
+        cmd.append("--pulses")
+    if args.link:
+        cmd += ["--link", args.link]
+    cmd.append(str(res.elf))
+    try:
+        return subprocess.call(cmd)
+    except KeyboardInterrupt:
+        return 0
+
+
+def _port(args: argparse.Namespace) -> str:
+    from services.arm.service import load
+
+    return args.port or load(args).port
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Guided calibration; prompts on stderr, answers from stdin, the map saved to ``--out``."""
+    from services.arm.calibrate import CalibrationAborted, calibrate
+    from services.arm.driver import ArmDriver, LinkError
+    from services.arm.firmware import SimArm
+    from services.arm.jointmap import DEFAULT_CALIBRATION, JointMap
+
+    jm = JointMap.load(args.calibration)
+    out_path = Path(args.out or args.calibration or "arm_calibration.yaml")
+    if out_path.resolve() == DEFAULT_CALIBRATION.resolve() and not args.out:
+        out_path = Path("arm_calibration.yaml")
+    sim = SimArm().start() if args.sim else None
+    try:
+        drv = ArmDriver(sim.port if sim else _port(args), limits=jm.firmware_limits())
+        drv.connect()
+        try:
+            new = calibrate(
+                drv,
+                jm,
+                sys.stdin,
+                lambda s: print(s, file=sys.stderr, flush=True),
+                joints=args.joints.split(",") if args.joints else None,
+                fit_scale=args.fit_scale,
+            )
+        finally:
+            drv.close()
+    except CalibrationAborted as exc:
+        print(f"calibration aborted: {exc}; nothing saved", file=sys.stderr)
+        return 1
+    except LinkError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if sim is not None:
+            sim.stop()
+    new.save(out_path)
+    print(f"calibration saved to {out_path}")
+    return 0
+
+
+def cmd_selftest(args: argparse.Namespace) -> int:
+    """Run the self-test; exit 0 when it passed."""
+    from services.arm import selftest
+    from services.arm.jointmap import JointMap
+
+    jm = JointMap.load(args.calibration)
+    port = None if args.sim else _port(args)
+    res = selftest.run(port=port, sim=args.sim, joint_map=jm)
+    for k, v in res.items():
+        if k != "errors":
+            print(f"{k}: {v}", file=sys.stderr if args.json else sys.stdout)
+    for e in res["errors"]:
+        print(f"error: {e}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(res))
+    return 0 if res["passed"] else 1

@@ -1,0 +1,58 @@
+"""Configuration of the arm service (section ``arm`` of the station YAML)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from pydantic import Field
+
+from services.common.config import ServiceConfig
+
+
+class ArmConfig(ServiceConfig):
+    """The serial link, the joint map, the syringe and the state stream of the arm service."""
+
+    port: str = Field(
+        default="/dev/ttyACM0",
+        description="Serial URL (pyserial serial_for_url): a device, a simavr pty, loop://; "
+        "`sim` starts the compiled firmware in simavr and uses its pty.",
+    )
+    baudrate: int = Field(default=115200, gt=0, description="Serial speed [baud].")
+    calibration: Path | None = Field(
+        default=None, description="Joint map YAML (default: the reference arm's, in the package)."
+    )
+    sim_link: Path | None = Field(
+        default=None,
+        description="With port `sim`: also point this symlink at the sim's pty (for other tools).",
+    )
+    firmware_dir: Path | None = Field(
+        default=None, description="The firmware/ folder to build with port `sim` (default: repo)."
+    )
+    state_hz: float = Field(default=20.0, ge=10.0, le=50.0, description="arm/state rate [Hz].")
+    stream_hz: int = Field(
+        default=25, ge=0, le=50, description="Status reports the firmware pushes [Hz]."
+    )
+    reply_timeout_s: float = Field(default=0.2, gt=0, description="Wait per frame try [s].")
+    retries: int = Field(default=3, ge=0, description="Retransmissions of an unanswered frame.")
+    connect_timeout_s: float = Field(default=5.0, gt=0, description="Sync by ping for [s].")
+    reconnect_interval_s: float = Field(default=0.5, gt=0, description="Retry a lost port [s].")
+    stale_status_s: float = Field(
+        default=1.0, gt=0, description="No status report for this long: check the link [s]."
+    )
+    speed_scale: float = Field(
+        default=1.0,
+        gt=0,
+        le=1.0,
+        description="Fraction of the firmware's rated servo speed and acceleration to use.",
+    )
+    syringe_joint: str = Field(default="syringe_plunger", description="Joint of the plunger.")
+    syringe_bore_m: float = Field(
+        default=0.007979,
+        gt=0,
+        description="Inner diameter of the syringe barrel [m] (1 ml over 20 mm of plunger).",
+    )
+
+    def ul_per_m(self) -> float:
+        """Microlitres per metre of plunger travel (the barrel's cross-section)."""
+        return math.pi * (self.syringe_bore_m / 2.0) ** 2 * 1e9

@@ -1,0 +1,239 @@
+"""Build the Uno firmware and the simavr harness (``make`` in ``firmware/``), and run the sim.
+
+`build()` compiles both (cached by make in ``firmware/build/``) and reports flash and RAM use;
+`SimArm` starts ``armsim`` on the compiled ELF and gives the pseudo-terminal it serves, the same
+firmware as on the Uno behind a serial port, with measured pulse widths.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Ask Linux to SIGTERM armsim when its parent dies (no orphaned sims after a SIGKILL)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except OSError:
+        pass
+
+FLASH_BYTES = 32256
+"""Uno flash for a sketch (32 KiB less the 512 B Optiboot bootloader)."""
+RAM_BYTES = 2048
+"""ATmega328P SRAM."""
+
+
+def firmware_dir() -> Path:
+    """The ``firmware/`` folder of this checkout (override with ``COLONYPICK_FIRMWARE_DIR``)."""
+    env = os.environ.get("COLONYPICK_FIRMWARE_DIR")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "firmware"
+
+
+class FirmwareError(RuntimeError):
+    """The firmware or the harness could not be built or started."""
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    """What `build` produced: paths and the firmware's memory use [bytes]."""
+
+    elf: Path
+    hex: Path
+    sim: Path | None
+    flash_bytes: int
+    ram_bytes: int
+
+    def summary(self) -> str:
+        """Flash and RAM use as a person reads it."""
+        return (
+            f"flash {self.flash_bytes} B ({100 * self.flash_bytes / FLASH_BYTES:.1f}% of "
+            f"{FLASH_BYTES}), RAM {self.ram_bytes} B ({100 * self.ram_bytes / RAM_BYTES:.1f}% of "
+            f"{RAM_BYTES})"
+        )
+
+
+_build_lock = threading.Lock()
+
+
+def memory_use(elf: Path) -> tuple[int, int]:
+    """(flash, RAM) bytes of an AVR ELF: flash = .text + .data, RAM = .data + .bss + .noinit."""
+    out = subprocess.run(
+        ["avr-size", "-A", str(elf)], check=True, capture_output=True, text=True
+    ).stdout
+    sizes: dict[str, int] = {}
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) >= 2 and parts[0].startswith(".") and parts[1].isdigit():
+            sizes[parts[0]] = int(parts[1])
+    flash = sizes.get(".text", 0) + sizes.get(".data", 0)
+    ram = sizes.get(".data", 0) + sizes.get(".bss", 0) + sizes.get(".noinit", 0)
+    return flash, ram
+
+
+def build(with_sim: bool = True, directory: Path | None = None) -> BuildResult:
+    """Run ``make`` (and ``make sim``) in the firmware folder; raise `FirmwareError` on failure.
+
+    Make's own timestamps keep this cheap when nothing changed.
+    """
+    d = directory or firmware_dir()
+    if shutil.which("avr-gcc") is None:
+        raise FirmwareError("avr-gcc not found: apt-get install gcc-avr avr-libc")
+    targets = ["all"] + (["sim"] if with_sim else [])
+    with _build_lock:
+        proc = subprocess.run(["make", "-C", str(d), *targets], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise FirmwareError(f"make failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    elf = d / "build" / "colonypick_arm.elf"
+    flash, ram = memory_use(elf)
+    return BuildResult(
+        elf=elf,
+        hex=d / "build" / "colonypick_arm.hex",
+        sim=(d / "build" / "armsim") if with_sim else None,
+        flash_bytes=flash,
+        ram_bytes=ram,
+    )
+
+
+class SimArm:
+    """The compiled firmware running in simavr behind a pseudo-terminal (``armsim``).
+
+    Use as a context manager. ``port`` is the pty path (or ``link`` when given: a symlink that
+    survives restarts, so a driver can reconnect to a restarted sim). With ``pulses=True`` the
+    harness's measured pulse widths are kept in `pulses` (channel -> (width_us, sim_time_s)).
+
+    On Linux the harness gets SIGTERM when the thread that started it ends (PR_SET_PDEATHSIG),
+    so a killed service leaves no sim behind: start it from a thread that lives as long as it.
+    """
+
+    def __init__(
+        self,
+        elf: Path | None = None,
+        sim: Path | None = None,
+        link: Path | None = None,
+        pulses: bool = False,
+        start_timeout_s: float = 10.0,
+    ) -> None:
+        if elf is None or sim is None:
+            res = build(with_sim=True)
+            elf = elf or res.elf
+            sim = sim or res.sim
+        assert sim is not None
+        self.elf = Path(elf)
+        self.sim = Path(sim)
+        self.link = link
+        self.report_pulses = pulses
+        self.start_timeout_s = start_timeout_s
+        self.proc: subprocess.Popen[str] | None = None
+        self.pty: str | None = None
+        self.pulses: dict[int, tuple[float, float]] = {}
+        self.pulse_log: list[tuple[int, float, float]] = []
+        self.keep_log = False
+        self._lock = threading.Lock()
+        self._reader: threading.Thread | None = None
+
+    @property
+    def port(self) -> str:
+        """The serial port path to open (the symlink when one was asked for)."""
+        if self.link is not None:
+            return str(self.link)
+        if self.pty is None:
+            raise FirmwareError("sim not started")
+        return self.pty
+
+    def start(self) -> SimArm:
+        """Start the harness and wait for its pty line."""
+        cmd = [str(self.sim)]
+        if self.report_pulses:
+            cmd.append("--pulses")
+        if self.link is not None:
+            cmd += ["--link", str(self.link)]
+        cmd.append(str(self.elf))
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+        )
+        assert self.proc.stdout is not None
+        deadline = time.monotonic() + self.start_timeout_s
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise FirmwareError(f"armsim exited with {self.proc.wait()}")
+            if line.startswith("pty "):
+                self.pty = line.split()[1]
+                break
+        else:
+            self.stop()
+            raise FirmwareError("armsim printed no pty")
+        self._reader = threading.Thread(target=self._read, name="armsim-stdout", daemon=True)
+        self._reader.start()
+        log.info("simulated arm on %s (pid %d)", self.port, self.proc.pid)
+        return self
+
+    def _read(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for line in self.proc.stdout:
+            parts = line.split()
+            if len(parts) == 4 and parts[0] == "pulse":
+                ch, us, t = int(parts[1]), float(parts[2]), float(parts[3])
+                with self._lock:
+                    self.pulses[ch] = (us, t)
+                    if self.keep_log:
+                        self.pulse_log.append((ch, us, t))
+
+    def pulse_us(self, channel: int) -> float | None:
+        """The last measured pulse width of ``channel`` [us], None before the first pulse."""
+        with self._lock:
+            p = self.pulses.get(channel)
+        return None if p is None else p[0]
+
+    def alive(self) -> bool:
+        """The harness process is running."""
+        return self.proc is not None and self.proc.poll() is None
+
+    def kill(self) -> None:
+        """Kill the harness at once (a pulled cable, as the host sees it)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+        if self.link is not None and self.link.is_symlink():
+            self.link.unlink()
+
+    def stop(self) -> None:
+        """Stop the harness cleanly (SIGTERM, then kill)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        if self._reader is not None:
+            self._reader.join(timeout=2)
+
+    def __enter__(self) -> SimArm:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

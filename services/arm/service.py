@@ -1,0 +1,380 @@
+"""`colonypick serve arm`: the one process that opens the arm's serial port.
+
+Endpoints: ``arm/move``, ``arm/syringe``, ``arm/home``, ``arm/stop`` (and ``arm/info`` through
+`run_service`), publisher ``arm/state`` at ``state_hz`` from the firmware's status reports.
+
+Every target goes through the joint map's checks before anything is written to the port; the
+firmware checks it again against its own limits. A lost link answers ``device_fault`` at once
+(a move waiting for its motion included), the service reconnects in the background, and a move
+that was in flight is never sent again. With ``port: sim`` (``--sim``) the service builds the
+firmware and runs it in simavr itself, and restarts it if it dies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from schemas.arm import (
+    ArmInfo,
+    ArmState,
+    ChannelLimit,
+    HomeRequest,
+    JointsReply,
+    MoveReply,
+    MoveRequest,
+    StopRequest,
+    SyringeReply,
+    SyringeRequest,
+)
+from services.arm.config import ArmConfig
+from services.arm.driver import ArmDriver, FirmwareReset, LinkDown, LinkError, LinkTimeout, Nack
+from services.arm.firmware import FirmwareError, SimArm, build
+from services.arm.jointmap import JointMap, JointMapError
+from services.common.bus import ServiceError
+
+if TYPE_CHECKING:
+    from services.common.service import Service
+
+log = logging.getLogger(__name__)
+
+
+class ArmController:
+    """The arm service without the bus: joint map + driver + syringe bookkeeping.
+
+    Handlers take and return the `schemas.arm` models and raise `ServiceError` with a typed code.
+    """
+
+    def __init__(self, cfg: ArmConfig, joint_map: JointMap | None = None) -> None:
+        self.cfg = cfg
+        self.map = joint_map or JointMap.load(cfg.calibration)
+        if cfg.syringe_joint not in self.map.joints:
+            raise ValueError(f"syringe joint {cfg.syringe_joint!r} is not in the joint map")
+        self.sim: SimArm | None = None
+        self.port = cfg.port
+        self.driver: ArmDriver | None = None
+        self._motion = threading.Lock()
+        self._stop = threading.Event()
+        self._supervisor: threading.Thread | None = None
+        self.last_fault: str | None = "not connected"
+
+    # ---- life cycle ----
+    def start(self) -> None:
+        """Start the sim (port `sim`), connect (or keep retrying in the background)."""
+        if self.cfg.port == "sim":
+            self._start_sim()
+        self.driver = ArmDriver(
+            self.port,
+            baudrate=self.cfg.baudrate,
+            reply_timeout_s=self.cfg.reply_timeout_s,
+            retries=self.cfg.retries,
+            stream_hz=self.cfg.stream_hz,
+            limits=self.map.firmware_limits(),
+        )
+        self.driver.on_disconnect.append(self._on_disconnect)
+        self.driver.on_reset.append(self._on_reset)
+        self._try_connect()
+        self._supervisor = threading.Thread(target=self._supervise, name="arm-link", daemon=True)
+        self._supervisor.start()
+
+    def _start_sim(self) -> None:
+        try:
+            res = build(with_sim=True, directory=self.cfg.firmware_dir)
+        except FirmwareError as exc:
+            raise RuntimeError(f"cannot build the firmware for the sim: {exc}") from exc
+        log.info("firmware built: %s", res.summary())
+        self.sim = SimArm(res.elf, res.sim, link=self.cfg.sim_link).start()
+        self.port = self.sim.port
+        if self.driver is not None:
+            self.driver.url = self.port
+
+    def _speeds(self) -> dict[int, tuple[int, int]]:
+        if self.cfg.speed_scale >= 1.0 or self.driver is None:
+            return {}
+        s = self.cfg.speed_scale
+        return {
+            c.channel: (max(100, int(c.vmax_cdeg_s * s)), max(100, int(c.amax_cdeg_s2 * s)))
+            for c in self.driver.channels
+        }
+
+    def _try_connect(self) -> bool:
+        assert self.driver is not None
+        try:
+            self.driver.connect(timeout_s=self.cfg.connect_timeout_s)
+            if self.cfg.speed_scale < 1.0 and not self.driver.speeds:
+                self.driver.speeds = self._speeds()
+                self.driver.apply_settings()
+            st = self.driver.status()
+            if st.fault_names():
+                log.warning("firmware reports %s (cleared)", ", ".join(st.fault_names()))
+                self.driver.clear_faults()
+        except LinkError as exc:
+            self.last_fault = f"device_fault: {exc}"
+            log.warning("arm not connected: %s", exc)
+            return False
+        self.last_fault = None
+        return True
+
+    def _on_disconnect(self, reason: str) -> None:
+        self.last_fault = f"device_fault: {reason}"
+
+    def _on_reset(self, banner: object) -> None:
+        log.warning("firmware reset: %s", banner)
+
+    def _supervise(self) -> None:
+        assert self.driver is not None
+        while not self._stop.wait(self.cfg.reconnect_interval_s):
+            d = self.driver
+            if self.sim is not None and not self.sim.alive():
+                log.error("the simulated arm died; restarting it")
+                try:
+                    self.sim.stop()
+                    self._start_sim()
+                except (FirmwareError, RuntimeError) as exc:
+                    log.error("sim restart failed: %s", exc)
+                    continue
+            if not d.connected:
+                if self._try_connect():
+                    log.info("arm link back on %s", self.port)
+                continue
+            if d.last_status_age_s > self.cfg.stale_status_s:
+                # no stream: the firmware rebooted with its banner lost, or the link is stuck
+                try:
+                    d.apply_settings()
+                except LinkError as exc:
+                    log.warning("arm link stale: %s", exc)
+                    d.close()
+                    self.last_fault = f"device_fault: {exc}"
+
+    def close(self) -> None:
+        """Stop the supervisor, close the port, stop the sim."""
+        self._stop.set()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout=3)
+        if self.driver is not None:
+            self.driver.close()
+        if self.sim is not None:
+            self.sim.stop()
+
+    # ---- helpers ----
+    def _driver(self) -> ArmDriver:
+        d = self.driver
+        if d is None or not d.connected:
+            reason = self.last_fault or "the arm is not connected"
+            raise ServiceError("device_fault", reason, {"port": self.port})
+        return d
+
+    def _fault(self, exc: LinkError, what: str) -> ServiceError:
+        if isinstance(exc, Nack):
+            if exc.code == "limit":
+                return ServiceError("out_of_limits", f"{what}: the firmware refused: {exc}")
+            return ServiceError("internal", f"{what}: {exc}")
+        if isinstance(exc, FirmwareReset):
+            return ServiceError("device_fault", f"{what}: the firmware reset mid-command")
+        if isinstance(exc, LinkTimeout | LinkDown):
+            return ServiceError("device_fault", f"{what}: {exc}", {"port": self.port})
+        return ServiceError("device_fault", f"{what}: {exc}")
+
+    def _joints_now(self) -> dict[str, float]:
+        st = self.driver.last_status if self.driver is not None else None
+        return self.map.from_cdeg(st.current_cdeg) if st is not None else {}
+
+    def _move(
+        self, joints: dict[str, float], duration_s: float | None, wait: bool, timeout_s: float
+    ) -> tuple[dict[int, int], dict[str, float] | None, float]:
+        t0 = time.monotonic()
+        try:
+            targets = self.map.to_cdeg(joints)
+        except JointMapError as exc:
+            raise ServiceError(exc.code, str(exc), exc.details) from exc  # type: ignore[arg-type]
+        d = self._driver()
+        if not self._motion.acquire(blocking=False):
+            raise ServiceError("busy", "another motion is in progress")
+        try:
+            resets = d.resets
+            try:
+                d.move(targets, round((duration_s or 0.0) * 1000))
+                index = d.reply_status_index
+                if not wait:
+                    return targets, None, time.monotonic() - t0
+                st = d.wait_idle(index, timeout_s)
+            except LinkError as exc:
+                raise self._fault(exc, "move") from exc
+            if d.resets != resets:
+                raise ServiceError("device_fault", "the firmware reset during the move")
+            return targets, self.map.from_cdeg(st.current_cdeg), time.monotonic() - t0
+        finally:
+            self._motion.release()
+
+    # ---- handlers ----
+    def move(self, req: MoveRequest) -> MoveReply:
+        """arm/move: check, send, and (with ``wait``) reply with the joints as reached."""
+        targets, reached, elapsed = self._move(req.joints, req.duration_s, req.wait, req.timeout_s)
+        servo = {self.map.by_channel(ch): c / 100.0 for ch, c in targets.items()}
+        commanded = {n: self.map.joints[n].from_servo(deg) for n, deg in servo.items()}
+        return MoveReply(
+            accepted=True, commanded=commanded, servo_deg=servo, reached=reached, elapsed_s=elapsed
+        )
+
+    def held_ul(self, plunger_m: float | None = None) -> float:
+        """Volume in the syringe [uL] for a plunger position [m] (default: as last reported)."""
+        if plunger_m is None:
+            plunger_m = self._joints_now().get(self.cfg.syringe_joint, 0.0)
+        lower = self.map.joints[self.cfg.syringe_joint].lower
+        return max(0.0, (plunger_m - lower) * self.cfg.ul_per_m())
+
+    def syringe(self, req: SyringeRequest) -> SyringeReply:
+        """arm/syringe: aspirate or dispense ``volume_ul`` by moving the plunger."""
+        self._driver()
+        name = self.cfg.syringe_joint
+        cal = self.map.joints[name]
+        now = self._joints_now().get(name, cal.lower)
+        delta = req.volume_ul / self.cfg.ul_per_m()
+        target = now + delta if req.action == "aspirate" else now - delta
+        lo, hi = cal.effective_limits()
+        if target > hi + self.map.tolerance:
+            raise ServiceError(
+                "out_of_limits",
+                f"aspirating {req.volume_ul:.1f} uL would overfill the syringe "
+                f"(holds {self.held_ul(now):.1f} of {self.held_ul(hi):.1f} uL)",
+                {"held_ul": self.held_ul(now), "capacity_ul": self.held_ul(hi)},
+            )
+        if target < lo - self.map.tolerance:
+            raise ServiceError(
+                "out_of_limits",
+                f"cannot dispense {req.volume_ul:.1f} uL: "
+                f"the syringe holds {self.held_ul(now):.1f}",
+                {"held_ul": self.held_ul(now)},
+            )
+        target = min(max(target, lo), hi)
+        _, reached, elapsed = self._move({name: target}, None, req.wait, req.timeout_s)
+        plunger = (reached or {}).get(name, target)
+        return SyringeReply(plunger_m=plunger, held_ul=self.held_ul(plunger), elapsed_s=elapsed)
+
+    def home(self, req: HomeRequest) -> JointsReply:
+        """arm/home: every joint to its home position."""
+        _, reached, _ = self._move(self.map.home(), None, req.wait, req.timeout_s)
+        return JointsReply(joints=reached if reached is not None else self.map.home())
+
+    def stop(self, _req: StopRequest) -> JointsReply:
+        """arm/stop: hold every joint where it is, at once."""
+        d = self._driver()
+        try:
+            st = d.stop()
+        except LinkError as exc:
+            raise self._fault(exc, "stop") from exc
+        return JointsReply(joints=self.map.from_cdeg(st.current_cdeg))
+
+    def state(self) -> ArmState:
+        """The `ArmState` to publish now."""
+        d = self.driver
+        st = d.last_status if d is not None else None
+        connected = d is not None and d.connected
+        fault = None if connected else (self.last_fault or "device_fault: not connected")
+        if st is None:
+            return ArmState(
+                stamp=time.time(), connected=connected, joints={}, targets={}, moving=False,
+                fault=fault,
+            )
+        pulses: list[int] = []
+        if d is not None and d.channels:
+            pulses = [
+                round(c.pulse_us(st.current_cdeg[c.channel]))
+                for c in d.channels
+                if c.channel < len(st.current_cdeg)
+            ]
+        joints = self.map.from_cdeg(st.current_cdeg)
+        return ArmState(
+            stamp=time.time(),
+            connected=connected,
+            joints=joints,
+            targets=self.map.from_cdeg(st.target_cdeg),
+            moving=st.moving and connected,
+            fault=fault,
+            pulse_us=pulses,
+            held_ul=self.held_ul(joints.get(self.cfg.syringe_joint)),
+        )
+
+    def info(self) -> ArmInfo:
+        """Details for ``arm/info``."""
+        limits = []
+        for name in self.map.names:
+            cal = self.map.joints[name]
+            lo, hi = cal.effective_limits()
+            limits.append(ChannelLimit(joint=name, channel=cal.channel, lower=lo, upper=hi))
+        d = self.driver
+        return ArmInfo(
+            port=self.port,
+            connected=d is not None and d.connected,
+            firmware=d.firmware if d is not None else None,
+            limits=limits,
+        )
+
+
+def load(args: argparse.Namespace) -> ArmConfig:
+    """The `ArmConfig` from ``--config``, the environment and the command line."""
+    from services.common.cli import bus_overrides
+    from services.common.config import load_config
+
+    overrides: dict[str, Any] = bus_overrides(args)
+    if getattr(args, "sim", False):
+        overrides["port"] = "sim"
+    if getattr(args, "port", None):
+        overrides["port"] = args.port
+    return load_config(ArmConfig, getattr(args, "config", None), "arm", overrides)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry point of `colonypick serve arm [--sim]`."""
+    return serve(load(args))
+
+
+def serve(
+    cfg: ArmConfig,
+    ready: Callable[[Service, ArmController], None] | None = None,
+) -> int:
+    """Run the arm service with ``cfg`` until SIGINT/SIGTERM (or ``svc.stop_event``).
+
+    ``ready(svc, controller)`` is called once everything is served (tests use it).
+    """
+    from services.common.service import run_service
+
+    ctl = ArmController(cfg)
+    publisher_stop = threading.Event()
+
+    def setup(svc: Service) -> None:
+        ctl.start()
+        svc.on_close(ctl.close)
+        svc.serve(svc.keys.arm_move, MoveRequest, ctl.move)
+        svc.serve(svc.keys.arm_syringe, SyringeRequest, ctl.syringe)
+        svc.serve(svc.keys.arm_home, HomeRequest, ctl.home)
+        svc.serve(svc.keys.arm_stop, StopRequest, ctl.stop, workers=2)
+        svc.info_extra = lambda: ctl.info().model_dump(mode="json")
+        pub = svc.publisher(svc.keys.arm_state)
+
+        def publish() -> None:
+            period = 1.0 / cfg.state_hz
+            nxt = time.monotonic()
+            while not publisher_stop.is_set():
+                try:
+                    pub.put(ctl.state().model_dump_json())
+                except Exception:
+                    log.debug("arm/state put failed", exc_info=True)
+                nxt += period
+                publisher_stop.wait(max(0.0, nxt - time.monotonic()))
+
+        t = threading.Thread(target=publish, name="arm-state", daemon=True)
+        t.start()
+        def stop_publisher() -> None:
+            publisher_stop.set()
+            t.join(timeout=2)
+
+        svc.on_close(stop_publisher)
+
+    return run_service(
+        "arm", cfg, setup, ready=(lambda svc: ready(svc, ctl)) if ready is not None else None
+    )

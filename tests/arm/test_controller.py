@@ -1,0 +1,65 @@
+"""The arm service's handlers without the bus, on the real firmware in simavr."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from schemas.arm import HomeRequest, MoveRequest
+from services.arm.config import ArmConfig
+from services.arm.firmware import SimArm
+from services.arm.service import ArmController
+from services.common.bus import ServiceError
+from tests.arm.conftest import needs_toolchain
+
+pytestmark = needs_toolchain
+
+
+@pytest.fixture
+def slow(sim: SimArm) -> Iterator[ArmController]:
+    ctl = ArmController(ArmConfig(port=sim.port, speed_scale=0.5))
+    ctl.start()
+    try:
+        yield ctl
+    finally:
+        ctl.close()
+
+
+def test_speed_scale_slows_every_channel_in_the_firmware(slow: ArmController):
+    assert slow.driver is not None
+    assert [c.vmax_cdeg_s for c in slow.driver.channels] == [6000, 6000, 6000, 6000, 3600]
+    rep = slow.move(MoveRequest(joints={"base_yaw": -1.2}))  # 68.8 deg at 60 deg/s
+    assert rep.elapsed_s > 68.8 / 60
+
+
+def test_a_firmware_reset_during_a_move_is_a_device_fault(slow: ArmController):
+    assert slow.driver is not None
+    drv = slow.driver
+
+    def reboot_soon() -> None:
+        time.sleep(0.3)
+        drv.reboot()
+
+    threading.Thread(target=reboot_soon).start()
+    with pytest.raises(ServiceError) as e:
+        slow.move(MoveRequest(joints={"shoulder_pitch": 1.2}))
+    assert e.value.code == "device_fault"
+    # the service keeps serving: its settings were restored after the banner
+    deadline = time.monotonic() + 3
+    while time.monotonic() < deadline and drv.channels[0].vmax_cdeg_s != 6000:
+        time.sleep(0.05)
+    home = slow.home(HomeRequest())
+    assert home.joints["shoulder_pitch"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_busy_while_another_motion_waits(slow: ArmController):
+    t = threading.Thread(target=lambda: slow.move(MoveRequest(joints={"wrist_pitch": 1.0})))
+    t.start()
+    time.sleep(0.2)
+    with pytest.raises(ServiceError) as e:
+        slow.move(MoveRequest(joints={"wrist_pitch": -1.0}))
+    assert e.value.code == "busy"
+    t.join()

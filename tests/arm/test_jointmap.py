@@ -1,0 +1,117 @@
+"""The joint map: radians and metres <-> servo degrees, limits, the calibration file."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from services.arm.jointmap import JointCalibration, JointMap, JointMapError
+
+URDF = Path(__file__).resolve().parents[2] / "robots" / "reference_arm.urdf"
+NAMES = ["base_yaw", "shoulder_pitch", "elbow_pitch", "wrist_pitch", "syringe_plunger"]
+
+
+def test_the_default_map_matches_the_urdf_joints_channels_and_limits():
+    jm = JointMap.load()
+    assert jm.names == NAMES  # servo channels 0-4 in DESIGN.md order
+    root = ET.parse(URDF).getroot()
+    for j in root.findall("joint"):
+        name = j.get("name")
+        if name in NAMES:
+            lim = j.find("limit")
+            assert lim is not None
+            assert jm.joints[name].lower == pytest.approx(float(lim.attrib["lower"]))
+            assert jm.joints[name].upper == pytest.approx(float(lim.attrib["upper"]))
+            assert jm.joints[name].type == j.get("type")
+    assert JointMap.from_urdf(URDF, NAMES) == jm
+
+
+def test_zero_is_the_servo_centre_and_the_plunger_zero_is_retracted():
+    jm = JointMap.load()
+    servo = jm.check({n: 0.0 for n in NAMES})
+    assert servo == {"base_yaw": 90, "shoulder_pitch": 90, "elbow_pitch": 90,
+                     "wrist_pitch": 90, "syringe_plunger": 0}
+    assert jm.check({"base_yaw": math.radians(30)})["base_yaw"] == pytest.approx(120.0)
+    # 20 mm of plunger on an actuator with 50 mm over 180 deg
+    assert jm.check({"syringe_plunger": 0.02})["syringe_plunger"] == pytest.approx(72.0)
+
+
+def test_sign_and_offset_as_the_papers_arm_needed():
+    # the paper's joint read 45..225 deg where the servo takes 0..180: offset -45 deg
+    cal = JointCalibration(channel=0, offset_deg=-45.0, scale=180 / math.pi,
+                           lower=math.radians(45), upper=math.radians(225))
+    assert cal.to_servo(math.radians(45)) == pytest.approx(0.0)
+    assert cal.to_servo(math.radians(225)) == pytest.approx(180.0)
+    flipped = cal.model_copy(update={"sign": -1, "offset_deg": 225.0})
+    assert flipped.to_servo(math.radians(45)) == pytest.approx(180.0)
+    for q in (0.9, 2.0, 3.5):
+        assert flipped.from_servo(flipped.to_servo(q)) == pytest.approx(q)
+
+
+def test_a_servo_range_narrower_than_the_urdf_narrows_the_limits():
+    cal = JointCalibration(channel=0, offset_deg=90.0, scale=180 / math.pi, lower=-1.5708,
+                           upper=1.5708, servo_min_deg=30.0, servo_max_deg=150.0)
+    lo, hi = cal.effective_limits()
+    assert (math.degrees(lo), math.degrees(hi)) == pytest.approx((-60.0, 60.0))
+    jm = JointMap(joints={"j": cal})
+    with pytest.raises(JointMapError) as e:
+        jm.check({"j": math.radians(61)})
+    assert e.value.code == "out_of_limits"
+    assert jm.firmware_limits() == {0: (3000, 15000)}
+
+
+@pytest.mark.parametrize(
+    ("joints", "code"),
+    [
+        ({"base_yaw": 0.1, "gripper": 0.0}, "invalid_request"),
+        ({"base_yaw": float("nan")}, "invalid_request"),
+        ({"base_yaw": float("inf")}, "invalid_request"),
+        ({"elbow_pitch": 1.40}, "out_of_limits"),
+        ({"base_yaw": 0.1, "syringe_plunger": 0.021}, "out_of_limits"),
+        ({"syringe_plunger": -0.001}, "out_of_limits"),
+    ],
+)
+def test_bad_joints_are_refused_with_a_typed_code(joints, code):
+    with pytest.raises(JointMapError) as e:
+        JointMap.load().check(joints)
+    assert e.value.code == code
+
+
+def test_targets_on_the_limits_stay_inside_the_firmware_limits():
+    jm = JointMap.load()
+    limits = jm.firmware_limits()
+    for name, cal in jm.joints.items():
+        for q in (cal.lower, cal.upper):
+            (ch, cdeg), = jm.to_cdeg({name: q}).items()
+            assert limits[ch][0] <= cdeg <= limits[ch][1]
+
+
+def test_from_cdeg_inverts_to_cdeg_within_a_hundredth_of_a_degree():
+    jm = JointMap.load()
+    pose = {"base_yaw": 0.3, "shoulder_pitch": -0.7, "elbow_pitch": 1.1, "wrist_pitch": -1.2,
+            "syringe_plunger": 0.0123}
+    cd = jm.to_cdeg(pose)
+    back = jm.from_cdeg([cd[c] for c in range(5)])
+    for n, q in pose.items():
+        tol = math.radians(0.01) if n != "syringe_plunger" else 0.05 / 18000
+        assert back[n] == pytest.approx(q, abs=tol)
+
+
+def test_save_and_load_round_trip(tmp_path):
+    jm = JointMap.load()
+    jm.joints["wrist_pitch"] = jm.joints["wrist_pitch"].model_copy(
+        update={"sign": -1, "offset_deg": 93.5})
+    p = tmp_path / "cal.yaml"
+    jm.save(p)
+    again = JointMap.load(p)
+    assert again == jm
+    assert again.check({"wrist_pitch": math.radians(10)})["wrist_pitch"] == pytest.approx(83.5)
+
+
+def test_two_joints_on_one_channel_are_refused():
+    cal = JointCalibration(channel=1, offset_deg=90, scale=57.3, lower=-1, upper=1)
+    with pytest.raises(ValueError):
+        JointMap(joints={"a": cal, "b": cal})
