@@ -7,8 +7,9 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -73,7 +74,7 @@ def colonypick_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "services.common.cli", *args]
 
 
-def run_cli(*args: str, timeout: float = 60, **kw: object) -> subprocess.CompletedProcess[str]:
+def run_cli(*args: str, timeout: float = 60, **kw: Any) -> subprocess.CompletedProcess[str]:
     """Run `colonypick ARGS` to completion and capture its output."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run(
@@ -83,11 +84,11 @@ def run_cli(*args: str, timeout: float = 60, **kw: object) -> subprocess.Complet
         capture_output=True,
         text=True,
         timeout=timeout,
-        **kw,  # type: ignore[arg-type]
+        **kw,
     )
 
 
-def wait_for(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool:  # type: ignore[no-untyped-def]
+def wait_for(predicate: Callable[[], Any], timeout: float = 10.0, interval: float = 0.05) -> bool:
     """Poll `predicate` until it is true or `timeout` seconds pass."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
