@@ -5,6 +5,9 @@
 Runs the compiled firmware in simavr (throttled to real time) behind its pty and drives it with
 the real driver. Prints one line per figure; with --json the last line is one JSON object.
 Targets (issue 4): round trip median <= 10 ms, pulse error <= 10 us, the firmware within the Uno.
+``pulse_error_us_max`` is the settled pulse after each move; ``pulse_error_us_max_under_traffic``
+the worst single frame while serial frames come and go (the log keeps only changes of a pulse, so
+a frame that does not appear in it equals the one before).
 """
 
 from __future__ import annotations
@@ -71,6 +74,22 @@ def main() -> int:
             fig["pulse_error_us_mean"] = round(statistics.mean(errors), 3)
             fig["pulse_samples"] = len(errors)
 
+            # every frame's pulse, not only the settled one, while frames come and go (status
+            # stream at 25 Hz plus requests back to back): the UART ISRs meeting a servo edge
+            pose = {n: jm.joints[n].home for n in jm.names}
+            targets = jm.to_cdeg(pose)
+            drv.move(targets)
+            drv.wait_idle(drv.reply_status_index, 20.0)
+            time.sleep(0.1)
+            sim.start_log()
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                drv.ping()
+                drv.status()
+            log = sim.stop_log()
+            stray = [abs(us - drv.channels[ch].pulse_us(targets[ch])) for ch, us, _ in log]
+            fig["pulse_error_us_max_under_traffic"] = round(max(stray, default=0.0), 3)
+
             drv.move({0: 9000})
             drv.wait_idle(drv.reply_status_index, 10.0)
             t = time.monotonic()
@@ -83,6 +102,7 @@ def main() -> int:
     fig["passed"] = bool(
         fig["roundtrip_ms_median"] <= 10.0
         and fig["pulse_error_us_max"] <= 10.0
+        and fig["pulse_error_us_max_under_traffic"] <= 10.0
         and res.flash_bytes < FLASH_BYTES
         and res.ram_bytes < RAM_BYTES
     )

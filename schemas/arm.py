@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator
 
 from schemas.common import Message
 
@@ -25,7 +25,7 @@ def _finite_joints(v: dict[str, float]) -> dict[str, float]:
 class MoveRequest(Message):
     """Move some or all joints to targets."""
 
-    joints: dict[str, float] = Field(
+    joints: dict[str, StrictFloat] = Field(
         min_length=1, description="Target joint positions [rad, m] by URDF joint name."
     )
     duration_s: float | None = Field(

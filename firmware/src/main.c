@@ -718,8 +718,10 @@ int main(void)
 	CH_DDR |= all_mask;
 	port_idle = CH_PORT & (uint8_t)~all_mask;
 
-	UBRR0 = BAUD_UBRR;
+	/* U2X before UBRR: the hardware does not mind the order, but simavr computes its byte time
+	 * when UBRR is written, and without U2X set by then its link runs at half speed */
 	UCSR0A = (1 << U2X0);
+	UBRR0 = BAUD_UBRR;
 	UCSR0C = (1 << UCSZ01) | (1 << UCSZ00);
 	UCSR0B = (1 << RXEN0) | (1 << TXEN0) | (1 << RXCIE0);
 

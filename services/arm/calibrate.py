@@ -55,7 +55,17 @@ def fit(
     sign = 1 if slope > 0 else -1
     scale = abs(slope) if fit_scale else cal.scale
     offset = sum(s - sign * scale * q for s, q in points) / len(points)
-    return cal.model_copy(update={"sign": sign, "offset_deg": offset, "scale": scale})
+    # validated, not model_copy'd: a typo in a measurement must not become a calibration file
+    new = JointCalibration.model_validate(
+        {**cal.model_dump(), "sign": sign, "offset_deg": offset, "scale": scale}
+    )
+    lo, hi = new.effective_limits()
+    if not lo - 1e-9 <= new.home <= hi + 1e-9:
+        raise ValueError(
+            f"the fit puts home ({_display(new, new.home):.1f}) outside the joint's range "
+            f"[{_display(new, lo):.1f}, {_display(new, hi):.1f}]: check the measurements"
+        )
+    return new
 
 
 def calibrate(
@@ -110,6 +120,8 @@ def calibrate(
                     try:
                         step = float(text[1:])
                     except ValueError:
+                        step = math.nan
+                    if not math.isfinite(step):
                         out(f"not a jog: {text!r}")
                         continue
                     cdeg = min(max(cdeg + round(step * 100), 0), 18000)
@@ -122,6 +134,8 @@ def calibrate(
                 try:
                     measured = _from_display(cal, float(text)) if text else q
                 except ValueError:
+                    measured = math.nan
+                if not math.isfinite(measured):
                     out(f"not a number: {text!r}")
                     continue
                 points.append((cdeg / 100.0, measured))

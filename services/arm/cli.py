@@ -76,7 +76,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     """Run the harness in the foreground (it prints ``pty PATH``); Ctrl-C stops it."""
     import subprocess
 
-    from services.arm.firmware import FirmwareError, build
+    from services.arm.firmware import FirmwareError, build, die_with_parent
 
     try:
         res = build(with_sim=True)
@@ -91,7 +91,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         cmd += ["--link", args.link]
     cmd.append(str(res.elf))
     try:
-        return subprocess.call(cmd)
+        # the harness goes when this process goes, even on SIGTERM or SIGKILL
+        return subprocess.call(cmd, preexec_fn=die_with_parent)
     except KeyboardInterrupt:
         return 0
 
@@ -132,14 +133,28 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"calibration aborted: {exc}; nothing saved", file=sys.stderr)
         return 1
     except LinkError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {exc}{_busy_hint(exc)}", file=sys.stderr)
         return 2
     finally:
         if sim is not None:
             sim.stop()
     new.save(out_path)
     print(f"calibration saved to {out_path}")
+    full = out_path.resolve()
+    print(
+        f"use it: `calibration: {full}` in the arm section of the station config "
+        f"(or COLONYPICK_ARM__CALIBRATION={full}), then restart `colonypick serve arm`",
+        file=sys.stderr,
+    )
     return 0
+
+
+def _busy_hint(exc: Exception) -> str:
+    """A hint when the port is held by another process (the arm service, most likely)."""
+    text = str(exc).lower()
+    if "lock" in text or "busy" in text:
+        return " (is `colonypick serve arm` running? it holds the port; stop it first)"
+    return ""
 
 
 def cmd_selftest(args: argparse.Namespace) -> int:
@@ -149,12 +164,19 @@ def cmd_selftest(args: argparse.Namespace) -> int:
 
     jm = JointMap.load(args.calibration)
     port = None if args.sim else _port(args)
+    if port is not None:
+        print(
+            f"selftest on {port}: every joint goes to 20, 50 and 85 % of its range together, at "
+            "full speed, then home; keep the workspace clear",
+            file=sys.stderr,
+            flush=True,
+        )
     res = selftest.run(port=port, sim=args.sim, joint_map=jm)
     for k, v in res.items():
         if k != "errors":
             print(f"{k}: {v}", file=sys.stderr if args.json else sys.stdout)
     for e in res["errors"]:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e}{_busy_hint(Exception(e))}", file=sys.stderr)
     if args.json:
         print(json.dumps(res))
     return 0 if res["passed"] else 1

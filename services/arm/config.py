@@ -31,7 +31,10 @@ class ArmConfig(ServiceConfig):
     )
     state_hz: float = Field(default=20.0, ge=10.0, le=50.0, description="arm/state rate [Hz].")
     stream_hz: int = Field(
-        default=25, ge=0, le=50, description="Status reports the firmware pushes [Hz]."
+        default=25,
+        ge=10,
+        le=50,
+        description="Status reports the firmware pushes [Hz]; arm/state is made from them.",
     )
     reply_timeout_s: float = Field(default=0.2, gt=0, description="Wait per frame try [s].")
     retries: int = Field(default=3, ge=0, description="Retransmissions of an unanswered frame.")

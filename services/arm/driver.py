@@ -88,6 +88,8 @@ class ArmDriver:
         self.channels: list[ChannelConfig] = []
         self.resets = 0
         self.retransmissions = 0
+        self.frames_sent = 0
+        """Writes to the port (commands, retransmissions, raw bytes): what reached the cable."""
         self.on_status: list[Callable[[Status], None]] = []
         self.on_reset: list[Callable[[Banner], None]] = []
         self.on_disconnect: list[Callable[[str], None]] = []
@@ -128,7 +130,11 @@ class ArmDriver:
         """
         self.close()
         try:
-            ser = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.02)
+            # exclusive: a second process on the same port (a selftest while the service runs)
+            # gets a clear error instead of interleaving frames with the service's
+            ser = serial.serial_for_url(
+                self.url, baudrate=self.baudrate, timeout=0.02, exclusive=True
+            )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise LinkDown(f"cannot open {self.url}: {exc}") from exc
         ser.reset_input_buffer()
@@ -216,19 +222,35 @@ class ArmDriver:
             buf += chunk
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
-                if line.strip():
+                if not line.strip():
+                    continue
+                try:
                     self._handle_line(line)
+                except Exception:  # a bad line or a callback must not end the reader
+                    log.exception("error handling %r", line)
             if len(buf) > 512:
                 buf = b""  # no line end in sight: noise
 
     def _link_lost(self, reason: str) -> None:
-        log.warning("arm link down: %s", reason)
+        first = self._down_reason is None
         self._down_reason = reason
         self._synced = False
         self._ready = False
         self._fail_pending(LinkDown(reason))
+        if not first:
+            return
+        log.warning("arm link down: %s", reason)
+        # let go of the device at once: a USB port that re-enumerates while its old file is
+        # still open comes back under another name (/dev/ttyACM1)
+        ser = self._ser
+        if ser is not None:
+            with contextlib.suppress(Exception):
+                ser.close()
         for cb in list(self.on_disconnect):
-            cb(reason)
+            try:
+                cb(reason)
+            except Exception:
+                log.exception("on_disconnect callback failed")
 
     def _fail_pending(self, err: LinkError) -> None:
         with self._cond:
@@ -279,7 +301,10 @@ class ArmDriver:
             self._status_count += 1
             self._cond.notify_all()
         for cb in list(self.on_status):
-            cb(st)
+            try:
+                cb(st)
+            except Exception:
+                log.exception("on_status callback failed")
 
     def _on_banner(self, frame: Frame) -> None:
         try:
@@ -306,10 +331,15 @@ class ArmDriver:
     def _after_reset(self, banner: Banner) -> None:
         try:
             self.apply_settings()
-        except LinkError as exc:
-            log.error("could not restore settings after a firmware reset: %s", exc)
+        except (LinkError, protocol.ProtocolError) as exc:
+            # the firmware runs on its compiled limits only: not ready until a reconnect has
+            # sent the host's again
+            self._link_lost(f"settings not restored after a firmware reset: {exc}")
         for cb in list(self.on_reset):
-            cb(banner)
+            try:
+                cb(banner)
+            except Exception:
+                log.exception("on_reset callback failed")
 
     # ---- requests ----
     def _next_seq(self) -> int:
@@ -384,7 +414,9 @@ class ArmDriver:
             raise LinkDown(self._down_reason or "not connected")
         try:
             ser.write(data)
-        except (serial.SerialException, OSError) as exc:
+            self.frames_sent += 1
+        except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
+            # TypeError/AttributeError: the port was closed under the write (link lost)
             self._link_lost(f"write failed: {exc}")
             raise LinkDown(f"write failed: {exc}") from exc
 

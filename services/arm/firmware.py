@@ -24,8 +24,13 @@ log = logging.getLogger(__name__)
 _PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    """Ask Linux to SIGTERM armsim when its parent dies (no orphaned sims after a SIGKILL)."""
+def die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Ask Linux to SIGTERM armsim when its parent dies (no orphaned sims after a SIGKILL).
+
+    A ``preexec_fn`` for `subprocess.Popen`; does nothing off Linux.
+    """
+    if not sys.platform.startswith("linux"):
+        return
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
@@ -172,7 +177,7 @@ class SimArm:
             stdin=subprocess.DEVNULL,
             text=True,
             bufsize=1,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            preexec_fn=die_with_parent,
         )
         assert self.proc.stdout is not None
         deadline = time.monotonic() + self.start_timeout_s
@@ -201,6 +206,18 @@ class SimArm:
                     self.pulses[ch] = (us, t)
                     if self.keep_log:
                         self.pulse_log.append((ch, us, t))
+
+    def start_log(self) -> None:
+        """Start keeping every change of a pulse width in `pulse_log` (cleared first)."""
+        with self._lock:
+            self.pulse_log.clear()
+            self.keep_log = True
+
+    def stop_log(self) -> list[tuple[int, float, float]]:
+        """Stop logging; returns the (channel, width_us, sim_time_s) changes kept since start."""
+        with self._lock:
+            self.keep_log = False
+            return list(self.pulse_log)
 
     def pulse_us(self, channel: int) -> float | None:
         """The last measured pulse width of ``channel`` [us], None before the first pulse."""

@@ -43,7 +43,7 @@ class JointMapError(ValueError):
 class JointCalibration(BaseModel):
     """One joint's mapping to its servo channel."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     channel: int = Field(ge=0, le=15, description="Servo channel on the Uno.")
     type: JointType = Field(default="revolute", description="URDF joint type.")
@@ -60,6 +60,12 @@ class JointCalibration(BaseModel):
     def _ordered(self) -> JointCalibration:
         if self.lower > self.upper or self.servo_min_deg > self.servo_max_deg:
             raise ValueError("limits out of order")
+        lo, hi = self.effective_limits()
+        if lo > hi:
+            raise ValueError(
+                f"the servo range {self.servo_min_deg:g}..{self.servo_max_deg:g} deg maps to no "
+                f"joint value inside [{self.lower:g}, {self.upper:g}]: offset or scale is wrong"
+            )
         return self
 
     def to_servo(self, q: float) -> float:
@@ -86,7 +92,7 @@ class JointCalibration(BaseModel):
 class JointMap(BaseModel):
     """Every joint of one arm, by URDF joint name."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     robot: str = Field(default="colonypick_reference_arm", description="URDF robot name.")
     joints: dict[str, JointCalibration] = Field(description="Calibration per URDF joint name.")
@@ -184,7 +190,7 @@ class JointMap(BaseModel):
             if q < lo - self.tolerance or q > hi + self.tolerance:
                 raise JointMapError(
                     "out_of_limits",
-                    f"joint {name!r} = {q:.4f} outside its limits [{lo:.4f}, {hi:.4f}]",
+                    f"joint {name!r} = {q:.6g} outside its limits [{lo:.4f}, {hi:.4f}]",
                     {"joint": name, "value": q, "lower": lo, "upper": hi},
                 )
             out[name] = min(max(cal.to_servo(q), cal.servo_min_deg), cal.servo_max_deg)

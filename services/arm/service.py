@@ -13,6 +13,7 @@ firmware and runs it in simavr itself, and restarts it if it dies.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import threading
 import time
@@ -35,12 +36,16 @@ from services.arm.config import ArmConfig
 from services.arm.driver import ArmDriver, FirmwareReset, LinkDown, LinkError, LinkTimeout, Nack
 from services.arm.firmware import FirmwareError, SimArm, build
 from services.arm.jointmap import JointMap, JointMapError
+from services.arm.protocol import ProtocolError
 from services.common.bus import ServiceError
 
 if TYPE_CHECKING:
     from services.common.service import Service
 
 log = logging.getLogger(__name__)
+
+MAX_DURATION_S = 600.0
+"""The longest move duration the firmware takes (``M`` accepts 0..600000 ms)."""
 
 
 class ArmController:
@@ -112,7 +117,7 @@ class ArmController:
             if st.fault_names():
                 log.warning("firmware reports %s (cleared)", ", ".join(st.fault_names()))
                 self.driver.clear_faults()
-        except LinkError as exc:
+        except (LinkError, ProtocolError) as exc:  # ProtocolError: something else answers
             self.last_fault = f"device_fault: {exc}"
             log.warning("arm not connected: %s", exc)
             return False
@@ -126,29 +131,36 @@ class ArmController:
         log.warning("firmware reset: %s", banner)
 
     def _supervise(self) -> None:
-        assert self.driver is not None
         while not self._stop.wait(self.cfg.reconnect_interval_s):
-            d = self.driver
-            if self.sim is not None and not self.sim.alive():
-                log.error("the simulated arm died; restarting it")
-                try:
-                    self.sim.stop()
-                    self._start_sim()
-                except (FirmwareError, RuntimeError) as exc:
-                    log.error("sim restart failed: %s", exc)
-                    continue
-            if not d.connected:
-                if self._try_connect():
-                    log.info("arm link back on %s", self.port)
-                continue
-            if d.last_status_age_s > self.cfg.stale_status_s:
-                # no stream: the firmware rebooted with its banner lost, or the link is stuck
-                try:
-                    d.apply_settings()
-                except LinkError as exc:
-                    log.warning("arm link stale: %s", exc)
-                    d.close()
-                    self.last_fault = f"device_fault: {exc}"
+            try:
+                self._supervise_once()
+            except Exception:  # the reconnecting thread must outlive any surprise
+                log.exception("arm link supervisor")
+
+    def _supervise_once(self) -> None:
+        """One look at the link: restart a dead sim, reconnect, check a silent stream."""
+        assert self.driver is not None
+        d = self.driver
+        if self.sim is not None and not self.sim.alive():
+            log.error("the simulated arm died; restarting it")
+            try:
+                self.sim.stop()
+                self._start_sim()
+            except (FirmwareError, RuntimeError) as exc:
+                log.error("sim restart failed: %s", exc)
+                return
+        if not d.connected:
+            if self._try_connect():
+                log.info("arm link back on %s", self.port)
+            return
+        if d.last_status_age_s > self.cfg.stale_status_s:
+            # no stream: the firmware rebooted with its banner lost, or the link is stuck
+            try:
+                d.apply_settings()
+            except LinkError as exc:
+                log.warning("arm link stale: %s", exc)
+                d.close()
+                self.last_fault = f"device_fault: {exc}"
 
     def close(self) -> None:
         """Stop the supervisor, close the port, stop the sim."""
@@ -191,6 +203,18 @@ class ArmController:
             targets = self.map.to_cdeg(joints)
         except JointMapError as exc:
             raise ServiceError(exc.code, str(exc), exc.details) from exc  # type: ignore[arg-type]
+        if duration_s is not None and not (0.0 <= duration_s <= MAX_DURATION_S):
+            raise ServiceError(
+                "invalid_request",
+                f"duration_s = {duration_s} s: a move takes 0..{MAX_DURATION_S:.0f} s",
+                {"duration_s": duration_s},
+            )
+        if wait and duration_s is not None and duration_s > timeout_s:
+            raise ServiceError(
+                "invalid_request",
+                f"duration_s = {duration_s} s is longer than timeout_s = {timeout_s} s",
+                {"duration_s": duration_s, "timeout_s": timeout_s},
+            )
         d = self._driver()
         if not self._motion.acquire(blocking=False):
             raise ServiceError("busy", "another motion is in progress")
@@ -201,7 +225,22 @@ class ArmController:
                 index = d.reply_status_index
                 if not wait:
                     return targets, None, time.monotonic() - t0
+            except LinkError as exc:
+                raise self._fault(exc, "move") from exc
+            try:
                 st = d.wait_idle(index, timeout_s)
+            except LinkTimeout as exc:
+                # the caller gets an error: do not leave the arm moving where it does not know
+                stopped = False
+                with contextlib.suppress(LinkError):
+                    d.stop()
+                    stopped = True
+                raise ServiceError(
+                    "device_fault",
+                    f"move: {exc} (timeout_s = {timeout_s} s); "
+                    + ("the arm was stopped" if stopped else "stopping it failed too"),
+                    {"port": self.port, "timeout_s": timeout_s, "stopped": stopped},
+                ) from exc
             except LinkError as exc:
                 raise self._fault(exc, "move") from exc
             if d.resets != resets:
@@ -229,10 +268,16 @@ class ArmController:
 
     def syringe(self, req: SyringeRequest) -> SyringeReply:
         """arm/syringe: aspirate or dispense ``volume_ul`` by moving the plunger."""
-        self._driver()
+        d = self._driver()
         name = self.cfg.syringe_joint
         cal = self.map.joints[name]
-        now = self._joints_now().get(name, cal.lower)
+        # from where the plunger is going (asked now, not from the last streamed report), not
+        # where it is: an aspirate right after one without wait must count what is being drawn
+        try:
+            st = d.status()
+        except LinkError as exc:
+            raise self._fault(exc, "syringe") from exc
+        now = self.map.from_cdeg(st.target_cdeg).get(name, cal.lower)
         delta = req.volume_ul / self.cfg.ul_per_m()
         target = now + delta if req.action == "aspirate" else now - delta
         lo, hi = cal.effective_limits()

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
 
 import pytest
 
 from services.arm.jointmap import JointMap
 from tests.arm.conftest import needs_toolchain
-from tests.conftest import run_cli
+from tests.conftest import ROOT, colonypick_cmd, run_cli
 
 pytestmark = needs_toolchain
 
@@ -61,3 +67,57 @@ def test_calibrate_quit_saves_nothing(built, tmp_path):
                   input="q\n", timeout=60)
     assert res.returncode == 1
     assert not out.exists()
+
+
+def _armsim_children(pid: int) -> list[int]:
+    kids: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            kids += [int(k) for k in (task / "children").read_text().split()]
+    return [k for k in kids if "armsim" in _cmdline(k)]
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text()
+    except OSError:
+        return ""
+
+
+def _gone(pid: int, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if "armsim" not in _cmdline(pid):  # exited (a zombie has an empty cmdline)
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.parametrize("how", ["serve", "sim"])
+def test_a_killed_cli_leaves_no_simulator_behind(built, router, how):
+    args = (
+        ["serve", "arm", "--sim", "--connect", router.endpoint]
+        if how == "serve"
+        else ["arm", "firmware", "sim"]
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(colonypick_cmd(*args), cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sims: list[int] = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not sims:
+            sims = _armsim_children(proc.pid)
+            time.sleep(0.1)
+        assert sims, "no armsim started"
+        proc.kill()  # SIGKILL: no handler of ours runs
+        proc.wait(timeout=5)
+        assert all(_gone(p) for p in sims)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in sims:  # ours: never leave one running, even when the test fails
+            if "armsim" in _cmdline(pid):
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)

@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from schemas.arm import HomeRequest, MoveRequest
+from schemas.arm import HomeRequest, MoveRequest, SyringeRequest
 from services.arm.config import ArmConfig
 from services.arm.firmware import SimArm
 from services.arm.service import ArmController
@@ -63,3 +63,46 @@ def test_busy_while_another_motion_waits(slow: ArmController):
         slow.move(MoveRequest(joints={"wrist_pitch": -1.0}))
     assert e.value.code == "busy"
     t.join()
+
+
+@pytest.mark.parametrize(
+    ("req", "code"),
+    [
+        (MoveRequest(joints={"elbow_pitch": 1.6}), "out_of_limits"),
+        (MoveRequest(joints={"base_yaw": 0.2, "gripper": 0.0}), "invalid_request"),
+        # the firmware takes 0..600 s: refused here, not by a nack from the port
+        (MoveRequest(joints={"base_yaw": 0.2}, duration_s=1e9, wait=False), "invalid_request"),
+        (MoveRequest(joints={"base_yaw": 0.2}, duration_s=float("inf")), "invalid_request"),
+        # it could only ever time out, with the arm still moving
+        (MoveRequest(joints={"base_yaw": 0.2}, duration_s=5.0, timeout_s=1.0), "invalid_request"),
+    ],
+)
+def test_bad_moves_are_refused_before_anything_reaches_the_port(slow: ArmController, req, code):
+    assert slow.driver is not None
+    sent = slow.driver.frames_sent
+    with pytest.raises(ServiceError) as e:
+        slow.move(req)
+    assert e.value.code == code
+    assert slow.driver.frames_sent == sent
+    assert slow.move(MoveRequest(joints={"base_yaw": 0.05})).accepted  # and it still serves
+
+
+def test_a_move_that_outlasts_its_timeout_is_stopped_not_left_running(slow: ArmController):
+    assert slow.driver is not None
+    with pytest.raises(ServiceError) as e:
+        slow.move(MoveRequest(joints={"base_yaw": -1.5}, timeout_s=0.4))  # 86 deg at 60 deg/s
+    assert e.value.code == "device_fault" and "stopped" in str(e.value)
+    time.sleep(0.2)
+    st = slow.driver.status()
+    assert not st.moving and st.stopped
+    assert 1000 < st.current_cdeg[0] < 8500 and st.target_cdeg[0] == st.current_cdeg[0]
+
+
+def test_the_syringe_counts_from_where_the_plunger_is_going(slow: ArmController):
+    slow.syringe(SyringeRequest(action="aspirate", volume_ul=600, wait=False))
+    # the plunger has barely moved: counting from its position would let this overfill
+    with pytest.raises(ServiceError) as e:
+        slow.syringe(SyringeRequest(action="aspirate", volume_ul=500))
+    assert e.value.code == "out_of_limits"
+    rep = slow.syringe(SyringeRequest(action="dispense", volume_ul=200))
+    assert rep.held_ul == pytest.approx(400, abs=1.0)

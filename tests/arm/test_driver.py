@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -13,6 +15,14 @@ from services.arm.firmware import SimArm
 from tests.arm.conftest import LossyLink, needs_toolchain
 
 pytestmark = needs_toolchain
+
+
+def _points_to(fd: Path, path: str | None) -> bool:
+    try:
+        target = os.readlink(fd)
+    except OSError:
+        return False
+    return path is not None and (target == path or target.startswith(path + " "))  # (deleted)
 
 
 def test_a_lost_reply_is_retransmitted_and_the_move_executed_once(lossy: LossyLink):
@@ -110,11 +120,15 @@ def test_a_killed_sim_is_link_down_at_once_and_the_driver_reconnects(built, tmp_
         w = threading.Thread(target=waiter)
         w.start()
         time.sleep(0.2)
+        pty_path = sim.pty
         sim.kill()
         w.join(timeout=3)
         assert errors and isinstance(errors[0], LinkDown)
         assert time.monotonic() - t < 2.0
         assert not d.connected
+        # the device is let go at once (a re-enumerated USB port keeps its /dev/ttyACM0 name)
+        fds = Path("/proc/self/fd")
+        assert not [f for f in fds.iterdir() if _points_to(f, pty_path)]
         with pytest.raises(LinkDown):
             d.ping()
         sim = SimArm(built.elf, built.sim, link=link).start()
@@ -134,3 +148,21 @@ def test_nothing_answering_is_link_down_not_a_hang():
     with pytest.raises(LinkDown):
         ArmDriver("/dev/does-not-exist").connect(timeout_s=0.2)
 
+
+
+def test_a_second_driver_on_the_same_port_is_refused(driver: ArmDriver):
+    other = ArmDriver(driver.url)
+    with pytest.raises(LinkDown, match="cannot open"):
+        other.connect(timeout_s=0.5)
+    assert driver.ping() < 0.1  # the first one is undisturbed
+
+
+def test_a_failing_status_callback_does_not_stop_the_reader(driver: ArmDriver):
+    def broken(_st: protocol.Status) -> None:
+        raise RuntimeError("a subscriber's bug")
+
+    driver.on_status.append(broken)
+    n = driver.status_index()
+    time.sleep(0.3)  # the stream keeps coming (25 Hz) and every report reaches the callback
+    assert driver.status_index() >= n + 4
+    assert driver.ping() < 0.1

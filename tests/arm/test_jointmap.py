@@ -115,3 +115,21 @@ def test_two_joints_on_one_channel_are_refused():
     cal = JointCalibration(channel=1, offset_deg=90, scale=57.3, lower=-1, upper=1)
     with pytest.raises(ValueError):
         JointMap(joints={"a": cal, "b": cal})
+
+
+def test_a_calibration_file_with_nan_or_an_impossible_offset_is_refused(tmp_path):
+    jm = JointMap.load()
+    data = jm.model_dump(mode="json")
+    data["joints"]["base_yaw"]["offset_deg"] = float("nan")
+    with pytest.raises(ValueError):
+        JointMap.model_validate(data)
+    # an offset that puts the whole servo range outside the joint's limits: nothing could move
+    data["joints"]["base_yaw"]["offset_deg"] = 500000.0
+    with pytest.raises(ValueError, match="maps to no joint value"):
+        JointMap.model_validate(data)
+
+
+def test_a_huge_value_is_refused_with_a_readable_message():
+    with pytest.raises(JointMapError) as e:
+        JointMap.load().check({"base_yaw": 1e308})
+    assert e.value.code == "out_of_limits" and len(str(e.value)) < 120

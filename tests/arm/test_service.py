@@ -213,8 +213,11 @@ def test_a_pulled_cable_mid_move_is_a_device_fault_at_once_and_never_replayed(ar
         if got and got[-1].connected:
             break
     assert got[-1].connected and got[-1].fault is None
-    # the fresh firmware sits at home: the move that was in flight was not sent again
+    # the fresh firmware sits at home: the move that was in flight was not sent again, neither
+    # while reconnecting nor after it
     assert got[-1].targets["base_yaw"] == pytest.approx(0.0, abs=1e-3)
+    later = states(session, 0.6)
+    assert later and all(s.targets["base_yaw"] == pytest.approx(0.0, abs=1e-3) for s in later)
     rep = call(session, K.arm_move, MoveRequest(joints={"base_yaw": 0.3}), MoveReply, 20)
     assert rep.reached is not None
     assert rep.reached["base_yaw"] == pytest.approx(0.3, abs=1e-3)
