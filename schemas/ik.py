@@ -57,7 +57,10 @@ class IKSolution(BaseModel):
     reached: Point3 = Field(description="FK of `joints`: where the tip actually is.")
     error_m: float = Field(description="Distance from reached to target [m].")
     raw_error_m: float = Field(description="Error of the MDN prediction before refinement [m].")
-    mode: int = Field(description="Index of the mixture component that won.")
+    mode: int = Field(
+        description="Index of the mixture component that won; -1 when the start from `near` "
+        "won, -2 when a training-set neighbour or random start did (no mode converged)."
+    )
     mode_weight: float = Field(description="Mixture weight of that component.")
     approach_error_rad: float | None = Field(
         default=None, description="Angle between tool axis and -z [rad], when asked."

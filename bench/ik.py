@@ -1,0 +1,173 @@
+"""IK benchmark: the MDN + checked refinement vs pytorch-kinematics' numerical IK, same targets.
+
+For each arm (the reference arm with its shipped model, the gantry, SO-101, KUKA iiwa, and random
+arms generated here that nobody tuned for), an MDN is trained with the default recipe (the
+paper's) unless a model folder exists for it, then both solvers get the same reachable targets
+(FK of uniform joints) and the same targets outside the workspace.
+
+Baseline: ``pytorch_kinematics.PseudoInverseIK``, position only (orientation weight 0), 10 random
+restarts, joint limits enforced, 0.1 mm position tolerance, early stop when any restart
+converges.
+
+    .venv/bin/python bench/ik.py                # everything, default recipe (~15 min on 2 cores)
+    .venv/bin/python bench/ik.py --arms reference --n 300 --json
+
+Prints a table and, with ``--json``, one JSON object last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.ik.config import DEFAULT_MODEL  # noqa: E402
+from services.ik.evaluate import outside_targets  # noqa: E402
+from services.ik.kinematics import Kinematics  # noqa: E402
+from services.ik.random_arm import random_arm_urdf  # noqa: E402
+from services.ik.solver import IKSolver  # noqa: E402
+from services.ik.train import Recipe, train_mdn  # noqa: E402
+
+ARMS: dict[str, tuple[str, str]] = {
+    "reference": ("robots/reference_arm.urdf", "syringe_tip"),
+    "gantry": ("robots/gantry.urdf", "syringe_tip"),
+    "so101": ("robots/so101.urdf", "gripperframe"),
+    "iiwa": ("robots/kuka_iiwa.urdf", "lbr_iiwa_link_7"),
+    "random4p": ("random:4:101:p", "tip"),
+    "random6": ("random:6:202", "tip"),
+}
+
+
+def load_kin(spec: str, tip: str) -> Kinematics:
+    if spec.startswith("random:"):
+        parts = spec.split(":")
+        text = random_arm_urdf(int(parts[1]), int(parts[2]), prismatic=len(parts) > 3)
+        return Kinematics(text, tip)
+    return Kinematics.from_file(ROOT / spec, tip)
+
+
+def get_solver(name: str, kin: Kinematics, work: Path, recipe: Recipe) -> tuple[IKSolver, float]:
+    if name == "reference" and (DEFAULT_MODEL / "model.pt").exists():
+        solver = IKSolver.load(DEFAULT_MODEL)
+        return solver, float(solver.metrics.get("train_wall_s", float("nan")))
+    d = work / name
+    if not (d / "model.pt").exists():
+        train_mdn(kin, d, recipe, progress=False, plots=False, n_eval=200)
+    solver = IKSolver.load(d)
+    return solver, float(solver.metrics.get("train_wall_s", float("nan")))
+
+
+def bench_ours(solver: IKSolver, x: np.ndarray, out: np.ndarray, n_lat: int) -> dict[str, Any]:
+    t = time.perf_counter()
+    res = solver.solve(x)
+    batch_s = time.perf_counter() - t
+    lat = []
+    for i in range(min(n_lat, len(x))):
+        t = time.perf_counter()
+        solver.solve(x[i : i + 1])
+        lat.append(time.perf_counter() - t)
+    res_out = solver.solve(out)
+    return {
+        "success_0_1mm": float(np.mean(res.ok & (res.error_m <= 1e-4))),
+        "success_1mm": float(np.mean(res.error_m <= 1e-3)),
+        "raw_mdn_error_mm_median": float(np.median(res.raw_error_m) * 1e3),
+        "error_mm_median": float(np.median(res.error_m) * 1e3),
+        "latency_ms_median": float(np.median(lat) * 1e3),
+        "throughput_per_s": float(len(x) / batch_s),
+        "unreachable_rejected": float(np.mean(~res_out.ok)),
+    }
+
+
+def bench_pk(kin: Kinematics, x: np.ndarray, out: np.ndarray, n_lat: int) -> dict[str, Any]:
+    import pytorch_kinematics as pk
+
+    chain = kin.pk_serial_chain(dtype=torch.float64)
+    limits = torch.tensor(np.stack([kin.lower, kin.upper], axis=1), dtype=torch.float64)
+
+    def make() -> Any:
+        return pk.PseudoInverseIK(
+            chain, pos_tolerance=1e-4, rot_tolerance=1e9, num_retries=10, joint_limits=limits,
+            max_iterations=50, orientation_weight=0.0, early_stopping_any_converged=True,
+            clamp_to_limits=True,
+        )
+
+    def run(targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ik = make()
+        m = torch.eye(4, dtype=torch.float64).repeat(len(targets), 1, 1)
+        m[:, :3, 3] = torch.as_tensor(targets)
+        sol = ik.solve(pk.Transform3d(matrix=m, dtype=torch.float64))
+        best = sol.err_pos.argmin(dim=1)
+        q = sol.solutions[torch.arange(len(targets)), best].detach().numpy()
+        within = kin.within_limits(q, atol=1e-9)
+        err = np.linalg.norm(kin.fk(q) - targets, axis=1)
+        return err, within
+
+    t = time.perf_counter()
+    err, within = run(x)
+    batch_s = time.perf_counter() - t
+    lat = []
+    for i in range(min(n_lat, len(x))):
+        t = time.perf_counter()
+        run(x[i : i + 1])
+        lat.append(time.perf_counter() - t)
+    err_out, _ = run(out)
+    return {
+        "success_0_1mm": float(np.mean((err <= 1e-4) & within)),
+        "success_1mm": float(np.mean((err <= 1e-3) & within)),
+        "error_mm_median": float(np.median(err) * 1e3),
+        "latency_ms_median": float(np.median(lat) * 1e3),
+        "throughput_per_s": float(len(x) / batch_s),
+        "unreachable_rejected": float(np.mean(err_out > 1e-4)),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--arms", default=",".join(ARMS), help="comma-separated: " + ",".join(ARMS))
+    ap.add_argument("--n", type=int, default=1000, help="reachable targets per arm")
+    ap.add_argument("--n-outside", type=int, default=300, help="outside targets per arm")
+    ap.add_argument("--n-latency", type=int, default=100, help="single-target solves timed")
+    ap.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
+    ap.add_argument("--work", default=str(ROOT / "runs" / "bench_ik"), help="model cache")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    recipe = Recipe() if args.epochs is None else Recipe(epochs=args.epochs)
+    work = Path(args.work)
+    results: dict[str, Any] = {}
+    for name in args.arms.split(","):
+        spec, tip = ARMS[name]
+        kin = load_kin(spec, tip)
+        solver, train_s = get_solver(name, kin, work, recipe)
+        rng = np.random.default_rng(2024)
+        x = kin.fk(kin.sample(args.n, rng))
+        out = outside_targets(solver, args.n_outside, rng)
+        ours = bench_ours(solver, x, out, args.n_latency)
+        base = bench_pk(kin, x, out, min(args.n_latency, 50))
+        results[name] = {
+            "robot": kin.robot_name, "joints": kin.n, "train_wall_s": train_s,
+            "mdn": ours, "pk_numerical_10_restarts": base,
+        }
+        print(f"\n{name}: {kin.robot_name}, {kin.n} joints, MDN training {train_s:.1f} s")
+        print(f"  {'':28s} {'MDN+DLS (ours)':>16s} {'pk IK x10':>12s}")
+        for key in ("success_0_1mm", "success_1mm", "error_mm_median", "latency_ms_median",
+                    "throughput_per_s", "unreachable_rejected"):
+            print(f"  {key:28s} {ours[key]:16.5g} {base[key]:12.5g}")
+        print(f"  {'raw_mdn_error_mm_median':28s} {ours['raw_mdn_error_mm_median']:16.5g}")
+        sys.stdout.flush()
+    if args.json:
+        print(json.dumps(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
