@@ -66,3 +66,8 @@ class FrameHeader(Message):
         description="Arm joints [rad, m] reported when the frame was taken (sim), if known.",
     )
     name: str | None = Field(default=None, description="File name for the replay backend.")
+    camera_pose: list[list[float]] | None = Field(
+        default=None,
+        description="base_T_camera (4x4, row-major, metres) the frame was rendered from (sim "
+        "backend only: the camera link's FK pose at `joints`).",
+    )

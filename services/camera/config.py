@@ -1,0 +1,53 @@
+"""Configuration of the camera service (section `camera` of the station YAML).
+
+Env overrides: `COLONYPICK_CAMERA__<FIELD>`, e.g. `COLONYPICK_CAMERA__BACKEND=replay`.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from services.common.config import ServiceConfig
+
+Backend = Literal["device", "replay", "sim"]
+
+
+class CameraConfig(ServiceConfig):
+    """Which camera backend to run and how."""
+
+    backend: Backend = Field(
+        default="device",
+        description="`device` (OpenCV VideoCapture), `replay` (a folder of images, cycling) or "
+        "`sim` (renders the scene from the camera link's pose at the joints arm/state reports).",
+    )
+    device: int | str = Field(
+        default=0, description="VideoCapture index or path/URL (e.g. /dev/video0)."
+    )
+    width: int = Field(default=640, gt=0, description="Frame width asked of the device [px].")
+    height: int = Field(default=480, gt=0, description="Frame height asked of the device [px].")
+    warmup_frames: int = Field(
+        default=2,
+        ge=0,
+        description="Frames grabbed and dropped before each capture (stale buffers).",
+    )
+    replay_dir: str | None = Field(default=None, description="Folder of images for `replay`.")
+    scene: str | None = Field(
+        default=None, description="Scene YAML for `sim`; None = services/sim/scenes/default.yaml."
+    )
+    intrinsics_file: str | None = Field(
+        default=None,
+        description="Intrinsics JSON/YAML written by `colonypick camera calibrate`, sent in every "
+        "frame header (`sim` always sends its own exact intrinsics).",
+    )
+    camera_link: str = Field(default="camera_optical", description="URDF link of the camera (sim).")
+    arm_state_max_age_s: float = Field(
+        default=2.0, gt=0, description="Older arm/state counts as unknown (sim) [s]."
+    )
+    fk_timeout_s: float = Field(default=2.0, gt=0, description="Timeout of the ik/fk call [s].")
+    preview_hz: float = Field(
+        default=1.0, ge=0, description="Rate of camera/preview frames [Hz]; 0 = no preview."
+    )
+    preview_width: int = Field(default=320, gt=0, description="Width of preview frames [px].")
+    preview_quality: int = Field(default=70, ge=10, le=100, description="JPEG quality of previews.")

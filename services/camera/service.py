@@ -1,0 +1,227 @@
+"""`colonypick serve camera`: answers camera/capture and publishes camera/preview.
+
+The reply of `camera/capture` is the encoded frame (JPEG or PNG bytes) in the payload with a
+`FrameHeader` as JSON in the attachment (`services.common.bus.call_blob` reads both). Failures are
+typed replies: `device_fault` (no device, no frame, empty replay folder), `not_ready` (sim before
+the arm reports its joints, or without ik), and the service keeps serving.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel
+
+from schemas.camera import CameraIntrinsics, CaptureRequest, Encoding, FrameHeader
+from services.camera.backends import Backend, DeviceBackend, Frame, ReplayBackend, SimBackend
+from services.camera.config import CameraConfig
+from services.common import bus
+from services.common.bus import ServiceError
+from services.common.config import ConfigError, load_config
+from services.common.service import Service, run_service
+
+logger = logging.getLogger(__name__)
+
+
+def encode(rgb: NDArray[np.uint8], encoding: Encoding, jpeg_quality: int = 92) -> bytes:
+    """Encode an RGB image (H, W, 3) uint8 as JPEG or PNG bytes."""
+    import cv2
+
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    if encoding == "image/png":
+        ok, buf = cv2.imencode(".png", bgr)
+    else:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    if not ok:
+        raise ServiceError("internal", f"could not encode the frame as {encoding}")
+    return bytes(buf.tobytes())
+
+
+def scale_intrinsics(intr: CameraIntrinsics, width: int, height: int) -> CameraIntrinsics:
+    """The same lens at another image size (a camera that resizes; distortion is unchanged)."""
+    if intr.width == width and intr.height == height:
+        return intr
+    sx, sy = width / intr.width, height / intr.height
+    return intr.model_copy(
+        update={
+            "width": width,
+            "height": height,
+            "fx": intr.fx * sx,
+            "fy": intr.fy * sy,
+            "cx": (intr.cx + 0.5) * sx - 0.5,
+            "cy": (intr.cy + 0.5) * sy - 0.5,
+        }
+    )
+
+
+class CameraService:
+    """The handlers of the camera service around one backend.
+
+    Args:
+        backend: where frames come from.
+        intrinsics: calibrated intrinsics to put in headers (scaled to the frame size), if any.
+    """
+
+    def __init__(self, backend: Backend, intrinsics: CameraIntrinsics | None = None) -> None:
+        self.backend = backend
+        self.intrinsics = intrinsics
+        self.seq = 0
+        self._lock = threading.Lock()
+
+    def frame(self) -> tuple[Frame, int]:
+        """Grab one frame and number it."""
+        frame = self.backend.grab()
+        with self._lock:
+            self.seq += 1
+            return frame, self.seq
+
+    def header(self, frame: Frame, seq: int, encoding: Encoding) -> FrameHeader:
+        """The header describing `frame`."""
+        h, w = frame.rgb.shape[:2]
+        intr = frame.intrinsics
+        if intr is None and self.intrinsics is not None:
+            intr = scale_intrinsics(self.intrinsics, w, h)
+        return FrameHeader(
+            seq=seq,
+            stamp=frame.stamp,
+            width=w,
+            height=h,
+            encoding=encoding,
+            source=self.backend.source,
+            intrinsics=intr,
+            joints=frame.joints,
+            name=frame.name,
+            camera_pose=None if frame.camera_pose is None else frame.camera_pose.tolist(),
+        )
+
+    def capture(self, req: CaptureRequest) -> tuple[FrameHeader, bytes]:
+        """Handler of camera/capture: (header, encoded frame)."""
+        frame, seq = self.frame()
+        data = encode(frame.rgb, req.encoding, req.jpeg_quality)
+        return self.header(frame, seq, req.encoding), data
+
+    def preview(self, width: int, quality: int) -> tuple[FrameHeader, bytes]:
+        """A small JPEG frame for camera/preview."""
+        import cv2
+
+        frame, seq = self.frame()
+        h, w = frame.rgb.shape[:2]
+        if w > width:
+            small = np.asarray(
+                cv2.resize(frame.rgb, (width, round(h * width / w)), interpolation=cv2.INTER_AREA),
+                dtype=np.uint8,
+            )
+            frame = Frame(small, frame.stamp, frame.joints, frame.name, None, frame.camera_pose)
+        return self.header(frame, seq, "image/jpeg"), encode(frame.rgb, "image/jpeg", quality)
+
+
+def make_backend(cfg: CameraConfig, svc: Service | None = None) -> Backend:
+    """The backend the config names (the sim backend needs the service's session).
+
+    Raises:
+        ConfigError: a replay without folder, a sim without session, or a bad scene file.
+    """
+    if cfg.backend == "device":
+        return DeviceBackend(cfg.device, cfg.width, cfg.height, cfg.warmup_frames)
+    if cfg.backend == "replay":
+        if not cfg.replay_dir:
+            raise ConfigError("camera backend `replay` needs `replay_dir`")
+        return ReplayBackend(cfg.replay_dir)
+    if svc is None:
+        raise ConfigError("camera backend `sim` needs a Zenoh session")
+    from services.sim.scene import SceneError, load_scene
+
+    try:
+        scene = load_scene(cfg.scene)
+    except SceneError as exc:
+        raise ConfigError(str(exc)) from exc
+    return SimBackend(
+        svc.session,
+        svc.keys,
+        scene,
+        camera_link=cfg.camera_link,
+        max_age_s=cfg.arm_state_max_age_s,
+        fk_timeout_s=cfg.fk_timeout_s,
+    )
+
+
+def setup_camera(svc: Service, cfg: CameraConfig, backend: Backend | None = None) -> CameraService:
+    """Declare camera/capture and start the preview publisher on `svc`.
+
+    Args:
+        svc: the running service.
+        cfg: its config.
+        backend: use this backend instead of the configured one (tests).
+    """
+    from services.camera.calibrate import load_intrinsics
+
+    intr = load_intrinsics(cfg.intrinsics_file) if cfg.intrinsics_file else None
+    be = backend or make_backend(cfg, svc)
+    cam = CameraService(be, intr)
+    svc.on_close(be.close)
+    # bus.serve sends a (reply, bytes) result as a blob reply (header in the attachment)
+    svc.serve(
+        svc.keys.camera_capture,
+        CaptureRequest,
+        cast("Any", cam.capture),
+    )
+    svc.info_extra = lambda: {
+        "backend": be.source,
+        "frames": cam.seq,
+        "intrinsics": cam.intrinsics.model_dump() if cam.intrinsics else None,
+    }
+    if cfg.preview_hz > 0:
+        pub = svc.publisher(svc.keys.camera_preview)
+        period = 1.0 / cfg.preview_hz
+
+        def loop() -> None:
+            while not svc.stop_event.wait(period):
+                try:
+                    header, data = cam.preview(cfg.preview_width, cfg.preview_quality)
+                    bus.publish(pub, cast(BaseModel, header), data)
+                except ServiceError as exc:
+                    logger.debug("no preview frame: %s", exc)
+                except Exception:
+                    logger.exception("preview failed")
+                    time.sleep(period)
+
+        thread = threading.Thread(target=loop, name="camera-preview", daemon=True)
+        thread.start()
+        svc.on_close(lambda: thread.join(timeout=5))
+    return cam
+
+
+def load(args: argparse.Namespace) -> CameraConfig:
+    """The camera config from `--config`, the environment, the bus flags and `--sim`."""
+    from services.common.cli import bus_overrides
+
+    overrides: dict[str, Any] = dict(bus_overrides(args))
+    if getattr(args, "sim", False):
+        overrides["backend"] = "sim"
+    cfg = load_config(CameraConfig, getattr(args, "config", None), "camera", overrides)
+    if cfg.backend == "replay" and cfg.replay_dir and not Path(cfg.replay_dir).is_dir():
+        logger.warning(
+            "replay folder %s does not exist (captures answer device_fault)", cfg.replay_dir
+        )
+    return cfg
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry of `colonypick serve camera`; returns the exit code."""
+    try:
+        cfg = load(args)
+    except ConfigError as exc:
+        logger.error("%s", exc)
+        return 2
+
+    def setup(svc: Service) -> None:
+        setup_camera(svc, cfg)
+
+    return run_service("camera", cfg, setup)
