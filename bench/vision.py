@@ -1,0 +1,132 @@
+"""Vision figures: service latency per 640x480 frame, synthetic accuracy, real tile detection.
+
+1. Latency, end to end inside the service: the `vision/segment` handler (decode of the PNG/JPEG
+   bytes, dish search, network, post-processing, reply model) on held-out 640x480 synthetic
+   frames, median and p95 over `--n` calls after a warm-up; for each backend asked.
+2. Held-out synthetic test set (rendered with a seed the training never used): pixel IoU, Dice,
+   colony precision/recall/F1 (pick point inside the ground-truth instance; ground-truth colonies
+   under 12 px^2 are don't-care).
+3. Real tiles (colony_v1i_yolov8 valid and test, 100x100, YOLO boxes): detection recall and
+   precision (pick point inside the box grown by 1 px, one-to-one), dish search off.
+
+    .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TILES = Path("/work/shared/data/colony_v1i_yolov8")
+
+
+def latency(weights: Path | None, backend: str, threads: int, frames: list[bytes], n: int
+            ) -> dict[str, Any]:
+    from schemas.vision import SegmentRequest
+    from services.vision.config import VisionConfig
+    from services.vision.service import VisionHandler
+
+    cfg = VisionConfig(weights=str(weights) if weights else None, backend=backend,
+                       threads=threads)
+    h = VisionHandler(cfg)
+    req = SegmentRequest(dish_mode="auto")
+    for f in frames[:3]:
+        h.segment(req, f)
+    ts, parts = [], []
+    for i in range(n):
+        f = frames[i % len(frames)]
+        t0 = time.perf_counter()
+        rep = h.segment(req, f)
+        ts.append(1000 * (time.perf_counter() - t0))
+        r = rep[0] if isinstance(rep, tuple) else rep
+        parts.append((r.timing.decode_ms, r.timing.model_ms, r.timing.post_ms))
+    ts.sort()
+    return {
+        "backend": h.segmenter.backend,
+        "threads": threads,
+        "median_ms": statistics.median(ts),
+        "p95_ms": ts[int(0.95 * (len(ts) - 1))],
+        "decode_ms": statistics.median(p[0] for p in parts),
+        "model_ms": statistics.median(p[1] for p in parts),
+        "post_ms": statistics.median(p[2] for p in parts),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
+    ap.add_argument("--synth", default=None, help="held-out synthetic set (default: render "
+                    "--n-test plates with seed 2)")
+    ap.add_argument("--n-test", type=int, default=100)
+    ap.add_argument("--n", type=int, default=50, help="latency calls")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--backends", nargs="+", default=["onnx", "torch"])
+    ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+
+    import torch
+
+    from services.vision.evaluate import evaluate
+    from services.vision.inference import Segmenter
+    from services.vision.postprocess import PostConfig
+
+    torch.set_num_threads(1)
+    weights = Path(args.weights) if args.weights else None
+    tmp = tempfile.TemporaryDirectory(prefix="colonypick-bench-")
+    synth = Path(args.synth) if args.synth else Path(tmp.name) / "synth"
+    if not args.synth:
+        from services.vision.synth import generate
+
+        generate(synth, args.n_test, 2)
+    frames = [p.read_bytes() for p in sorted((synth / "images").iterdir())[:20]]
+    out: dict[str, Any] = {"latency": []}
+    lat: list[dict[str, Any]] = out["latency"]
+    for backend in args.backends:
+        for th in args.threads:
+            r = latency(weights, backend, th, frames, args.n)
+            lat.append(r)
+            print(f"latency {r['backend']:>5} {th} thread(s): median {r['median_ms']:.1f} ms, "
+                  f"p95 {r['p95_ms']:.1f} ms (decode {r['decode_ms']:.1f}, model+dish "
+                  f"{r['model_ms']:.1f}, post {r['post_ms']:.1f})", flush=True)
+    best = min(lat, key=lambda r: r["median_ms"])
+    out["latency_ms_median"] = best["median_ms"]
+    out["latency_best"] = f"{best['backend']} x{best['threads']}"
+    if not args.skip_accuracy:
+        seg = Segmenter(weights, threads=1)
+        cfg = PostConfig()
+        s = evaluate(seg, synth / "images", cfg, masks=synth / "masks",
+                     instances=synth / "instances", dish_mode="auto")
+        out["synthetic"] = {k: s[k] for k in ("iou", "dice", "pixel_accuracy", "precision",
+                                              "recall", "f1", "n_images", "n_no_dish")}
+        print(f"synthetic held-out ({s['n_images']} plates): IoU {s['iou']:.4f} Dice "
+              f"{s['dice']:.4f} P {s['precision']:.4f} R {s['recall']:.4f} F1 {s['f1']:.4f}",
+              flush=True)
+        for split in ("valid", "test"):
+            d = TILES / split
+            if not d.is_dir():
+                continue
+            t = evaluate(seg, d / "images", cfg, labels=d / "labels", dish_mode="off")
+            out[f"tiles_{split}"] = {k: t[k] for k in ("precision", "recall", "f1", "tp", "fp",
+                                                       "fn", "n_images",
+                                                       "pick_error_px_median")}
+            print(f"real tiles {split} ({t['n_images']}): recall {t['recall']:.4f} precision "
+                  f"{t['precision']:.4f} F1 {t['f1']:.4f} (tp {t['tp']} fp {t['fp']} fn "
+                  f"{t['fn']})", flush=True)
+    tmp.cleanup()
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""colonypick vision package."""

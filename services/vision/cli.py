@@ -1,0 +1,285 @@
+"""`colonypick vision synth|train|eval|segment|labelme`: the vision commands.
+
+Heavy packages (torch, cv2) are imported inside the command functions so `colonypick --help`
+stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+
+def _size(text: str) -> tuple[int, int]:
+    """Parse `WxH` (e.g. 640x480) or a single number N (NxN)."""
+    parts = text.lower().split("x")
+    try:
+        if len(parts) == 1:
+            return int(parts[0]), int(parts[0])
+        w, h = int(parts[0]), int(parts[1])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected WxH, got {text!r}") from exc
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError("sizes must be positive")
+    return w, h
+
+
+def _post_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", default=None, help="checkpoint .pt (default: shipped weights)")
+    p.add_argument("--backend", choices=["auto", "onnx", "torch"], default="auto")
+    p.add_argument("--threads", type=int, default=2, help="CPU threads for the network")
+    p.add_argument("--strategy", choices=["inscribed", "centroid"], default="inscribed",
+                   help="pick point strategy")
+    p.add_argument("--dish", choices=["required", "auto", "off"], default="auto",
+                   help="dish handling: required (error without one), auto, off (whole image)")
+    p.add_argument("--threshold", type=float, default=0.5, help="mask probability threshold")
+    p.add_argument("--min-area", type=float, default=12.0, help="smallest pickable colony [px^2]")
+    p.add_argument("--max-area", type=float, default=None, help="largest pickable colony [px^2]")
+    p.add_argument("--min-circularity", type=float, default=0.55)
+    p.add_argument("--isolation", type=float, default=6.0,
+                   help="edge-to-edge distance to a neighbour below which it is unpickable [px]")
+
+
+def _post_config(args: argparse.Namespace) -> Any:
+    from services.vision.postprocess import PostConfig
+
+    return PostConfig(threshold=args.threshold, strategy=args.strategy,
+                      min_area_px=args.min_area, max_area_px=args.max_area,
+                      min_circularity=args.min_circularity, isolation_px=args.isolation)
+
+
+def _segmenter(args: argparse.Namespace) -> Any:
+    from services.vision.inference import Segmenter
+
+    return Segmenter(Path(args.weights) if args.weights else None, backend=args.backend,
+                     threads=args.threads)
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    """Write synthetic plates (images, masks, instances) to --out."""
+    from tqdm import tqdm
+
+    from services.vision.synth import generate
+
+    with tqdm(total=args.n, desc="synth", unit="img") as bar:
+        def progress(done: int) -> None:
+            bar.update(done - bar.n)
+
+        generate(Path(args.out), args.n, args.seed, args.size, workers=args.workers,
+                 progress=progress)
+    print(f"wrote {args.n} plates to {args.out}")
+    return 0
+
+
+def _pairs_from_args(folders: list[str] | None, yolo: list[str] | None,
+                     labelme: list[str] | None, tmp: Path) -> list[Any]:
+    from services.vision.data import import_labelme, mask_folder_pairs, yolo_pairs
+
+    pairs = []
+    for d in folders or []:
+        pairs += mask_folder_pairs(Path(d) / "images", Path(d) / "masks")
+    for d in yolo or []:
+        pairs += yolo_pairs(Path(d) / "images", Path(d) / "labels")
+    for i, d in enumerate(labelme or []):
+        out = tmp / f"labelme{i}"
+        import_labelme(Path(d), out)
+        pairs += mask_folder_pairs(out / "images", out / "masks")
+    return pairs
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train the U-Net on the given data and save the best checkpoint to --out."""
+    import tempfile
+
+    from services.vision.train import TrainConfig, train
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    with tempfile.TemporaryDirectory(prefix="colonypick-train-") as tmp:
+        tmp_p = Path(tmp)
+        if args.synth:
+            from services.vision.synth import generate
+
+            generate(tmp_p / "synth", args.synth, args.synth_seed, workers=args.workers)
+            args.data = [*(args.data or []), str(tmp_p / "synth")]
+        pairs = _pairs_from_args(args.data, args.yolo, args.labelme, tmp_p)
+        val = None
+        if args.val_data or args.val_yolo:
+            val = _pairs_from_args(args.val_data, args.val_yolo, None, tmp_p)
+        if not pairs:
+            print("error: no training data (give --data, --yolo, --labelme or --synth)",
+                  file=sys.stderr)
+            return 2
+        cfg = TrainConfig(
+            train_pairs=pairs, val_pairs=val, out=Path(args.out), epochs=args.epochs,
+            batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+            dice_weight=args.dice_weight, augment_factor=args.augment, input_size=args.input_size,
+            crop=None if args.crop == 0 else (args.crop, args.crop), base=args.base,
+            depth=args.depth, val_fraction=args.val_fraction, seed=args.seed,
+            device=args.device, threads=args.threads, max_minutes=args.max_minutes,
+            zoom=args.zoom, pos_weight=args.pos_weight,
+            init=Path(args.init) if args.init else None,
+            extra_meta={"command": "colonypick vision " + " ".join(sys.argv[2:])
+                        if len(sys.argv) > 2 else "train"},
+        )
+        meta = train(cfg)
+    best = meta["metrics"]["best"]
+    print(f"best epoch {best['epoch']}: val IoU {best['val_iou']:.4f} Dice "
+          f"{best['val_dice']:.4f}; saved {args.out}")
+    if args.json:
+        print(json.dumps({"val_iou": best["val_iou"], "val_dice": best["val_dice"],
+                          "epoch": best["epoch"], "train_time_s": meta["train_time_s"],
+                          "out": str(args.out)}))
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Evaluate on a folder of images; prints figures (JSON last with --json)."""
+    from services.vision.evaluate import evaluate
+
+    seg = _segmenter(args)
+    res = evaluate(seg, Path(args.images), _post_config(args),
+                   masks=Path(args.masks) if args.masks else None,
+                   instances=Path(args.instances) if args.instances else None,
+                   counts=Path(args.counts) if args.counts else None,
+                   labels=Path(args.labels) if args.labels else None,
+                   dish_mode=args.dish, overlays=Path(args.overlays) if args.overlays else None,
+                   min_gt_area_px=args.min_gt_area, box_tol_px=args.box_tol,
+                   limit=args.limit, progress=not args.json)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
+    return 0
+
+
+def cmd_segment(args: argparse.Namespace) -> int:
+    """Segment one image file; prints the colonies (JSON with --json), optional overlay PNG."""
+    import cv2
+
+    from services.vision.inference import NoDishError, read_rgb
+    from services.vision.postprocess import overlay
+
+    seg = _segmenter(args)
+    try:
+        img = read_rgb(Path(args.image))
+    except (OSError, ValueError) as exc:
+        print(f"error: {args.image}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        out = seg.segment(img, _post_config(args), args.dish)
+    except NoDishError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    cols = out.result.colonies
+    if args.overlay:
+        ov = overlay(img, out.result, out.dish)
+        cv2.imwrite(args.overlay, cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
+    if args.json:
+        from services.vision.service import to_reply
+
+        reply = to_reply(out, img.shape[1], img.shape[0], seg.name, 0.0)
+        print(reply.model_dump_json())
+    else:
+        print(f"{len(cols)} colonies, {sum(c.pickable for c in cols)} pickable "
+              f"({out.model_ms + out.post_ms:.1f} ms)")
+        for c in cols:
+            print(f"  #{c.id:<4} pick ({c.pick[0]:.1f}, {c.pick[1]:.1f}) area {c.area_px:.0f} px "
+                  f"circ {c.circularity:.2f} {'ok' if c.pickable else c.reject_reason}")
+    return 0
+
+
+def cmd_labelme(args: argparse.Namespace) -> int:
+    """Convert a folder of Labelme JSON files to images/ + masks/ PNGs."""
+    from services.vision.data import import_labelme
+
+    n = import_labelme(Path(args.src), Path(args.out))
+    print(f"converted {n} Labelme files to {args.out}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `vision` command group to the `colonypick` parser."""
+    vision = subparsers.add_parser("vision", help="synthetic data, training, evaluation, segment")
+    sub = vision.add_subparsers(dest="vision_command", metavar="COMMAND")
+    vision.set_defaults(func=lambda _a: (vision.print_help(), 2)[1])
+
+    p = sub.add_parser("synth", help="render synthetic plates with exact masks")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--n", type=int, default=100, help="number of images")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size", type=_size, default=(640, 480), help="WxH (default 640x480)")
+    p.add_argument("--workers", type=int, default=1, help="render processes")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("train", help="train the U-Net (the paper's recipe by default)")
+    p.add_argument("--data", action="append", help="folder with images/ and masks/ (repeatable)")
+    p.add_argument("--yolo", action="append", help="folder with images/ and labels/ (YOLO boxes, "
+                   "drawn as ellipses)")
+    p.add_argument("--labelme", action="append", help="folder of Labelme JSON files")
+    p.add_argument("--synth", type=int, default=0, help="also render N synthetic plates")
+    p.add_argument("--synth-seed", type=int, default=0)
+    p.add_argument("--val-data", action="append", help="validation folders (else a seeded 80/20 "
+                   "split of the training data)")
+    p.add_argument("--val-yolo", action="append", help="validation YOLO folders")
+    p.add_argument("--out", default="runs/vision/unet.pt", help="checkpoint to write")
+    p.add_argument("--epochs", type=int, default=80)
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-2)
+    p.add_argument("--dice-weight", type=float, default=1.0, help="0 = BCE only (the paper)")
+    p.add_argument("--pos-weight", type=float, default=1.0,
+                   help="BCE weight of colony pixels (>1 favours recall)")
+    p.add_argument("--init", default=None, help="warm start from this checkpoint")
+    p.add_argument("--augment", type=int, default=16, help="expansion factor of augmentation")
+    p.add_argument("--zoom", type=float, default=0.0,
+                   help="fraction of augmented copies that zoom in x1.5-3 (close-up photos)")
+    p.add_argument("--input-size", type=_size, default=(320, 240), help="model input WxH")
+    p.add_argument("--crop", type=int, default=192, help="training crop side [px]; 0 = whole")
+    p.add_argument("--base", type=int, default=8, help="U-Net channels at full scale")
+    p.add_argument("--depth", type=int, default=4, help="U-Net poolings")
+    p.add_argument("--val-fraction", type=float, default=0.2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (1 is fastest on a shared CPU)")
+    p.add_argument("--workers", type=int, default=1, help="render processes for --synth")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="time budget [min]: the one-cycle LR schedule follows the elapsed "
+                   "fraction of it and training stops when it is spent")
+    p.add_argument("--json", action="store_true", help="print a JSON summary last")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate on a folder of images")
+    p.add_argument("--images", required=True)
+    p.add_argument("--masks", default=None, help="PNG masks with the images' stems (255 = colony)")
+    p.add_argument("--instances", default=None, help="uint16 instance label PNGs (else the "
+                   "masks' connected components)")
+    p.add_argument("--counts", default=None, help="CSV of file,count")
+    p.add_argument("--labels", default=None, help="YOLO box labels (class cx cy w h) per image")
+    p.add_argument("--overlays", default=None, help="write overlay PNGs here")
+    p.add_argument("--min-gt-area", type=float, default=12.0,
+                   help="ground-truth colonies smaller than this are don't-care [px^2]")
+    p.add_argument("--box-tol", type=float, default=1.0, help="box match tolerance [px]")
+    p.add_argument("--limit", type=int, default=None, help="first N images only")
+    p.add_argument("--json", action="store_true", help="print one JSON object last")
+    _post_flags(p)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("segment", help="segment one image file")
+    p.add_argument("image")
+    p.add_argument("--json", action="store_true", help="print the SegmentReply JSON")
+    p.add_argument("--overlay", default=None, help="write the overlay PNG here")
+    _post_flags(p)
+    p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("labelme", help="convert Labelme JSON to images/ + masks/")
+    p.add_argument("src", help="folder of Labelme JSON files")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_labelme)

@@ -1,0 +1,331 @@
+"""Datasets for the U-Net: Labelme JSON, folders of images + PNG masks, YOLO box tiles.
+
+A sample is an RGB uint8 image (H, W, 3) and a binary mask (H, W) uint8 {0, 1}. Augmentation is
+OpenCV only; :class:`SegDataset` expands a set x`factor` (the paper's x16: 28 -> 448) with a
+deterministic augmentation per (sample, copy), copy 0 being the original.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+logger = logging.getLogger(__name__)
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One image file and its mask: a PNG (255 = colony) or YOLO boxes (ellipses drawn)."""
+
+    image: Path
+    mask: Path
+    kind: str = "png"  # "png" | "yolo"
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Image files directly inside `folder`, sorted by name."""
+    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
+
+
+def mask_folder_pairs(images: Path, masks: Path) -> list[Pair]:
+    """Pairs of images and masks sharing a stem (masks are PNGs, 255 = colony).
+
+    Raises FileNotFoundError when an image has no mask.
+    """
+    by_stem = {p.stem: p for p in list_images(masks)}
+    pairs = []
+    for img in list_images(images):
+        m = by_stem.get(img.stem)
+        if m is None:
+            raise FileNotFoundError(f"no mask for {img.name} in {masks}")
+        pairs.append(Pair(img, m))
+    return pairs
+
+
+def yolo_pairs(images: Path, labels: Path) -> list[Pair]:
+    """Pairs of images and YOLO label files (`class cx cy w h`, normalised) sharing a stem."""
+    pairs = []
+    for img in list_images(images):
+        lab = Path(labels) / f"{img.stem}.txt"
+        if lab.is_file():
+            pairs.append(Pair(img, lab, "yolo"))
+    return pairs
+
+
+def read_yolo_boxes(path: Path, w: int, h: int) -> np.ndarray:
+    """Boxes (N, 4) float as (cx, cy, bw, bh) in pixels of a (w, h) image from a YOLO txt file."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        parts = line.split()
+        if len(parts) >= 5:
+            _, cx, cy, bw, bh = (float(v) for v in parts[:5])
+            rows.append((cx * w, cy * h, bw * w, bh * h))
+    return np.asarray(rows, np.float64).reshape(-1, 4)
+
+
+def boxes_to_mask(boxes: np.ndarray, shape: tuple[int, int], shrink: float = 0.85) -> np.ndarray:
+    """Mask (H, W) uint8 {0,1} with an ellipse inscribed in each box (cx, cy, bw, bh) [px].
+
+    The ellipse axes are `shrink` times the box: box labels are drawn loosely around colonies.
+    """
+    m = np.zeros(shape, np.uint8)
+    for cx, cy, bw, bh in boxes:
+        axes = (max(1, round(bw * shrink / 2)), max(1, round(bh * shrink / 2)))
+        cv2.ellipse(m, (round(cx), round(cy)), axes, 0, 0, 360, 1, -1)
+    return m
+
+
+def load_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
+    """Read a pair: RGB uint8 (H, W, 3) and mask uint8 {0, 1} (H, W) of the same size."""
+    bgr = cv2.imread(str(pair.image), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"cannot read image {pair.image}")
+    img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    h, w = img.shape[:2]
+    if pair.kind == "yolo":
+        return img, boxes_to_mask(read_yolo_boxes(pair.mask, w, h), (h, w))
+    m = cv2.imread(str(pair.mask), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise ValueError(f"cannot read mask {pair.mask}")
+    if m.shape != (h, w):
+        raise ValueError(f"mask {pair.mask.name} is {m.shape[::-1]}, image is {(w, h)}")
+    return img, (m > 127).astype(np.uint8)
+
+
+def labelme_to_mask(json_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A Labelme annotation -> (RGB uint8 image (H, W, 3), mask uint8 {0,1} (H, W)).
+
+    Every shape is drawn as colony: polygon, rectangle, circle (centre + rim point), ellipse is
+    not a Labelme type. The image comes from `imageData` (embedded) or else `imagePath`
+    (relative to the JSON file).
+    """
+    doc = json.loads(Path(json_path).read_text())
+    if doc.get("imageData"):
+        buf = np.frombuffer(base64.b64decode(doc["imageData"]), np.uint8)
+        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    else:
+        bgr = cv2.imread(str(Path(json_path).parent / doc["imagePath"]), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{json_path}: the image could not be read")
+    img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    h, w = img.shape[:2]
+    mask = np.zeros((h, w), np.uint8)
+    for shape in doc.get("shapes", []):
+        pts = np.asarray(shape.get("points", []), np.float64)
+        kind = shape.get("shape_type") or "polygon"
+        if pts.size == 0:
+            continue
+        if kind == "polygon" and len(pts) >= 3:
+            cv2.fillPoly(mask, [np.round(pts).astype(np.int32)], 1)
+        elif kind == "rectangle" and len(pts) == 2:
+            (x0, y0), (x1, y1) = np.round(pts).astype(int)
+            cv2.rectangle(mask, (x0, y0), (x1, y1), 1, -1)
+        elif kind == "circle" and len(pts) == 2:
+            (cx, cy), (px, py) = pts
+            cv2.circle(mask, (round(cx), round(cy)), max(1, round(math.hypot(px - cx, py - cy))),
+                       1, -1)
+        else:
+            logger.warning("%s: shape type %s with %d points skipped", json_path, kind, len(pts))
+    return img, mask
+
+
+def import_labelme(src: Path, out: Path) -> int:
+    """Convert every `*.json` in `src` to `out/images/<stem>.png` + `out/masks/<stem>.png`.
+
+    Returns the number of files converted.
+    """
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    n = 0
+    for jp in sorted(Path(src).glob("*.json")):
+        img, mask = labelme_to_mask(jp)
+        cv2.imwrite(str(out / "images" / f"{jp.stem}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(out / "masks" / f"{jp.stem}.png"), mask * 255)
+        n += 1
+    return n
+
+
+def split(n: int, val_fraction: float = 0.2, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Seeded split of range(n) into (train, val) index lists; val gets round(n*fraction) >= 1."""
+    if n < 2:
+        raise ValueError("need at least 2 samples to split")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = min(n - 1, max(1, round(n * val_fraction)))
+    return sorted(perm[n_val:].tolist()), sorted(perm[:n_val].tolist())
+
+
+def augment(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """One random augmentation of (RGB (H, W, 3) uint8, mask (H, W) uint8), same size out.
+
+    Rotation (any angle) and scale 0.75-1.33 about a jittered centre, horizontal/vertical
+    flips, brightness/contrast/gamma, hue and saturation shifts, colour cast, Gaussian blur,
+    sensor noise and JPEG re-encoding.
+    """
+    h, w = mask.shape
+    if rng.random() < 0.5:
+        img, mask = img[:, ::-1], mask[:, ::-1]
+    if rng.random() < 0.5:
+        img, mask = img[::-1], mask[::-1]
+    angle = float(rng.uniform(0, 360))
+    scale = float(np.exp(rng.uniform(np.log(0.75), np.log(1.33))))
+    centre = (w / 2 + rng.uniform(-0.1, 0.1) * w, h / 2 + rng.uniform(-0.1, 0.1) * h)
+    mat = cv2.getRotationMatrix2D(centre, angle, scale)
+    img = cv2.warpAffine(np.ascontiguousarray(img), mat, (w, h), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REFLECT_101)
+    mask = cv2.warpAffine(np.ascontiguousarray(mask), mat, (w, h), flags=cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_REFLECT_101)
+    f: np.ndarray = img.astype(np.float32) / 255.0
+    # colour: hue rotation and saturation in HSV, then contrast/brightness/gamma and a cast
+    hsv = cv2.cvtColor(f, cv2.COLOR_RGB2HSV)
+    hsv[..., 0] = (hsv[..., 0] + rng.uniform(-25, 25)) % 360.0
+    hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(0.6, 1.4), 0, 1)
+    f = np.asarray(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), np.float32)
+    f = (f - 0.5) * rng.uniform(0.7, 1.3) + 0.5 + rng.uniform(-0.12, 0.12)
+    f = f * rng.uniform(0.9, 1.1, size=3).astype(np.float32)
+    f = np.clip(f, 0, 1) ** rng.uniform(0.75, 1.33)
+    if rng.random() < 0.4:
+        sigma = float(rng.uniform(0.3, 1.5))
+        f = cv2.GaussianBlur(f, (0, 0), sigma)
+    if rng.random() < 0.5:
+        f = f + rng.normal(0, rng.uniform(0.005, 0.03), f.shape).astype(np.float32)
+    out = (np.clip(f, 0, 1) * 255 + 0.5).astype(np.uint8)
+    if rng.random() < 0.3:
+        ok, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 90))])
+        if ok:
+            out = np.asarray(cv2.imdecode(enc, cv2.IMREAD_UNCHANGED), np.uint8)
+    return np.ascontiguousarray(out), np.ascontiguousarray(mask)
+
+
+def zoom(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
+         z_range: tuple[float, float] = (1.5, 3.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Zoom into a random window (1/z of each side), resized back to the same (H, W).
+
+    Makes close-up views (a part of a plate filling the frame, as in the real 100x100 tiles) out
+    of whole-plate renders.
+    """
+    h, w = mask.shape
+    z = float(rng.uniform(*z_range))
+    cw, ch = max(8, round(w / z)), max(8, round(h / z))
+    x = int(rng.integers(0, w - cw + 1))
+    y = int(rng.integers(0, h - ch + 1))
+    img = cv2.resize(img[y:y + ch, x:x + cw], (w, h), interpolation=cv2.INTER_LINEAR)
+    m = cv2.resize(mask[y:y + ch, x:x + cw].astype(np.float32), (w, h),
+                   interpolation=cv2.INTER_LINEAR)
+    return img, (m >= 0.5).astype(np.uint8)
+
+
+def fit_pair(img: np.ndarray, mask: np.ndarray, max_wh: tuple[int, int]
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Scale a pair to fit inside `max_wh` keeping the aspect ratio (the inference rule)."""
+    from services.vision.inference import fit_size
+
+    h, w = mask.shape
+    nw, nh, s = fit_size(w, h, max_wh)
+    if (nw, nh) == (w, h):
+        return img, mask
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    img = cv2.resize(img, (nw, nh), interpolation=interp)
+    # area-resize the mask then threshold: small colonies survive as in the image
+    mf = cv2.resize(mask.astype(np.float32), (nw, nh), interpolation=interp)
+    return img, (mf >= 0.5).astype(np.uint8)
+
+
+class SegDataset:
+    """A torch-style dataset of (image (3, h, w) float32 [0,1], mask (1, h, w) float32 {0,1}).
+
+    Each pair is loaded once, scaled to fit `input_wh` (the inference rule), and cached. Index
+    i maps to pair i // factor and augmentation copy i % factor (copy 0 is the original), with
+    a seed fixed per (pair, copy, epoch) so a run is reproducible. A `zoom_fraction` of the
+    augmented copies of mask-labelled images first zoom in x1.5-3 (see :func:`zoom`). A random
+    crop of `crop` (w, h) is taken when given (pad by reflection when the image is smaller).
+    """
+
+    def __init__(self, pairs: Sequence[Pair], input_wh: tuple[int, int], factor: int = 16,
+                 crop: tuple[int, int] | None = None, seed: int = 0, augment_copies: bool = True,
+                 zoom_fraction: float = 0.0) -> None:
+        self.pairs = list(pairs)
+        self.input_wh = input_wh
+        self.factor = max(1, factor)
+        self.crop = crop
+        self.seed = seed
+        self.epoch = 0
+        self.augment_copies = augment_copies
+        self.zoom_fraction = zoom_fraction
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self.pairs) * self.factor
+
+    def _load(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        if k not in self._cache:
+            img, mask = load_pair(self.pairs[k])
+            self._cache[k] = fit_pair(img, mask, self.input_wh)
+        return self._cache[k]
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        import torch
+
+        k, copy = divmod(i, self.factor)
+        img, mask = self._load(k)
+        rng = np.random.default_rng([self.seed, k, copy, self.epoch])
+        if copy and self.augment_copies:
+            # zoom only whole-plate renders (PNG masks); box tiles are close-ups already
+            if self.pairs[k].kind == "png" and rng.random() < self.zoom_fraction:
+                img, mask = zoom(img, mask, rng)
+            img, mask = augment(img, mask, rng)
+        if self.crop is not None:
+            img, mask = _random_crop(img, mask, self.crop, rng)
+        else:
+            img, mask = _pad16(img, mask)
+        x = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float() / 255.0
+        y = torch.from_numpy(np.ascontiguousarray(mask[None])).float()
+        return x, y
+
+
+def _pad16(img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pad a pair at the bottom/right by edge replication to multiples of 16."""
+    h, w = mask.shape
+    ph, pw = (-h) % 16, (-w) % 16
+    if ph or pw:
+        img = cv2.copyMakeBorder(img, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+        mask = cv2.copyMakeBorder(mask, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+    return img, mask
+
+
+def _random_crop(img: np.ndarray, mask: np.ndarray, crop: tuple[int, int],
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A random (w, h) = `crop` window of a pair, reflect-padded when the pair is smaller."""
+    cw, ch = crop
+    h, w = mask.shape
+    if h < ch or w < cw:
+        py, px = max(0, ch - h), max(0, cw - w)
+        img = cv2.copyMakeBorder(img, 0, py, 0, px, cv2.BORDER_REFLECT_101)
+        mask = cv2.copyMakeBorder(mask, 0, py, 0, px, cv2.BORDER_REFLECT_101)
+        h, w = mask.shape
+    y = int(rng.integers(0, h - ch + 1))
+    x = int(rng.integers(0, w - cw + 1))
+    return img[y:y + ch, x:x + cw], mask[y:y + ch, x:x + cw]
+
+
+def describe(pairs: Sequence[Pair]) -> dict[str, object]:
+    """A short description of a set of pairs for the checkpoint (folders and counts)."""
+    folders: dict[str, int] = {}
+    for p in pairs:
+        key = f"{p.kind}:{p.image.parent}"
+        folders[key] = folders.get(key, 0) + 1
+    return {"n": len(pairs), "folders": folders}

@@ -1,0 +1,206 @@
+"""Run a trained U-Net on images of any size: scaling, backends (ONNX Runtime or torch), timing.
+
+How images are scaled: every image is resized (area interpolation down, bilinear up, aspect
+ratio kept) so that it fits inside the model input size recorded in the checkpoint (480x360 for
+the default weights: a 640x480 frame is scaled by 0.75, a 500x500 photo becomes 360x360, a
+100x100 tile is enlarged to 360x360), padded by edge replication to a multiple of 16, run
+through the network; the probability map is cropped and resized back to the original size, so
+every output (mask, centroid, pick point, area) is in the original image's pixels.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from services.vision.model import PAD_MULTIPLE, UNet, load_checkpoint
+from services.vision.postprocess import DishRegion, PostConfig, PostResult, find_dish, postprocess
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "default.pt"
+DEFAULT_INPUT_SIZE = (320, 240)
+
+
+class NoDishError(ValueError):
+    """The image shows no Petri dish (and the request needs one)."""
+
+
+def fit_size(w: int, h: int, max_wh: tuple[int, int]) -> tuple[int, int, float]:
+    """Size (w', h') of an image (w, h) scaled to fit inside `max_wh`, and the scale factor."""
+    s = min(max_wh[0] / w, max_wh[1] / h)
+    return max(1, round(w * s)), max(1, round(h * s)), s
+
+
+def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int]) -> tuple[np.ndarray, int, int]:
+    """(H, W, 3) uint8 RGB -> (1, 3, H', W') float32 in [0, 1], plus the unpadded (w', h')."""
+    h, w = image_rgb.shape[:2]
+    nw, nh, s = fit_size(w, h, max_wh)
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    small = cv2.resize(image_rgb, (nw, nh), interpolation=interp)
+    ph = (-nh) % PAD_MULTIPLE
+    pw = (-nw) % PAD_MULTIPLE
+    if ph or pw:
+        small = cv2.copyMakeBorder(small, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+    x = small.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
+    return np.ascontiguousarray(x), nw, nh
+
+
+@dataclass
+class Segmentation:
+    """One image segmented: instances, the dish and where the time went [ms]."""
+
+    result: PostResult
+    dish: DishRegion | None
+    prob: np.ndarray
+    model_ms: float
+    post_ms: float
+
+
+class Segmenter:
+    """A loaded model plus its pre/post-processing. Thread-unsafe: one call at a time."""
+
+    def __init__(self, weights: Path | None = None, backend: str = "auto", threads: int = 2,
+                 device: str = "cpu") -> None:
+        """Load `weights` (default: the shipped ones) for `backend` "auto"|"onnx"|"torch".
+
+        "auto" uses ONNX Runtime on the CPU when `onnx` and `onnxruntime` are importable (about
+        twice as fast as torch here), torch otherwise; CUDA (device="cuda") always uses torch.
+        """
+        import torch
+
+        self.weights = Path(weights) if weights else DEFAULT_WEIGHTS
+        if not self.weights.is_file():
+            raise FileNotFoundError(f"no weights at {self.weights}")
+        self.device = device
+        self.model, self.meta = load_checkpoint(self.weights, device=device)
+        sidecar = self.weights.with_suffix(".json")
+        if sidecar.is_file():  # evaluation figures recorded after training, if any
+            try:
+                extra = json.loads(sidecar.read_text())
+                if isinstance(extra, dict) and "evaluation" in extra:
+                    self.meta["evaluation"] = extra["evaluation"]
+            except ValueError:
+                logger.warning("ignoring unreadable %s", sidecar)
+        self.input_size: tuple[int, int] = tuple(self.meta.get("input_size", DEFAULT_INPUT_SIZE))
+        self.name = str(self.meta.get("model_name", self.weights.stem))
+        self.threads = threads
+        self._ort: Any = None
+        if backend == "auto":
+            backend = "torch" if device != "cpu" else ("onnx" if _has_onnx() else "torch")
+        if backend == "onnx":
+            self._ort = _onnx_session(self.model, self.input_size, threads)
+        elif backend != "torch":
+            raise ValueError(f"unknown backend {backend!r}")
+        else:
+            torch.set_num_threads(threads)
+        self.backend = backend
+        logger.info("vision model %s loaded from %s (backend %s, input %s)", self.name,
+                    self.weights, backend, self.input_size)
+
+    def probability(self, image_rgb: np.ndarray) -> np.ndarray:
+        """Colony probability (H, W) float32 in [0, 1] for an RGB uint8 image (H, W, 3)."""
+        h, w = image_rgb.shape[:2]
+        x, nw, nh = to_model_input(image_rgb, self.input_size)
+        if self._ort is not None:
+            logits = self._ort.run(None, {"image": x})[0][0, 0]
+        else:
+            import torch
+
+            with torch.inference_mode():
+                logits = self.model(torch.from_numpy(x).to(self.device))[0, 0].float().cpu().numpy()
+        logits = np.ascontiguousarray(logits[:nh, :nw], np.float32)
+        # sigmoid at the model's resolution (4x fewer pixels), then resize the probability
+        prob: np.ndarray = (1.0 / (1.0 + np.exp(-np.clip(logits, -30, 30)))).astype(np.float32)
+        if (nw, nh) != (w, h):
+            prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
+        return prob
+
+    def segment(self, image_rgb: np.ndarray, cfg: PostConfig, dish_mode: str = "required"
+                ) -> Segmentation:
+        """Segment one RGB uint8 image (H, W, 3).
+
+        dish_mode: "required" (raise :class:`NoDishError` when no dish is found), "auto" (use the
+        dish when found, else the whole image) or "off" (whole image; for close-up tiles).
+        """
+        t0 = time.perf_counter()
+        prob = self.probability(image_rgb)
+        dish = None
+        if dish_mode != "off":
+            dish = find_dish(image_rgb, prob)
+            if dish is None and dish_mode == "required":
+                raise NoDishError("no Petri dish found in the image")
+        t1 = time.perf_counter()
+        result = postprocess(prob, image_rgb, cfg, dish)
+        t2 = time.perf_counter()
+        return Segmentation(result=result, dish=dish, prob=prob,
+                            model_ms=1000 * (t1 - t0), post_ms=1000 * (t2 - t1))
+
+
+def _has_onnx() -> bool:
+    """Whether the ONNX exporter and ONNX Runtime are both importable."""
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _onnx_session(model: UNet, input_size: tuple[int, int], threads: int) -> Any:
+    """Export `model` to ONNX in memory (dynamic H, W) and open an ONNX Runtime CPU session."""
+    import warnings
+
+    import onnxruntime as ort
+    import torch
+
+    buf = io.BytesIO()
+    def up(v: int) -> int:
+        return v + (-v) % PAD_MULTIPLE
+
+    x = torch.zeros(1, 3, up(input_size[1]), up(input_size[0]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model.cpu().eval(), (x,), buf,  # type: ignore[arg-type]
+                          dynamo=False, input_names=["image"],
+                          output_names=["logits"], opset_version=17,
+                          dynamic_axes={"image": {2: "h", 3: "w"}, "logits": {2: "h", 3: "w"}})
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    return ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
+
+
+def decode_image(blob: bytes) -> np.ndarray:
+    """Decode encoded image bytes (PNG, JPEG, ...) to RGB uint8 (H, W, 3).
+
+    Raises ValueError with a reason a person can act on: empty, undecodable, not 8-bit, not
+    colour (1 or 2 channels). A 4-channel image loses its alpha.
+    """
+    if not blob:
+        raise ValueError("empty image payload")
+    arr = np.frombuffer(blob, np.uint8)
+    img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise ValueError("image payload could not be decoded (expected PNG or JPEG bytes)")
+    if img.dtype != np.uint8:
+        raise ValueError(f"expected an 8-bit image, got {img.dtype}")
+    if img.ndim == 2 or img.shape[2] not in (3, 4):
+        ch = 1 if img.ndim == 2 else img.shape[2]
+        raise ValueError(f"expected a colour image with 3 channels, got {ch}")
+    code = cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB
+    return np.ascontiguousarray(cv2.cvtColor(img, code))
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    """Read an image file to RGB uint8 (H, W, 3) via :func:`decode_image`."""
+    return decode_image(Path(path).read_bytes())

@@ -1,0 +1,119 @@
+"""A compact U-Net for colony segmentation, created by name, saved as config plus weights.
+
+Example:
+    >>> import torch
+    >>> from services.vision.model import create_model
+    >>> net = create_model("unet", base=8, depth=3)
+    >>> net(torch.zeros(1, 3, 240, 320)).shape
+    torch.Size([1, 1, 240, 320])
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+#: Inputs are padded to a multiple of this (2**depth for the deepest supported net).
+PAD_MULTIPLE = 16
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """Architecture of a :class:`UNet` (everything needed to rebuild it)."""
+
+    in_channels: int = 3
+    base: int = 8
+    depth: int = 3
+
+
+def _block(c_in: int, c_out: int) -> nn.Sequential:
+    """Two 3x3 conv + BatchNorm + ReLU layers: (B, c_in, H, W) -> (B, c_out, H, W)."""
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class UNet(nn.Module):
+    """U-Net (Ronneberger et al. 2015) with `depth` poolings and `base` channels at full scale.
+
+    Input (B, 3, H, W) float in [0, 1] (RGB), H and W multiples of 2**depth; output (B, 1, H, W)
+    logits of "colony".
+    """
+
+    def __init__(self, cfg: UNetConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or UNetConfig()
+        c = [self.cfg.base * 2**i for i in range(self.cfg.depth + 1)]
+        self.stem = _block(self.cfg.in_channels, c[0])
+        self.down = nn.ModuleList(_block(c[i], c[i + 1]) for i in range(self.cfg.depth))
+        self.pool = nn.MaxPool2d(2)
+        self.up = nn.ModuleList(
+            nn.ConvTranspose2d(c[i + 1], c[i], 2, stride=2) for i in reversed(range(self.cfg.depth))
+        )
+        self.dec = nn.ModuleList(_block(2 * c[i], c[i]) for i in reversed(range(self.cfg.depth)))
+        self.head = nn.Conv2d(c[0], 1, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits (B, 1, H, W) for images (B, 3, H, W) in [0, 1]."""
+        x = x - 0.5  # centre the input: no separate normalisation step to forget at inference
+        skips = [self.stem(x)]
+        for down in self.down:
+            skips.append(down(self.pool(skips[-1])))
+        y = skips.pop()
+        for up, dec in zip(self.up, self.dec, strict=True):
+            y = up(y)
+            y = dec(torch.cat([y, skips.pop()], dim=1))
+        out: torch.Tensor = self.head(y)
+        return out
+
+
+_FACTORY: dict[str, type[UNet]] = {"unet": UNet}
+
+
+def create_model(name: str = "unet", **kwargs: Any) -> UNet:
+    """Build a model by name ("unet") with :class:`UNetConfig` fields as keyword arguments."""
+    if name not in _FACTORY:
+        raise ValueError(f"unknown model {name!r}; known: {sorted(_FACTORY)}")
+    return _FACTORY[name](UNetConfig(**kwargs))
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def save_checkpoint(path: Path, model: UNet, meta: dict[str, Any]) -> None:
+    """Save `model` as {name, config, state_dict (fp16), meta} to `path` (a .pt file).
+
+    Weights are stored in half precision to keep the shipped file small; they are loaded back
+    as float32.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = json.loads(json.dumps(meta, default=str))  # plain types: loadable with weights_only
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    torch.save(
+        {"name": "unet", "config": asdict(model.cfg), "state_dict": state, "meta": meta}, path
+    )
+
+
+def load_checkpoint(path: Path, device: str = "cpu") -> tuple[UNet, dict[str, Any]]:
+    """Load a checkpoint written by :func:`save_checkpoint`; returns (model in eval mode, meta)."""
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    model = create_model(ckpt.get("name", "unet"), **ckpt["config"])
+    state = {k: (v.float() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
+    model.load_state_dict(state)
+    model.to(device).eval()
+    return model, dict(ckpt.get("meta", {}))

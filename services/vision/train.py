@@ -1,0 +1,278 @@
+"""Train the U-Net: the paper's recipe as defaults (AdamW 5e-4, batch 8, 80 epochs, BCE).
+
+`train(TrainConfig(...))` is what `colonypick vision train` runs. Validation IoU and Dice are
+computed every epoch on the held-out 20 % (originals only, no augmentation, whole images at the
+inference scale); the checkpoint with the best validation IoU is kept, with its recipe, a
+description of the data and the metrics, and a PNG of the training curves beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.vision.data import Pair, SegDataset, describe, split
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainConfig:
+    """Recipe of one training run (defaults: the paper's, at this project's model size)."""
+
+    train_pairs: list[Pair]
+    out: Path
+    val_pairs: list[Pair] | None = None  # None: a seeded 80/20 split of train_pairs
+    epochs: int = 80
+    batch_size: int = 8
+    lr: float = 5e-4
+    weight_decay: float = 1e-2
+    dice_weight: float = 1.0  # 0 = BCE only (the paper); BCE + Dice by default
+    pos_weight: float = 1.0  # BCE weight of colony pixels (>1 favours recall)
+    init: Path | None = None  # warm start from this checkpoint (same architecture)
+    augment_factor: int = 16
+    zoom: float = 0.0  # fraction of augmented copies that zoom in x1.5-3
+    input_size: tuple[int, int] = (320, 240)
+    crop: tuple[int, int] | None = (192, 192)
+    base: int = 8
+    depth: int = 4
+    val_fraction: float = 0.2
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 1  # one thread: on a shared CPU, 2+ threads were 20x slower per step
+    # a time budget: the one-cycle schedule then follows the elapsed fraction of it (so the
+    # learning rate anneals within the budget whatever the machine's speed) and training stops
+    # when it is spent, with a last validation
+    max_minutes: float | None = None
+    model_name: str = "unet"
+    extra_meta: dict[str, Any] = field(default_factory=dict)
+
+
+def soft_dice_loss(logits: Any, target: Any, eps: float = 1.0) -> Any:
+    """1 - soft Dice over the batch; logits and target (B, 1, H, W)."""
+    import torch
+
+    p = torch.sigmoid(logits)
+    inter = (p * target).sum()
+    return 1 - (2 * inter + eps) / (p.sum() + target.sum() + eps)
+
+
+def mask_scores(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float, float]:
+    """(IoU, Dice, pixel accuracy) of binary masks (H, W); IoU = Dice = 1 when both are empty."""
+    p = pred.astype(bool)
+    g = gt.astype(bool)
+    inter = float(np.logical_and(p, g).sum())
+    union = float(np.logical_or(p, g).sum())
+    total = float(p.sum() + g.sum())
+    iou = 1.0 if union == 0 else inter / union
+    dice = 1.0 if total == 0 else 2 * inter / total
+    acc = float((p == g).mean())
+    return iou, dice, acc
+
+
+def _collate(batch: list[tuple[Any, Any]]) -> tuple[Any, Any]:
+    import torch
+
+    xs, ys = zip(*batch, strict=True)
+    return torch.stack(list(xs)), torch.stack(list(ys))
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    """Run one training; returns the metrics written into the checkpoint's meta.
+
+    Writes `cfg.out` (the best checkpoint), `<out>.json` (recipe + metrics) and
+    `<out stem>_curves.png`.
+    """
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from services.vision.model import count_parameters, create_model, save_checkpoint
+
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    device = cfg.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if cfg.val_pairs is None:
+        tr_idx, va_idx = split(len(cfg.train_pairs), cfg.val_fraction, cfg.seed)
+        train_pairs = [cfg.train_pairs[i] for i in tr_idx]
+        val_pairs = [cfg.train_pairs[i] for i in va_idx]
+    else:
+        train_pairs, val_pairs = list(cfg.train_pairs), list(cfg.val_pairs)
+    if not train_pairs or not val_pairs:
+        raise ValueError("need at least one training and one validation image")
+    ds = SegDataset(train_pairs, cfg.input_size, cfg.augment_factor, cfg.crop, cfg.seed,
+                    zoom_fraction=cfg.zoom)
+    val_ds = SegDataset(val_pairs, cfg.input_size, 1, None, cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    loader: DataLoader[Any] = DataLoader(
+        ds,  # type: ignore[arg-type]  # a map-style dataset: __len__ and __getitem__
+        batch_size=cfg.batch_size, shuffle=True, generator=gen, collate_fn=_collate,
+        drop_last=len(ds) > cfg.batch_size,
+    )
+    model = create_model(cfg.model_name, base=cfg.base, depth=cfg.depth).to(device)
+    if cfg.init is not None:
+        from services.vision.model import load_checkpoint as _load
+
+        init_model, _ = _load(cfg.init)
+        model.load_state_dict(init_model.state_dict())
+        logger.info("warm start from %s", cfg.init)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps = max(1, cfg.epochs * len(loader))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps,
+                                                pct_start=0.1)
+    bce = torch.nn.BCEWithLogitsLoss(pos_weight=torch.tensor([cfg.pos_weight], device=device))
+    history: list[dict[str, float]] = []
+    best: dict[str, Any] = {"val_iou": -1.0}
+    t_start = time.time()
+    recipe = {k: v for k, v in asdict(cfg).items()
+              if k not in ("train_pairs", "val_pairs", "out", "extra_meta")}
+    recipe["device"] = device
+    data_desc = {"train": describe(train_pairs), "val": describe(val_pairs),
+                 "augment_factor": cfg.augment_factor}
+    logger.info("training %d params on %s: %d train / %d val images (x%d aug)",
+                count_parameters(model), device, len(train_pairs), len(val_pairs),
+                cfg.augment_factor)
+    out_of_time = False
+    for epoch in range(cfg.epochs):
+        ds.epoch = epoch
+        model.train()
+        losses = []
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", leave=False, unit="batch")
+        for x, y in bar:
+            x, y = x.to(device), y.to(device)
+            logits = model(x)
+            loss = bce(logits, y)
+            if cfg.dice_weight > 0:
+                loss = loss + cfg.dice_weight * soft_dice_loss(logits, y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            bar.set_postfix(loss=f"{losses[-1]:.3f}")
+            if cfg.max_minutes is not None:
+                frac = (time.time() - t_start) / (60 * cfg.max_minutes)
+                for g in opt.param_groups:
+                    g["lr"] = one_cycle_lr(cfg.lr, min(frac, 1.0))
+                if frac >= 1.0:
+                    out_of_time = True
+                    break
+            else:
+                sched.step()
+        val = evaluate_masks(model, val_ds, device)
+        row = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), **val,
+               "elapsed_s": time.time() - t_start}
+        history.append(row)
+        tqdm.write(f"epoch {epoch + 1}: loss {row['train_loss']:.4f} val_loss "
+                   f"{val['val_loss']:.4f} IoU {val['val_iou']:.4f} Dice {val['val_dice']:.4f}")
+        if val["val_iou"] > best["val_iou"]:
+            best = {**val, "epoch": epoch + 1}
+            meta = _meta(cfg, recipe, data_desc, best, history, model, t_start)
+            save_checkpoint(cfg.out, model, meta)
+        if out_of_time:
+            logger.info("time budget of %.1f min reached after epoch %d", cfg.max_minutes,
+                        epoch + 1)
+            break
+    # rewrite the best checkpoint's meta with the full history
+    from services.vision.model import load_checkpoint
+
+    best_model, _ = load_checkpoint(cfg.out)
+    meta = _meta(cfg, recipe, data_desc, best, history, best_model, t_start)
+    save_checkpoint(cfg.out, best_model, meta)
+    cfg.out.with_suffix(".json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
+    plot_curves(history, cfg.out.with_name(cfg.out.stem + "_curves.png"))
+    return meta
+
+
+def _meta(cfg: TrainConfig, recipe: dict[str, Any], data_desc: dict[str, Any],
+          best: dict[str, Any], history: list[dict[str, float]], model: Any, t_start: float
+          ) -> dict[str, Any]:
+    import torch
+
+    from services.vision.model import count_parameters
+
+    return {
+        "model_name": cfg.extra_meta.get("model_name", f"unet-b{cfg.base}d{cfg.depth}"),
+        "input_size": list(cfg.input_size),
+        "parameters": count_parameters(model),
+        "recipe": recipe,
+        "data": data_desc,
+        "metrics": {"best": best, "history": history},
+        "train_time_s": time.time() - t_start,
+        "torch": torch.__version__,
+        "host": platform.node(),
+        **{k: v for k, v in cfg.extra_meta.items() if k != "model_name"},
+    }
+
+
+def evaluate_masks(model: Any, ds: SegDataset, device: str) -> dict[str, float]:
+    """Mean val loss (BCE), IoU and Dice over the images of `ds` (whole images, batch 1)."""
+    import torch
+
+    model.eval()
+    ious, dices, losses = [], [], []
+    bce = torch.nn.BCEWithLogitsLoss()
+    with torch.inference_mode():
+        for i in range(len(ds)):
+            x, y = ds[i]
+            logits = model(x[None].to(device))
+            losses.append(float(bce(logits, y[None].to(device))))
+            pred = (logits[0, 0] > 0).cpu().numpy()
+            iou, dice, _ = mask_scores(pred, y[0].numpy() > 0.5)
+            ious.append(iou)
+            dices.append(dice)
+    model.train()
+    return {"val_loss": float(np.mean(losses)), "val_iou": float(np.mean(ious)),
+            "val_dice": float(np.mean(dices))}
+
+
+def plot_curves(history: list[dict[str, float]], path: Path) -> None:
+    """Write a PNG of train/val loss and val IoU/Dice per epoch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
+    a.plot(ep, [h["train_loss"] for h in history], label="train loss (BCE+Dice)")
+    a.plot(ep, [h["val_loss"] for h in history], label="val loss (BCE)")
+    a.set_xlabel("epoch")
+    a.set_yscale("log")
+    a.legend()
+    b.plot(ep, [h["val_iou"] for h in history], label="val IoU")
+    b.plot(ep, [h["val_dice"] for h in history], label="val Dice")
+    b.set_xlabel("epoch")
+    b.set_ylim(0, 1)
+    b.legend()
+    b.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def one_cycle_lr(max_lr: float, frac: float, pct_start: float = 0.1) -> float:
+    """Learning rate at fraction `frac` (0-1) of a run (torch's OneCycleLR shape).
+
+    Linear warm-up from max_lr/25 over `pct_start`, then cosine annealing to max_lr/1e4.
+    """
+    lo, end = max_lr / 25, max_lr / 1e4
+    if frac < pct_start:
+        return lo + (max_lr - lo) * frac / pct_start
+    t = (frac - pct_start) / (1 - pct_start)
+    return end + (max_lr - end) * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+def estimate_epoch_batches(n_pairs: int, factor: int, batch: int) -> int:
+    """Batches per epoch for `n_pairs` training images expanded x`factor`."""
+    return math.ceil(n_pairs * factor / batch)

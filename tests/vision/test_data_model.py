@@ -1,0 +1,161 @@
+"""Datasets (Labelme, PNG masks, YOLO boxes), augmentation, split, and the U-Net itself."""
+
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from services.vision.data import (
+    Pair,
+    SegDataset,
+    augment,
+    boxes_to_mask,
+    import_labelme,
+    labelme_to_mask,
+    load_pair,
+    mask_folder_pairs,
+    read_yolo_boxes,
+    split,
+    yolo_pairs,
+)
+from services.vision.model import count_parameters, create_model, load_checkpoint, save_checkpoint
+
+TILES = Path("/work/shared/data/colony_v1i_yolov8")
+
+
+def _labelme(tmp: Path, embed: bool) -> Path:
+    img = np.full((60, 80, 3), 90, np.uint8)
+    cv2.imwrite(str(tmp / "plate.png"), img)
+    doc = {
+        "version": "5.4.1",
+        "shapes": [
+            {"label": "colony", "points": [[10, 10], [30, 10], [30, 30], [10, 30]],
+             "shape_type": "polygon"},
+            {"label": "colony", "points": [[60, 40], [65, 40]], "shape_type": "circle"},
+            {"label": "colony", "points": [[40, 50], [45, 55]], "shape_type": "rectangle"},
+        ],
+        "imagePath": "plate.png",
+        "imageData": base64.b64encode((tmp / "plate.png").read_bytes()).decode() if embed
+        else None,
+        "imageHeight": 60,
+        "imageWidth": 80,
+    }
+    p = tmp / "plate.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+@pytest.mark.parametrize("embed", [True, False])
+def test_labelme_polygons_should_become_masks(tmp_path: Path, embed: bool) -> None:
+    p = _labelme(tmp_path, embed)
+    img, mask = labelme_to_mask(p)
+    assert img.shape == (60, 80, 3) and mask.shape == (60, 80)
+    assert mask[20, 20] == 1 and mask[5, 5] == 0
+    assert mask[40, 60] == 1 and mask[40, 66] == 0  # circle of radius 5
+    assert mask[52, 42] == 1
+    assert 21 * 21 <= (mask[:35, :35]).sum() <= 22 * 22
+    n = import_labelme(tmp_path, tmp_path / "out")
+    assert n == 1
+    pairs = mask_folder_pairs(tmp_path / "out" / "images", tmp_path / "out" / "masks")
+    _, mask2 = load_pair(pairs[0])
+    assert np.array_equal(mask2, mask)
+
+
+def test_mask_folder_needs_a_mask_per_image(tmp_path: Path) -> None:
+    (tmp_path / "images").mkdir()
+    (tmp_path / "masks").mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(FileNotFoundError, match=r"a\.png"):
+        mask_folder_pairs(tmp_path / "images", tmp_path / "masks")
+
+
+def test_yolo_boxes_should_become_ellipses() -> None:
+    pairs = yolo_pairs(TILES / "test" / "images", TILES / "test" / "labels")
+    assert len(pairs) == 138
+    img, mask = load_pair(pairs[0])
+    boxes = read_yolo_boxes(pairs[0].mask, 100, 100)
+    assert img.shape == (100, 100, 3) and len(boxes) > 0
+    for cx, cy, _, _ in boxes:
+        assert mask[int(cy), int(cx)] == 1
+    m = boxes_to_mask(np.array([[50, 50, 20, 10]]), (100, 100), shrink=1.0)
+    assert m[50, 59] == 1 and m[50, 61] == 0 and m[54, 50] == 1 and m[56, 50] == 0
+
+
+def test_split_should_be_seeded_disjoint_and_80_20() -> None:
+    tr, va = split(50, 0.2, seed=7)
+    assert len(va) == 10 and len(tr) == 40 and not set(tr) & set(va)
+    assert sorted(tr + va) == list(range(50))
+    assert split(50, 0.2, seed=7) == (tr, va)
+    assert split(50, 0.2, seed=8) != (tr, va)
+    with pytest.raises(ValueError):
+        split(1)
+
+
+def test_augment_should_keep_mask_aligned_with_image() -> None:
+    rng = np.random.default_rng(0)
+    img = np.full((120, 160, 3), (40, 90, 40), np.uint8)
+    mask = np.zeros((120, 160), np.uint8)
+    cv2.circle(mask, (80, 60), 12, 1, -1)
+    img[mask > 0] = (250, 250, 250)
+    for _ in range(10):
+        a, m = augment(img, mask, rng)
+        assert a.shape == img.shape and a.dtype == np.uint8 and m.shape == mask.shape
+        assert set(np.unique(m)) <= {0, 1}
+        if m.sum() > 50:
+            # the disc stays brighter than its surroundings where the mask says so
+            inner = cv2.erode(m, np.ones((5, 5), np.uint8)) > 0
+            outer = cv2.dilate(m, np.ones((9, 9), np.uint8)) == 0
+            if inner.any() and outer.any():
+                assert a[inner].mean() > a[outer].mean() + 40
+
+
+def test_dataset_expands_x16_with_the_original_first(tmp_path: Path) -> None:
+    from tests.vision.drawn import write_set
+
+    d = write_set(tmp_path, 3, seed=1, size=(160, 120))
+    pairs = mask_folder_pairs(d / "images", d / "masks")
+    ds = SegDataset(pairs, (160, 120), factor=16)
+    assert len(ds) == 48
+    x0, y0 = ds[0]
+    img, mask = load_pair(pairs[0])
+    assert x0.shape == (3, 128, 160) and y0.shape == (1, 128, 160)  # padded to x16
+    assert torch.allclose(x0[:, :120], torch.from_numpy(img.transpose(2, 0, 1)).float() / 255)
+    assert torch.equal(y0[0, :120], torch.from_numpy(mask).float())
+    x1, _ = ds[1]
+    assert not torch.equal(x1, x0)
+    assert torch.equal(ds[1][0], x1)  # deterministic per copy
+    crop = SegDataset(pairs, (160, 120), factor=2, crop=(64, 64))
+    assert crop[3][0].shape == (3, 64, 64)
+    # a 100x100 image scaled to fit 160x120 becomes 120x120 (aspect kept)
+    p = Pair(TILES / "test" / "images" / sorted((TILES / "test" / "images").iterdir())[0].name,
+             TILES / "test" / "labels" / (sorted((TILES / "test" / "images").iterdir())[0].stem
+                                          + ".txt"), "yolo")
+    tx, ty = SegDataset([p], (160, 120), factor=1)[0]
+    assert tx.shape == (3, 128, 128) and ty.shape == (1, 128, 128)
+
+
+@pytest.mark.parametrize(("h", "w"), [(240, 320), (128, 128), (48, 64)])
+def test_unet_should_map_images_to_logits_of_the_same_size(h: int, w: int) -> None:
+    net = create_model("unet", base=4, depth=3).eval()
+    with torch.no_grad():
+        y = net(torch.rand(2, 3, h, w))
+    assert y.shape == (2, 1, h, w)
+
+
+def test_checkpoint_roundtrip_keeps_outputs(tmp_path: Path) -> None:
+    net = create_model("unet", base=4, depth=2).eval()
+    save_checkpoint(tmp_path / "m.pt", net, {"input_size": [64, 48], "note": Path("x")})
+    back, meta = load_checkpoint(tmp_path / "m.pt")
+    x = torch.rand(1, 3, 48, 64)
+    with torch.no_grad():
+        assert torch.allclose(net(x), back(x), atol=2e-2)  # fp16 storage
+    assert meta["input_size"] == [64, 48] and meta["note"] == "x"
+    assert count_parameters(back) == count_parameters(net)
+    with pytest.raises(ValueError, match="unknown model"):
+        create_model("resnet")

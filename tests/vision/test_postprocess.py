@@ -1,0 +1,163 @@
+"""Instances, pick points, filters and the dish, on hand-drawn masks and plates."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from services.vision.postprocess import (
+    ColonyProps,
+    DishRegion,
+    PostConfig,
+    circularity,
+    find_dish,
+    overlay,
+    postprocess,
+)
+from tests.vision.drawn import draw_plate
+
+
+def _run(mask: np.ndarray, **kw: Any) -> list[ColonyProps]:
+    img = np.full((*mask.shape, 3), 120, np.uint8)
+    return postprocess(mask.astype(np.float32), img, PostConfig(**kw)).colonies
+
+
+def test_it_should_find_one_instance_per_separate_disc() -> None:
+    rng = np.random.default_rng(0)
+    img, lab, discs = draw_plate(rng, (640, 480), n=25, r_range=(3, 15))
+    res = postprocess((lab > 0).astype(np.float32), img, PostConfig())
+    assert len(res.colonies) == len(discs)
+    for x, y, r in discs:
+        near = min(res.colonies, key=lambda c: math.hypot(c.centroid[0] - x, c.centroid[1] - y))
+        assert math.hypot(near.centroid[0] - x, near.centroid[1] - y) < 1.0
+        assert near.area_px == pytest.approx(math.pi * r * r, rel=0.25)
+        assert near.circularity > 0.85
+    # the label image numbers colonies as the list does
+    assert res.labels.max() == len(res.colonies)
+    assert (res.labels > 0).sum() == (lab > 0).sum()
+
+
+def test_it_should_split_touching_colonies_through_their_contact() -> None:
+    m = np.zeros((60, 80), np.uint8)
+    cv2.circle(m, (25, 30), 9, 1, -1)
+    cv2.circle(m, (42, 30), 9, 1, -1)  # overlaps by one pixel: one blob
+    assert cv2.connectedComponents(m)[0] == 2
+    cols = _run(m)
+    assert len(cols) == 2
+    xs = sorted(c.centroid[0] for c in cols)
+    assert xs[0] == pytest.approx(25, abs=1.0) and xs[1] == pytest.approx(42, abs=1.0)
+    # touching: too close to pick either without the syringe touching the other
+    assert all(c.nearest_neighbour_px == 0 and c.reject_reason == "isolation" for c in cols)
+
+
+def test_it_should_split_unequal_touching_colonies() -> None:
+    m = np.zeros((80, 100), np.uint8)
+    cv2.circle(m, (30, 40), 15, 1, -1)
+    cv2.circle(m, (51, 40), 7, 1, -1)
+    cols = sorted(_run(m), key=lambda c: c.area_px)
+    assert len(cols) == 2
+    assert cols[0].area_px == pytest.approx(math.pi * 7**2, rel=0.35)
+    assert cols[1].area_px == pytest.approx(math.pi * 15**2, rel=0.15)
+
+
+def test_it_should_not_split_an_elongated_single_colony() -> None:
+    m = np.zeros((60, 100), np.uint8)
+    cv2.ellipse(m, (50, 30), (25, 12), 10, 0, 360, 1, -1)
+    assert len(_run(m)) == 1
+
+
+def test_inscribed_pick_should_stay_inside_a_non_convex_colony() -> None:
+    m = np.zeros((80, 80), np.uint8)
+    cv2.circle(m, (40, 40), 25, 1, -1)
+    cv2.circle(m, (48, 40), 22, 0, -1)  # a crescent: the centroid falls in the bite
+    cen = _run(m, strategy="centroid", min_circularity=0)[0]
+    ins = _run(m, strategy="inscribed", min_circularity=0)[0]
+    assert m[round(cen.pick[1]), round(cen.pick[0])] == 0  # the paper's point misses
+    assert m[round(ins.pick[1]), round(ins.pick[0])] == 1
+    assert ins.inscribed_radius_px > 2.5
+    assert cen.inscribed_radius_px == 0
+
+
+def test_filters_should_name_the_reason() -> None:
+    m = np.zeros((120, 200), np.uint8)
+    cv2.circle(m, (30, 30), 1, 1, -1)  # small (5 px)
+    cv2.ellipse(m, (100, 30), (30, 3), 0, 0, 360, 1, -1)  # thin streak
+    cv2.circle(m, (60, 90), 10, 1, -1)  # fine
+    cv2.circle(m, (150, 90), 10, 1, -1)
+    cv2.circle(m, (174, 90), 10, 1, -1)  # 3 px gap to the previous one
+    cv2.circle(m, (5, 110), 8, 1, -1)  # cut by the image border
+    cols = _run(m, isolation_px=6.0)
+    by_x = {round(c.centroid[0] / 10): c for c in cols}
+    assert by_x[3].reject_reason == "area_small"
+    assert by_x[10].reject_reason == "circularity"
+    assert by_x[6].pickable and by_x[6].reject_reason is None
+    assert by_x[15].reject_reason == "isolation" and by_x[17].reject_reason == "isolation"
+    assert by_x[15].nearest_neighbour_px == pytest.approx(3, abs=1.5)
+    edge = min(cols, key=lambda c: c.centroid[0])
+    assert edge.reject_reason == "edge"
+    # with a small isolation distance the pair becomes pickable
+    cols2 = _run(m, isolation_px=1.0)
+    assert sum(c.pickable for c in cols2) == 3
+    # max area
+    assert all(c.reject_reason != "area_large" for c in cols)
+    cols3 = _run(m, max_area_px=200.0)
+    assert any(c.reject_reason == "area_large" for c in cols3)
+
+
+def test_circularity_should_rank_disc_ellipse_and_streak() -> None:
+    def blob(draw: Callable[[np.ndarray], object]) -> float:
+        b = np.zeros((100, 100), np.uint8)
+        draw(b)
+        return circularity(b)
+
+    disc = blob(lambda b: cv2.circle(b, (50, 50), 20, 1, -1))
+    ell = blob(lambda b: cv2.ellipse(b, (50, 50), (30, 15), 0, 0, 360, 1, -1))
+    streak = blob(lambda b: cv2.ellipse(b, (50, 50), (40, 4), 0, 0, 360, 1, -1))
+    assert disc > 0.95 and 0.75 < ell < 0.92 and streak < 0.55
+
+
+def test_it_should_find_the_drawn_dish_and_ignore_what_is_outside() -> None:
+    rng = np.random.default_rng(5)
+    img, lab, _ = draw_plate(rng, (640, 480), n=10)
+    dish = find_dish(img)
+    assert dish is not None
+    assert dish.u == pytest.approx(320, abs=6) and dish.v == pytest.approx(240, abs=6)
+    assert dish.radius_px == pytest.approx(0.45 * 480, rel=0.08)
+    # a blob outside the dish is not a colony
+    prob = (lab > 0).astype(np.float32)
+    cv2.circle(prob, (20, 20), 8, 1.0, -1)
+    with_dish = postprocess(prob, img, PostConfig(), dish)
+    without = postprocess(prob, img, PostConfig(), None)
+    assert len(without.colonies) == len(with_dish.colonies) + 1
+
+
+@pytest.mark.parametrize("kind", ["uniform", "noise", "stripes"])
+def test_a_frame_without_a_dish_should_have_no_dish(kind: str) -> None:
+    rng = np.random.default_rng(1)
+    if kind == "uniform":
+        img = np.full((480, 640, 3), 128, np.uint8)
+    elif kind == "noise":
+        img = rng.integers(0, 255, (480, 640, 3)).astype(np.uint8)
+    else:
+        img = np.zeros((480, 640, 3), np.uint8)
+        img[:, ::40] = 255
+    assert find_dish(img) is None
+
+
+def test_dish_mask_and_overlay_shapes() -> None:
+    d = DishRegion(50, 40, 30)
+    m = d.mask((80, 100))
+    assert m.shape == (80, 100) and m[40, 50] == 1 and m[0, 0] == 0
+    rng = np.random.default_rng(2)
+    img, lab, _ = draw_plate(rng, (320, 240), n=6)
+    res = postprocess((lab > 0).astype(np.float32), img, PostConfig(), None)
+    ov = overlay(img, res, d)
+    assert ov.shape == img.shape and ov.dtype == np.uint8
+    # green circles drawn at pickable pick points
+    green = (ov[..., 1] == 255) & (ov[..., 0] == 0) & (ov[..., 2] == 0)
+    assert green.sum() > 0
