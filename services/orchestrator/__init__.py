@@ -1,0 +1,1 @@
+"""colonypick orchestrator package."""

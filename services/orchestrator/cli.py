@@ -1,0 +1,233 @@
+"""`colonypick up`, `colonypick run` and `colonypick demo`.
+
+- `up [--sim]`: the router and every service as child processes (`services.common.supervisor`),
+  logs prefixed by service, restarts with backoff, all stopped on Ctrl-C / SIGTERM.
+- `run`: start a picking run on a live stack, show a progress bar, wait for the end.
+- `demo [--json]`: `up --sim`, the default scene's plate picked, a report in `runs/<id>/`,
+  everything stopped; with `--json` the last stdout line is the figures as one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_FAILED, EXIT_NO_REPLY, EXIT_NO_CONNECT = 0, 1, 2, 3
+
+
+def register_top_level(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `up`, `run` and `demo` commands to the main CLI."""
+    p = subparsers.add_parser("up", help="start the router and every service on this machine")
+    p.add_argument("--sim", action="store_true", help="simulated arm (simavr) and camera")
+    p.add_argument("--port", type=int, default=7447, help="router TCP port on 127.0.0.1")
+    p.add_argument(
+        "--services",
+        default=None,
+        help="comma-separated subset of camera,vision,ik,arm,orchestrator (default: all)",
+    )
+    p.set_defaults(func=cmd_up)
+
+    p = subparsers.add_parser("run", help="start a picking run on a live stack and wait for it")
+    p.add_argument("--plate", default="plate", help="name of the source plate (journal)")
+    p.add_argument("--strategy", choices=["inscribed", "centroid"], default="inscribed")
+    p.add_argument("--destination", choices=["dish", "well_plate_96"], default=None)
+    p.add_argument("--max-colonies", type=int, default=None, help="pick at most this many")
+    p.add_argument("--no-wait", action="store_true", help="return once the run has started")
+    p.add_argument("--timeout", type=float, default=3600.0, help="give up waiting after [s]")
+    p.add_argument("--json", action="store_true", help="print the final status as JSON last")
+    p.set_defaults(func=cmd_run)
+
+    p = subparsers.add_parser("demo", help="pick a full simulated plate end to end, with a report")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON last")
+    p.add_argument("--scene", default=None, help="scene file (default: the built-in scene)")
+    p.add_argument("--runs-dir", default="runs", help="where the report goes")
+    p.add_argument("--port", type=int, default=None, help="router port (default: a free one)")
+    p.add_argument("--timeout", type=float, default=900.0, help="give up after [s]")
+    p.add_argument("--quiet", action="store_true", help="do not copy the services' logs")
+    p.set_defaults(func=cmd_demo)
+
+
+# up -----------------------------------------------------------------------------------------------
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Run the whole stack under the supervisor until Ctrl-C / SIGTERM."""
+    from services.common.supervisor import STACK_SERVICES, Supervisor, stack_specs
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s [up] %(levelname)s %(message)s")
+    services = STACK_SERVICES
+    if args.services:
+        services = tuple(s.strip() for s in args.services.split(",") if s.strip())
+        unknown = sorted(set(services) - set(STACK_SERVICES))
+        if unknown:
+            print(
+                f"error: unknown services {unknown}; choose from {STACK_SERVICES}", file=sys.stderr
+            )
+            return 2
+    specs = stack_specs(
+        args.port,
+        station=args.station or "local",
+        config=args.config,
+        sim=args.sim,
+        services=services,
+    )
+    print(
+        f"colonypick up: router on tcp/127.0.0.1:{args.port}, services {', '.join(services)}"
+        f"{' (sim)' if args.sim else ''}; Ctrl-C stops everything",
+        flush=True,
+    )
+    try:
+        return Supervisor(specs).run_until_signal()
+    except RuntimeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+# run ----------------------------------------------------------------------------------------------
+
+
+def wait_for_run(
+    session: Any,
+    station: str,
+    run_id: str,
+    timeout_s: float,
+    progress: bool = True,
+    poll_s: float = 0.25,
+) -> Any:
+    """Poll orchestrator/status until the run is DONE or FAULT; returns the last StatusReply.
+
+    No reply for a while is expected when the orchestrator restarts (it resumes from its journal),
+    so status errors are tolerated until `timeout_s`.
+    """
+    from schemas.common import Empty
+    from schemas.keys import Keys
+    from schemas.orchestrator import StatusReply
+    from services.common.bus import CallError, call
+
+    keys = Keys(station)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=0, unit="colony", desc="picking", file=sys.stderr, leave=True, mininterval=0.5
+        )
+    deadline = time.monotonic() + timeout_s
+    last: StatusReply | None = None
+    shown: tuple[Any, ...] | None = None
+    try:
+        while time.monotonic() < deadline:
+            try:
+                st = call(session, keys.orchestrator_status, Empty(), StatusReply, timeout_s=3.0)
+            except CallError as exc:
+                logger.debug("status: %s", exc)
+                time.sleep(poll_s)
+                continue
+            if st.run_id == run_id:
+                last = st
+                seen = (st.state, st.current_colony, st.counts.picked, st.counts.failed, st.reason)
+                if bar is not None and seen != shown:
+                    shown = seen
+                    bar.total = st.counts.pickable
+                    bar.n = st.counts.picked + st.counts.failed
+                    bar.set_postfix_str(
+                        f"{st.state} colony={st.current_colony} failed={st.counts.failed}"
+                        + (f" ({st.reason})" if st.state in ("PAUSED", "FAULT") else ""),
+                        refresh=False,
+                    )
+                    bar.refresh()
+                if st.state in ("DONE", "FAULT") or (st.state == "IDLE" and st.reason):
+                    return st
+            time.sleep(poll_s)
+    finally:
+        if bar is not None:
+            bar.close()
+    return last
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Start a run (or resume the unfinished one) and wait for its end."""
+    from schemas.orchestrator import RunReply, RunRequest
+    from services.common.bus import BusError, CallError, RemoteError, call, open_session
+    from services.common.cli import bus_config
+
+    try:
+        cfg = bus_config(args)
+        session = open_session(cfg)
+    except (BusError, Exception) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NO_CONNECT
+    from schemas.keys import Keys
+
+    with session:
+        req = RunRequest(
+            plate=args.plate,
+            strategy=args.strategy,
+            destination=args.destination,
+            max_colonies=args.max_colonies,
+        )
+        try:
+            rep = call(session, Keys(cfg.station).orchestrator_run, req, RunReply, timeout_s=10.0)
+        except RemoteError as exc:
+            print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
+            return EXIT_FAILED
+        except CallError as exc:
+            print(f"error: the orchestrator does not answer: {exc}", file=sys.stderr)
+            return EXIT_NO_REPLY
+        print(f"run {rep.run_id} {'resumed' if rep.resumed else 'started'}", file=sys.stderr)
+        if args.no_wait:
+            if args.json:
+                print(rep.model_dump_json())
+            return EXIT_OK
+        st = wait_for_run(session, cfg.station, rep.run_id, args.timeout, progress=True)
+    if st is None:
+        print("error: no status from the orchestrator", file=sys.stderr)
+        return EXIT_NO_REPLY
+    print(
+        f"run {rep.run_id}: {st.state}: {st.reason or ''} (picked {st.counts.picked}, "
+        f"failed {st.counts.failed} of {st.counts.pickable} pickable)",
+        file=sys.stderr,
+    )
+    if args.json:
+        print(st.model_dump_json())
+    return EXIT_OK if st.state == "DONE" else EXIT_FAILED
+
+
+# demo ---------------------------------------------------------------------------------------------
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """`up --sim`, one full plate picked, a report, everything stopped."""
+    from services.orchestrator.demo import DemoError, run_demo
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s [demo] %(levelname)s %(message)s")
+    try:
+        figures = run_demo(
+            scene_path=args.scene,
+            runs_dir=args.runs_dir,
+            port=args.port,
+            timeout_s=args.timeout,
+            log_children=not args.quiet,
+            station=args.station or "local",
+        )
+    except DemoError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"error": str(exc)}))
+        return EXIT_FAILED
+    ok = figures["pickable"] > 0 and figures["picked"] == figures["pickable"]
+    print(
+        f"demo: picked {figures['picked']} of {figures['pickable']} pickable colonies "
+        f"({figures['colonies_in_scene']} in the scene), inside rate {figures['inside_rate']}, "
+        f"mean error {figures['pick_error_mm_mean']} mm; report {figures['report']}",
+        file=sys.stderr,
+    )
+    if args.json:
+        print(json.dumps(figures))
+    return EXIT_OK if ok else EXIT_FAILED

@@ -1,0 +1,233 @@
+"""`colonypick demo`: the whole stack in simulation, one plate picked, scored and reported.
+
+Steps: write a station config for the scene (plate centre, agar height, destination slots, a fresh
+journal), start the router and every service under the supervisor with `--sim` (the firmware in
+simavr, the rendered camera), start a run, wait for "nothing found: all samples collected", score
+every pick against the scene (distance from FK of the reached joints to the colony outline, 0
+inside: `services.sim.scoring`), write the report, stop everything.
+
+Figures (the JSON keys of `colonypick demo --json`):
+
+- `colonies_in_scene`: colonies in the scene file;
+- `pickable`: colonies vision found pickable and the run planned; `picked`, `failed`: outcomes;
+- `inside_rate`: share of picked colonies whose tip landed inside the colony;
+- `pick_error_mm_mean`, `pick_error_mm_max`: distance from the tip to the colony, 0 inside [mm];
+- `compute_ms_per_pick_median`: capture to command with motion excluded: the capture, segment and
+  plan time shared over the picks plus the pick's own IK time [ms];
+- `cycle_s_per_colony_median`: start to end of one pick (approach, sample, retract, dispense) [s];
+- `wall_s`: the whole demo, start-up and shut-down included [s]; `report`: path of report.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from services.common.supervisor import STACK_SERVICES, Supervisor, free_port, stack_specs
+from services.orchestrator.journal import Journal
+from services.orchestrator.report import Outline, ScoredPick, cycle_s, write_report
+
+logger = logging.getLogger(__name__)
+
+
+class DemoError(RuntimeError):
+    """The demo could not run to the end (a service did not start, the run faulted, timeout)."""
+
+
+def station_config(
+    scene: Any, scene_path: str | None, workdir: Path, runs_dir: str
+) -> dict[str, Any]:
+    """The station YAML for a scene: what the orchestrator must know of the simulated bench."""
+    orch: dict[str, Any] = {
+        "runs_dir": runs_dir,
+        "journal_path": str(workdir / "journal.sqlite"),
+        "plate_center_m": list(scene.plate.center_m),
+        "agar_z_m": scene.plate.agar_z_m,
+        "destination": {
+            "kind": scene.destination.kind,
+            "slots": [list(s) for s in scene.destination.slots()],
+        },
+    }
+    cfg: dict[str, Any] = {"orchestrator": orch}
+    if scene_path is not None:
+        cfg["camera"] = {"scene": str(scene_path)}
+    return cfg
+
+
+def wait_alive(
+    session: Any,
+    station: str,
+    names: tuple[str, ...],
+    timeout_s: float,
+    exits: dict[str, list[int]] | None = None,
+) -> None:
+    """Block until every service in `names` has its liveliness token.
+
+    Raises DemoError on timeout, or as soon as a service has exited twice without coming up
+    (`exits`: the exit codes per service, filled by the supervisor).
+    """
+    from schemas.keys import Keys, parse_alive
+
+    keys = Keys(station)
+    deadline = time.monotonic() + timeout_s
+    seen: set[str] = set()
+    while time.monotonic() < deadline:
+        for name, codes in (exits or {}).items():
+            if name not in seen and len(codes) >= 2:
+                raise DemoError(
+                    f"{name} exited {len(codes)} times (codes {codes}) before it came up; "
+                    "its log lines above say why"
+                )
+        seen = set()
+        for reply in session.liveliness().get(keys.alive_all, timeout=1.0):
+            if reply.ok is not None:
+                parsed = parse_alive(str(reply.ok.key_expr))
+                if parsed:
+                    seen.add(parsed[1])
+        if set(names) <= seen:
+            return
+        time.sleep(0.5)
+    raise DemoError(f"services not up after {timeout_s:.0f} s: {sorted(set(names) - seen)}")
+
+
+def score_run(journal: Journal, run_id: str, scene: Any) -> list[ScoredPick]:
+    """Score every pick that reached its sample against the scene colony it aimed at."""
+    from services.sim.scoring import match_colony, score_pick
+
+    footprints = scene.footprints()
+    out: list[ScoredPick] = []
+    for p in journal.picks(run_id):
+        if p.reached_point is None or p.target is None:
+            continue
+        fp = match_colony(p.target, footprints)
+        if fp is None:
+            continue
+        s = score_pick(p.reached_point, fp)
+        out.append(ScoredPick(p.colony_id, fp.colony_id, s.error_m, s.inside))
+    return out
+
+
+def figures_of(
+    journal: Journal, run_id: str, scene: Any, scores: list[ScoredPick], wall_s: float, report: str
+) -> dict[str, Any]:
+    """The demo's figures (see the module docstring)."""
+    counts = journal.counts(run_id)
+    run = journal.run(run_id)
+    picks = journal.picks(run_id)
+    picked = [p for p in picks if p.outcome == "picked"]
+    picked_ids = {p.colony_id for p in picked}
+    sc = [s for s in scores if s.colony_id in picked_ids]
+    errs = [s.error_m * 1000 for s in sc]
+    shared = sum(run.phase_times.get(k, 0.0) for k in ("capture", "segment", "plan"))
+    n = max(1, len(picks))
+    compute = [shared / n + (p.compute_s or 0.0) for p in picked]
+    cycles = [c for c in (cycle_s(p) for p in picked) if c is not None]
+
+    def r(v: float | None, nd: int) -> float | None:
+        return None if v is None else round(v, nd)
+
+    return {
+        "colonies_in_scene": len(scene.colonies),
+        "pickable": counts["planned"],
+        "picked": counts["picked"],
+        "failed": counts["failed"],
+        "inside_rate": r(sum(s.inside for s in sc) / len(sc), 4) if sc else None,
+        "pick_error_mm_mean": r(statistics.fmean(errs), 4) if errs else None,
+        "pick_error_mm_max": r(max(errs), 4) if errs else None,
+        "compute_ms_per_pick_median": r(statistics.median(compute) * 1000, 2) if compute else None,
+        "cycle_s_per_colony_median": r(statistics.median(cycles), 3) if cycles else None,
+        "wall_s": round(wall_s, 2),
+        "report": report,
+    }
+
+
+def run_demo(
+    scene_path: str | None = None,
+    runs_dir: str = "runs",
+    port: int | None = None,
+    timeout_s: float = 900.0,
+    log_children: bool = True,
+    station: str = "local",
+    startup_timeout_s: float = 240.0,
+) -> dict[str, Any]:
+    """Run the demo end to end and return its figures (see the module docstring).
+
+    Raises:
+        DemoError: a service did not come up, the run ended in FAULT, or `timeout_s` passed.
+    """
+    from schemas.keys import Keys
+    from schemas.orchestrator import RunReply, RunRequest
+    from services.common.bus import BusConfig, CallError, call, open_session
+    from services.orchestrator.cli import wait_for_run
+    from services.sim.scene import load_scene
+
+    t0 = time.monotonic()
+    runs_dir = str(Path(runs_dir).resolve())  # the services run from the repository root
+    scene = load_scene(scene_path)
+    port = port or free_port()
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    workdir = Path(runs_dir) / ".demo" / stamp
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg_path = workdir / "station.yaml"
+    cfg = station_config(scene, scene_path, workdir, runs_dir)
+    cfg["bus"] = {"station": station}
+    cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    specs = stack_specs(port, station=station, config=str(cfg_path), sim=True)
+    out = sys.stderr if log_children else open(workdir / "services.log", "w")  # noqa: SIM115
+    sup = Supervisor(specs, out=out)
+    exits: dict[str, list[int]] = {}
+    sup.on_exit = lambda name, code: exits.setdefault(name, []).append(code)
+    keys = Keys(station)
+    run_id: str | None = None
+    try:
+        sup.start()
+        with open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"], station=station)) as session:
+            wait_alive(session, station, STACK_SERVICES, startup_timeout_s, exits)
+            logger.info("stack up after %.1f s", time.monotonic() - t0)
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    rep = call(session, keys.orchestrator_run, RunRequest(plate=scene.name),
+                               RunReply, timeout_s=10.0)  # fmt: skip
+                    break
+                except CallError as exc:
+                    if time.monotonic() > deadline:
+                        raise DemoError(f"the orchestrator does not take the run: {exc}") from exc
+                    time.sleep(1.0)
+            run_id = rep.run_id
+            left = max(10.0, timeout_s - (time.monotonic() - t0))
+            st = wait_for_run(session, station, run_id, left, progress=log_children is False)
+        if st is None or st.state != "DONE":
+            raise DemoError(
+                f"run {run_id} ended in {st.state if st else 'silence'}: "
+                f"{st.reason if st else 'no status'}"
+            )
+    finally:
+        sup.stop()
+        if out is not sys.stderr:
+            out.close()
+    journal = Journal(cfg["orchestrator"]["journal_path"])
+    try:
+        scores = score_run(journal, run_id, scene)
+        outlines = [Outline(c.id, scene.outline_base(c, 90)) for c in scene.colonies]
+        report = Path(runs_dir) / run_id / "report.md"
+        figs = figures_of(journal, run_id, scene, scores, time.monotonic() - t0, str(report))
+        hit = {s.scene_colony for s in scores if s.inside}
+        extra = {
+            "scene colonies hit inside (ground truth)": f"{len(hit)} of {len(scene.colonies)}",
+            "scene colonies never hit": ", ".join(
+                str(c.id) for c in scene.colonies if c.id not in hit
+            )
+            or "none",
+        }
+        write_report(journal, run_id, runs_dir, scores, outlines, {**figs, **extra})
+    finally:
+        journal.close()
+    figs["wall_s"] = round(time.monotonic() - t0, 2)
+    return figs

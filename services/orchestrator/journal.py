@@ -1,0 +1,643 @@
+"""The run journal: one SQLite file (WAL) per station that survives a crash.
+
+Tables:
+
+- `runs`: one row per run (id, station, state, request, the captured image, hover joints, phase
+  times, timestamps, final message).
+- `detections`: every colony vision found in the run's image, pickable or not, with its pixel pick
+  point, its target on the agar in the base frame and the reason it was left out.
+- `picks`: one row per planned colony in travel order, with the destination slot, the target, the
+  joints sent, the joints the firmware reached, the tip point those joints give, the phase reached,
+  the outcome and timestamps.
+
+A pick goes `pending -> approach -> sampled -> done`. What a restarted orchestrator does follows
+from the phase stored before each motion: a pick that crashed before its sample is redone from the
+approach; one that crashed after the sample resumes at the dispense with the slot it already had;
+one marked `done` is never touched again. So no colony is sampled twice and none is lost.
+All lengths are metres, angles radians, times Unix seconds.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+logger = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+
+RUN_ACTIVE_STATES = ("created", "running", "paused", "fault")
+"""Run states a restarted orchestrator resumes."""
+RUN_FINAL_STATES = ("done", "aborted", "failed")
+
+PICK_PHASES = ("pending", "approach", "sampled", "done")
+PICK_OUTCOMES = ("picked", "failed", "skipped")
+
+_DDL = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS runs (
+    run_id TEXT PRIMARY KEY,
+    station TEXT NOT NULL,
+    state TEXT NOT NULL,
+    request TEXT NOT NULL,
+    image_path TEXT,
+    hover_joints TEXT,
+    camera_info TEXT,
+    phase_times TEXT NOT NULL DEFAULT '{}',
+    message TEXT,
+    created_s REAL NOT NULL,
+    updated_s REAL NOT NULL,
+    finished_s REAL
+);
+CREATE TABLE IF NOT EXISTS detections (
+    run_id TEXT NOT NULL REFERENCES runs(run_id),
+    colony_id INTEGER NOT NULL,
+    centroid_u REAL, centroid_v REAL,
+    pick_u REAL NOT NULL, pick_v REAL NOT NULL,
+    area_px REAL, bbox TEXT, score REAL,
+    pickable INTEGER NOT NULL,
+    reason TEXT,
+    target TEXT,
+    PRIMARY KEY (run_id, colony_id)
+);
+CREATE TABLE IF NOT EXISTS picks (
+    run_id TEXT NOT NULL REFERENCES runs(run_id),
+    colony_id INTEGER NOT NULL,
+    order_idx INTEGER NOT NULL,
+    phase TEXT NOT NULL DEFAULT 'pending',
+    outcome TEXT,
+    reason TEXT,
+    slot INTEGER,
+    target TEXT,
+    joints_sent TEXT,
+    joints_reached TEXT,
+    reached_point TEXT,
+    compute_s REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    phase_times TEXT NOT NULL DEFAULT '{}',
+    started_s REAL,
+    finished_s REAL,
+    PRIMARY KEY (run_id, colony_id),
+    FOREIGN KEY (run_id, colony_id) REFERENCES detections(run_id, colony_id)
+);
+CREATE UNIQUE INDEX IF NOT EXISTS picks_slot ON picks(run_id, slot) WHERE slot IS NOT NULL;
+"""
+
+
+class JournalError(RuntimeError):
+    """A journal operation that breaks its rules (unknown run, colony picked twice, bad phase)."""
+
+
+@dataclass
+class DetectionRecord:
+    """One colony found by vision in a run's image.
+
+    Pixel values are in the `image` frame; `target` is (x, y, z) on the agar in `base` [m], or None
+    when the pixel could not be turned into a point.
+    """
+
+    colony_id: int
+    pick_u: float
+    pick_v: float
+    pickable: bool
+    centroid_u: float | None = None
+    centroid_v: float | None = None
+    area_px: float | None = None
+    bbox: list[float] | None = None
+    score: float | None = None
+    reason: str | None = None
+    target: list[float] | None = None
+
+
+@dataclass
+class PickRecord:
+    """One planned pick and everything measured about it (SI units, Unix seconds)."""
+
+    run_id: str
+    colony_id: int
+    order_idx: int
+    phase: str
+    outcome: str | None = None
+    reason: str | None = None
+    slot: int | None = None
+    target: list[float] | None = None
+    joints_sent: dict[str, float] | None = None
+    joints_reached: dict[str, float] | None = None
+    reached_point: list[float] | None = None
+    compute_s: float | None = None
+    attempts: int = 0
+    phase_times: dict[str, float] = field(default_factory=dict)
+    started_s: float | None = None
+    finished_s: float | None = None
+
+
+@dataclass
+class RunRecord:
+    """One run: its request, state and what was captured."""
+
+    run_id: str
+    station: str
+    state: str
+    request: dict[str, Any]
+    image_path: str | None
+    hover_joints: dict[str, float] | None
+    camera_info: dict[str, Any] | None
+    phase_times: dict[str, float]
+    message: str | None
+    created_s: float
+    updated_s: float
+    finished_s: float | None
+
+
+def _dump(value: Any) -> str | None:
+    return None if value is None else json.dumps(value)
+
+
+def _load(text: str | None) -> Any:
+    return None if text is None else json.loads(text)
+
+
+class Journal:
+    """The SQLite journal of one station; safe to share between threads of one process.
+
+    Every write is its own transaction, committed before the method returns, so a SIGKILL right
+    after a call keeps what the call wrote.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.RLock()
+        self._db = sqlite3.connect(
+            str(self.path), isolation_level=None, check_same_thread=False, timeout=10.0
+        )
+        self._db.row_factory = sqlite3.Row
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(_DDL)
+        with self._tx() as db:
+            db.execute(
+                "INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)",
+                (str(SCHEMA_VERSION),),
+            )
+
+    def close(self) -> None:
+        """Close the database connection."""
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self) -> Journal:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._db
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+
+    def journal_mode(self) -> str:
+        """The SQLite journal mode in use (`wal`)."""
+        with self._lock:
+            return str(self._db.execute("PRAGMA journal_mode").fetchone()[0])
+
+    # runs -----------------------------------------------------------------------------------------
+
+    def create_run(self, run_id: str, station: str, request: dict[str, Any]) -> RunRecord:
+        """Record a new run in state `created`; `request` is the run request as a JSON-able dict."""
+        now = time.time()
+        with self._tx() as db:
+            if db.execute("SELECT 1 FROM runs WHERE run_id=?", (run_id,)).fetchone():
+                raise JournalError(f"run {run_id!r} already exists")
+            db.execute(
+                "INSERT INTO runs(run_id, station, state, request, created_s, updated_s)"
+                " VALUES (?, ?, 'created', ?, ?, ?)",
+                (run_id, station, json.dumps(request), now, now),
+            )
+        return self.run(run_id)
+
+    def run(self, run_id: str) -> RunRecord:
+        """The run `run_id`; raises JournalError if there is none."""
+        with self._lock:
+            row = self._db.execute("SELECT * FROM runs WHERE run_id=?", (run_id,)).fetchone()
+        if row is None:
+            raise JournalError(f"no run {run_id!r} in {self.path}")
+        return RunRecord(
+            run_id=row["run_id"],
+            station=row["station"],
+            state=row["state"],
+            request=json.loads(row["request"]),
+            image_path=row["image_path"],
+            hover_joints=_load(row["hover_joints"]),
+            camera_info=_load(row["camera_info"]),
+            phase_times=json.loads(row["phase_times"]),
+            message=row["message"],
+            created_s=row["created_s"],
+            updated_s=row["updated_s"],
+            finished_s=row["finished_s"],
+        )
+
+    def runs(self) -> list[RunRecord]:
+        """Every run, oldest first."""
+        with self._lock:
+            ids = [r[0] for r in self._db.execute("SELECT run_id FROM runs ORDER BY created_s")]
+        return [self.run(i) for i in ids]
+
+    def unfinished_run(self, station: str) -> RunRecord | None:
+        """The newest run of `station` that has not reached a final state, or None."""
+        marks = ",".join("?" * len(RUN_ACTIVE_STATES))
+        with self._lock:
+            row = self._db.execute(
+                f"SELECT run_id FROM runs WHERE station=? AND state IN ({marks})"
+                " ORDER BY created_s DESC LIMIT 1",
+                (station, *RUN_ACTIVE_STATES),
+            ).fetchone()
+        return None if row is None else self.run(row[0])
+
+    def set_run_state(self, run_id: str, state: str, message: str | None = None) -> None:
+        """Set the run's state (created, running, paused, fault, done, aborted, failed)."""
+        if state not in RUN_ACTIVE_STATES + RUN_FINAL_STATES:
+            raise JournalError(f"unknown run state {state!r}")
+        now = time.time()
+        finished = now if state in RUN_FINAL_STATES else None
+        with self._tx() as db:
+            cur = db.execute(
+                "UPDATE runs SET state=?, message=COALESCE(?, message), updated_s=?,"
+                " finished_s=COALESCE(?, finished_s) WHERE run_id=?",
+                (state, message, now, finished, run_id),
+            )
+            if cur.rowcount == 0:
+                raise JournalError(f"no run {run_id!r}")
+
+    def set_capture(
+        self,
+        run_id: str,
+        image_path: str,
+        hover_joints: dict[str, float],
+        camera_info: dict[str, Any] | None = None,
+    ) -> None:
+        """Record the captured image, the joints it was taken at [rad] and the camera header."""
+        with self._tx() as db:
+            db.execute(
+                "UPDATE runs SET image_path=?, hover_joints=?, camera_info=?, updated_s=?"
+                " WHERE run_id=?",
+                (image_path, json.dumps(hover_joints), _dump(camera_info), time.time(), run_id),
+            )
+
+    def add_run_phase_time(self, run_id: str, phase: str, seconds: float) -> None:
+        """Add `seconds` to the run-level time of `phase` (hover, capture, segment, plan, ...)."""
+        with self._tx() as db:
+            row = db.execute("SELECT phase_times FROM runs WHERE run_id=?", (run_id,)).fetchone()
+            if row is None:
+                raise JournalError(f"no run {run_id!r}")
+            times = json.loads(row[0])
+            times[phase] = times.get(phase, 0.0) + float(seconds)
+            db.execute("UPDATE runs SET phase_times=? WHERE run_id=?", (json.dumps(times), run_id))
+
+    # detections and the plan ---------------------------------------------------------------------
+
+    def add_detections(self, run_id: str, detections: Sequence[DetectionRecord]) -> None:
+        """Record every colony vision found, replacing those of an earlier attempt at the run."""
+        with self._tx() as db:
+            if db.execute("SELECT 1 FROM picks WHERE run_id=? LIMIT 1", (run_id,)).fetchone():
+                raise JournalError(f"run {run_id!r} is already planned; detections are final")
+            db.execute("DELETE FROM detections WHERE run_id=?", (run_id,))
+            db.executemany(
+                "INSERT INTO detections(run_id, colony_id, centroid_u, centroid_v, pick_u, pick_v,"
+                " area_px, bbox, score, pickable, reason, target)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (
+                        run_id,
+                        d.colony_id,
+                        d.centroid_u,
+                        d.centroid_v,
+                        d.pick_u,
+                        d.pick_v,
+                        d.area_px,
+                        _dump(d.bbox),
+                        d.score,
+                        int(d.pickable),
+                        d.reason,
+                        _dump(d.target),
+                    )
+                    for d in detections
+                ],
+            )
+
+    def detections(self, run_id: str) -> list[DetectionRecord]:
+        """The run's detections in colony id order."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT * FROM detections WHERE run_id=? ORDER BY colony_id", (run_id,)
+            ).fetchall()
+        return [
+            DetectionRecord(
+                colony_id=r["colony_id"],
+                pick_u=r["pick_u"],
+                pick_v=r["pick_v"],
+                pickable=bool(r["pickable"]),
+                centroid_u=r["centroid_u"],
+                centroid_v=r["centroid_v"],
+                area_px=r["area_px"],
+                bbox=_load(r["bbox"]),
+                score=r["score"],
+                reason=r["reason"],
+                target=_load(r["target"]),
+            )
+            for r in rows
+        ]
+
+    def plan(self, run_id: str, order: Sequence[int]) -> None:
+        """Create one pending pick per colony id in `order` (travel order); only once per run."""
+        if len(set(order)) != len(order):
+            raise JournalError("a colony appears twice in the plan")
+        with self._tx() as db:
+            if db.execute("SELECT 1 FROM picks WHERE run_id=? LIMIT 1", (run_id,)).fetchone():
+                raise JournalError(f"run {run_id!r} is already planned")
+            for idx, cid in enumerate(order):
+                det = db.execute(
+                    "SELECT pickable, target FROM detections WHERE run_id=? AND colony_id=?",
+                    (run_id, cid),
+                ).fetchone()
+                if det is None:
+                    raise JournalError(f"colony {cid} is not a detection of run {run_id!r}")
+                if not det["pickable"]:
+                    raise JournalError(f"colony {cid} is not pickable")
+                db.execute(
+                    "INSERT INTO picks(run_id, colony_id, order_idx, target) VALUES (?, ?, ?, ?)",
+                    (run_id, cid, idx, det["target"]),
+                )
+
+    def is_planned(self, run_id: str) -> bool:
+        """Whether the run has its pick list."""
+        with self._lock:
+            return (
+                self._db.execute("SELECT 1 FROM picks WHERE run_id=? LIMIT 1", (run_id,)).fetchone()
+                is not None
+            )
+
+    # picks ----------------------------------------------------------------------------------------
+
+    def _pick_from_row(self, r: sqlite3.Row) -> PickRecord:
+        return PickRecord(
+            run_id=r["run_id"],
+            colony_id=r["colony_id"],
+            order_idx=r["order_idx"],
+            phase=r["phase"],
+            outcome=r["outcome"],
+            reason=r["reason"],
+            slot=r["slot"],
+            target=_load(r["target"]),
+            joints_sent=_load(r["joints_sent"]),
+            joints_reached=_load(r["joints_reached"]),
+            reached_point=_load(r["reached_point"]),
+            compute_s=r["compute_s"],
+            attempts=r["attempts"],
+            phase_times=json.loads(r["phase_times"]),
+            started_s=r["started_s"],
+            finished_s=r["finished_s"],
+        )
+
+    def picks(self, run_id: str) -> list[PickRecord]:
+        """Every pick of the run in travel order."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT * FROM picks WHERE run_id=? ORDER BY order_idx", (run_id,)
+            ).fetchall()
+        return [self._pick_from_row(r) for r in rows]
+
+    def pick(self, run_id: str, colony_id: int) -> PickRecord:
+        """One pick; raises JournalError if the colony is not planned."""
+        with self._lock:
+            r = self._db.execute(
+                "SELECT * FROM picks WHERE run_id=? AND colony_id=?", (run_id, colony_id)
+            ).fetchone()
+        if r is None:
+            raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
+        return self._pick_from_row(r)
+
+    def next_pick(self, run_id: str) -> PickRecord | None:
+        """The pick to work on: an interrupted one first (resume), then the next pending one."""
+        with self._lock:
+            r = self._db.execute(
+                "SELECT * FROM picks WHERE run_id=? AND outcome IS NULL"
+                " ORDER BY (phase = 'pending'), order_idx LIMIT 1",
+                (run_id,),
+            ).fetchone()
+        return None if r is None else self._pick_from_row(r)
+
+    def begin_pick(self, run_id: str, colony_id: int, n_slots: int | None = None) -> PickRecord:
+        """Start (or restart) work on a pick: count the attempt, give it the next free slot.
+
+        A pick keeps the slot it was given the first time. Raises JournalError if the pick is
+        finished or, with `n_slots`, when every destination slot is taken.
+        """
+        now = time.time()
+        with self._tx() as db:
+            r = db.execute(
+                "SELECT outcome, slot FROM picks WHERE run_id=? AND colony_id=?",
+                (run_id, colony_id),
+            ).fetchone()
+            if r is None:
+                raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
+            if r["outcome"] is not None:
+                raise JournalError(f"colony {colony_id} is already finished ({r['outcome']})")
+            slot = r["slot"]
+            if slot is None:
+                used = {
+                    row[0]
+                    for row in db.execute(
+                        "SELECT slot FROM picks WHERE run_id=? AND slot IS NOT NULL", (run_id,)
+                    )
+                }
+                slot = 0
+                while slot in used:
+                    slot += 1
+                if n_slots is not None and slot >= n_slots:
+                    raise JournalError(f"destination full: all {n_slots} slots are used")
+            db.execute(
+                "UPDATE picks SET slot=?, attempts=attempts+1, started_s=COALESCE(started_s, ?)"
+                " WHERE run_id=? AND colony_id=?",
+                (slot, now, run_id, colony_id),
+            )
+        return self.pick(run_id, colony_id)
+
+    def update_pick(
+        self,
+        run_id: str,
+        colony_id: int,
+        *,
+        phase: str | None = None,
+        target: Sequence[float] | None = None,
+        joints_sent: dict[str, float] | None = None,
+        joints_reached: dict[str, float] | None = None,
+        reached_point: Sequence[float] | None = None,
+        compute_s: float | None = None,
+        phase_time: tuple[str, float] | None = None,
+    ) -> None:
+        """Store what was measured on an unfinished pick; `phase` only moves forward.
+
+        `phase_time` is (phase name, seconds) and adds to that phase's time.
+        """
+        with self._tx() as db:
+            r = db.execute(
+                "SELECT phase, outcome, phase_times FROM picks WHERE run_id=? AND colony_id=?",
+                (run_id, colony_id),
+            ).fetchone()
+            if r is None:
+                raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
+            if r["outcome"] is not None:
+                raise JournalError(f"colony {colony_id} is already finished ({r['outcome']})")
+            sets: list[str] = []
+            vals: list[Any] = []
+            if phase is not None:
+                if phase not in PICK_PHASES:
+                    raise JournalError(f"unknown pick phase {phase!r}")
+                if PICK_PHASES.index(phase) < PICK_PHASES.index(r["phase"]):
+                    raise JournalError(
+                        f"colony {colony_id}: phase cannot go back from {r['phase']} to {phase}"
+                    )
+                sets.append("phase=?")
+                vals.append(phase)
+            for name, value in (
+                ("target", target),
+                ("joints_sent", joints_sent),
+                ("joints_reached", joints_reached),
+                ("reached_point", reached_point),
+            ):
+                if value is not None:
+                    sets.append(f"{name}=?")
+                    vals.append(json.dumps(list(value) if not isinstance(value, dict) else value))
+            if compute_s is not None:
+                sets.append("compute_s=COALESCE(compute_s, 0) + ?")
+                vals.append(float(compute_s))
+            if phase_time is not None:
+                times = json.loads(r["phase_times"])
+                times[phase_time[0]] = times.get(phase_time[0], 0.0) + float(phase_time[1])
+                sets.append("phase_times=?")
+                vals.append(json.dumps(times))
+            if sets:
+                db.execute(
+                    f"UPDATE picks SET {', '.join(sets)} WHERE run_id=? AND colony_id=?",
+                    (*vals, run_id, colony_id),
+                )
+
+    def finish_pick(
+        self, run_id: str, colony_id: int, outcome: str, reason: str | None = None
+    ) -> None:
+        """Close a pick as picked, failed or skipped (with the reason); only once."""
+        if outcome not in PICK_OUTCOMES:
+            raise JournalError(f"unknown outcome {outcome!r}")
+        with self._tx() as db:
+            r = db.execute(
+                "SELECT outcome, phase FROM picks WHERE run_id=? AND colony_id=?",
+                (run_id, colony_id),
+            ).fetchone()
+            if r is None:
+                raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
+            if r["outcome"] is not None:
+                raise JournalError(f"colony {colony_id} is already finished ({r['outcome']})")
+            if outcome == "picked" and r["phase"] != "sampled":
+                raise JournalError(f"colony {colony_id} cannot be picked from phase {r['phase']}")
+            phase = "done" if outcome == "picked" else r["phase"]
+            # A failed pick frees its slot unless something was put there.
+            keep_slot = outcome == "picked" or r["phase"] == "sampled"
+            db.execute(
+                "UPDATE picks SET outcome=?, reason=?, phase=?, finished_s=?,"
+                " slot=CASE WHEN ? THEN slot ELSE NULL END WHERE run_id=? AND colony_id=?",
+                (outcome, reason, phase, time.time(), int(keep_slot), run_id, colony_id),
+            )
+
+    def counts(self, run_id: str) -> dict[str, int]:
+        """Found, pickable, planned, picked, failed, skipped and remaining picks of the run."""
+        with self._lock:
+            det = self._db.execute(
+                "SELECT COUNT(*), COALESCE(SUM(pickable), 0) FROM detections WHERE run_id=?",
+                (run_id,),
+            ).fetchone()
+            rows = self._db.execute(
+                "SELECT COALESCE(outcome, 'remaining'), COUNT(*) FROM picks WHERE run_id=?"
+                " GROUP BY 1",
+                (run_id,),
+            ).fetchall()
+        by = {r[0]: r[1] for r in rows}
+        return {
+            "found": int(det[0]),
+            "pickable": int(det[1]),
+            "planned": sum(by.values()),
+            "picked": by.get("picked", 0),
+            "failed": by.get("failed", 0),
+            "skipped": by.get("skipped", 0),
+            "remaining": by.get("remaining", 0),
+        }
+
+    # export ---------------------------------------------------------------------------------------
+
+    def export(self, run_id: str) -> dict[str, Any]:
+        """The whole run as one JSON-able dict: run, detections and picks."""
+        run = self.run(run_id)
+        return {
+            "run": asdict(run),
+            "counts": self.counts(run_id),
+            "detections": [asdict(d) for d in self.detections(run_id)],
+            "picks": [asdict(p) for p in self.picks(run_id)],
+        }
+
+    def export_json(self, run_id: str, path: str | Path | None = None) -> str:
+        """The run as JSON text; also written to `path` when given."""
+        text = json.dumps(self.export(run_id), indent=2)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    def export_csv(self, run_id: str, path: str | Path | None = None) -> str:
+        """One CSV row per pick: target, joints, reached point (m, rad), outcome, times."""
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(
+            [
+                "run_id", "colony_id", "order_idx", "outcome", "reason", "phase", "slot",
+                "target_x_m", "target_y_m", "target_z_m",
+                "reached_x_m", "reached_y_m", "reached_z_m",
+                "joints_sent_rad", "joints_reached_rad", "compute_s", "attempts",
+                "started_s", "finished_s",
+            ]
+        )  # fmt: skip
+        for p in self.picks(run_id):
+            none3: list[float | None] = [None, None, None]
+            t = list(p.target) if p.target else none3
+            q = list(p.reached_point) if p.reached_point else none3
+            w.writerow(
+                [
+                    p.run_id, p.colony_id, p.order_idx, p.outcome or "", p.reason or "", p.phase,
+                    "" if p.slot is None else p.slot, *t, *q,
+                    json.dumps(p.joints_sent) if p.joints_sent else "",
+                    json.dumps(p.joints_reached) if p.joints_reached else "",
+                    "" if p.compute_s is None else p.compute_s, p.attempts,
+                    "" if p.started_s is None else p.started_s,
+                    "" if p.finished_s is None else p.finished_s,
+                ]
+            )  # fmt: skip
+        text = buf.getvalue()
+        if path is not None:
+            Path(path).write_text(text)
+        return text

@@ -1,0 +1,189 @@
+"""The journal on real SQLite files: rules, crash safety, resume, export."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from services.orchestrator.journal import DetectionRecord, Journal, JournalError
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _dets(n: int, unpickable: tuple[int, ...] = ()) -> list[DetectionRecord]:
+    return [
+        DetectionRecord(
+            colony_id=i,
+            pick_u=100.0 + i,
+            pick_v=200.0 + i,
+            pickable=i not in unpickable,
+            reason="isolation" if i in unpickable else None,
+            target=[0.2 + 0.01 * i, 0.0, 0.01],
+        )
+        for i in range(1, n + 1)
+    ]
+
+
+def _planned(tmp_path: Path, n: int = 4) -> Journal:
+    j = Journal(tmp_path / "journal.sqlite")
+    j.create_run("r1", "local", {"plate": "p"})
+    j.add_detections("r1", _dets(n))
+    j.plan("r1", list(range(1, n + 1)))
+    return j
+
+
+def _pick_through(j: Journal, cid: int) -> None:
+    j.begin_pick("r1", cid)
+    j.update_pick("r1", cid, phase="approach", joints_sent={"base_yaw": 0.1})
+    j.update_pick(
+        "r1",
+        cid,
+        phase="sampled",
+        joints_reached={"base_yaw": 0.1001},
+        reached_point=[0.2, 0.0, 0.01],
+    )
+    j.finish_pick("r1", cid, "picked")
+
+
+def test_it_uses_wal_on_a_real_file(tmp_path: Path) -> None:
+    j = Journal(tmp_path / "j.sqlite")
+    assert j.journal_mode() == "wal"
+    assert (tmp_path / "j.sqlite").exists()
+
+
+def test_it_refuses_to_pick_a_colony_twice(tmp_path: Path) -> None:
+    j = _planned(tmp_path)
+    _pick_through(j, 1)
+    with pytest.raises(JournalError, match="already finished"):
+        j.begin_pick("r1", 1)
+    with pytest.raises(JournalError, match="already finished"):
+        j.finish_pick("r1", 1, "picked")
+    assert j.counts("r1")["picked"] == 1
+
+
+def test_it_refuses_a_picked_outcome_before_the_sample(tmp_path: Path) -> None:
+    j = _planned(tmp_path)
+    j.begin_pick("r1", 1)
+    j.update_pick("r1", 1, phase="approach")
+    with pytest.raises(JournalError, match="cannot be picked"):
+        j.finish_pick("r1", 1, "picked")
+    with pytest.raises(JournalError, match="cannot go back"):
+        j.update_pick("r1", 1, phase="pending")
+
+
+def test_it_plans_only_pickable_detections_once(tmp_path: Path) -> None:
+    j = Journal(tmp_path / "j.sqlite")
+    j.create_run("r1", "local", {})
+    j.add_detections("r1", _dets(3, unpickable=(2,)))
+    with pytest.raises(JournalError, match="not pickable"):
+        j.plan("r1", [1, 2, 3])
+    assert not j.is_planned("r1")  # the failed plan left nothing behind
+    with pytest.raises(JournalError, match="twice"):
+        j.plan("r1", [1, 1])
+    j.plan("r1", [3, 1])
+    with pytest.raises(JournalError, match="already planned"):
+        j.plan("r1", [3, 1])
+    assert [p.colony_id for p in j.picks("r1")] == [3, 1]
+    assert j.counts("r1") == {
+        "found": 3,
+        "pickable": 2,
+        "planned": 2,
+        "picked": 0,
+        "failed": 0,
+        "skipped": 0,
+        "remaining": 2,
+    }
+
+
+def test_slots_are_assigned_in_order_kept_on_retry_and_freed_on_failure(tmp_path: Path) -> None:
+    j = _planned(tmp_path, 4)
+    assert j.begin_pick("r1", 1).slot == 0
+    assert j.begin_pick("r1", 1).slot == 0  # a retry keeps its slot
+    assert j.pick("r1", 1).attempts == 2
+    assert j.begin_pick("r1", 2).slot == 1
+    j.finish_pick("r1", 2, "failed", "unreachable: too far")  # nothing was put in slot 1
+    assert j.pick("r1", 2).slot is None
+    assert j.begin_pick("r1", 3).slot == 1
+    with pytest.raises(JournalError, match="destination full"):
+        j.begin_pick("r1", 4, n_slots=2)
+
+
+def test_next_pick_resumes_the_interrupted_one_first(tmp_path: Path) -> None:
+    j = _planned(tmp_path, 3)
+    _pick_through(j, 1)
+    j.begin_pick("r1", 2)
+    j.update_pick("r1", 2, phase="sampled")
+    nxt = j.next_pick("r1")
+    assert nxt is not None and nxt.colony_id == 2 and nxt.phase == "sampled"
+    j.finish_pick("r1", 2, "picked")
+    nxt = j.next_pick("r1")
+    assert nxt is not None and nxt.colony_id == 3 and nxt.phase == "pending"
+    j.finish_pick("r1", 3, "failed", "arm fault")
+    assert j.next_pick("r1") is None
+
+
+CRASHER = textwrap.dedent(
+    """
+    import os, signal, sys
+    from services.orchestrator.journal import Journal, DetectionRecord
+    j = Journal(sys.argv[1])
+    j.create_run("r1", "local", {"plate": "p"})
+    j.add_detections("r1", [DetectionRecord(colony_id=i, pick_u=1.0, pick_v=2.0, pickable=True,
+                                             target=[0.2, 0.0, 0.01]) for i in (1, 2, 3)])
+    j.plan("r1", [1, 2, 3])
+    j.set_run_state("r1", "running")
+    j.begin_pick("r1", 1); j.update_pick("r1", 1, phase="approach")
+    j.update_pick("r1", 1, phase="sampled"); j.finish_pick("r1", 1, "picked")
+    j.begin_pick("r1", 2); j.update_pick("r1", 2, phase="approach")
+    j.update_pick("r1", 2, phase="sampled")
+    os.kill(os.getpid(), signal.SIGKILL)
+    """
+)
+
+
+def test_a_killed_writer_loses_nothing_and_the_run_resumes(tmp_path: Path) -> None:
+    db = tmp_path / "station.sqlite"
+    proc = subprocess.run(
+        [sys.executable, "-c", CRASHER, str(db)], cwd=REPO, capture_output=True, timeout=60
+    )
+    assert proc.returncode == -9, proc.stderr.decode()
+    j = Journal(db)
+    run = j.unfinished_run("local")
+    assert run is not None and run.run_id == "r1" and run.state == "running"
+    assert j.unfinished_run("other") is None
+    picks = {p.colony_id: p for p in j.picks("r1")}
+    assert picks[1].outcome == "picked" and picks[1].phase == "done"
+    assert picks[2].outcome is None and picks[2].phase == "sampled" and picks[2].slot == 1
+    nxt = j.next_pick("r1")
+    assert nxt is not None and nxt.colony_id == 2
+    j.finish_pick("r1", 2, "picked")
+    _ = j.begin_pick("r1", 3)
+    j.update_pick("r1", 3, phase="approach")
+    j.update_pick("r1", 3, phase="sampled")
+    j.finish_pick("r1", 3, "picked")
+    j.set_run_state("r1", "done", "nothing found: all samples collected")
+    assert j.unfinished_run("local") is None
+    assert j.counts("r1")["picked"] == 3
+    assert sorted(p.slot for p in j.picks("r1")) == [0, 1, 2]
+
+
+def test_export_json_and_csv_carry_every_pick(tmp_path: Path) -> None:
+    j = _planned(tmp_path, 2)
+    _pick_through(j, 1)
+    j.begin_pick("r1", 2)
+    j.finish_pick("r1", 2, "failed", "unreachable: outside the workspace")
+    data = json.loads(j.export_json("r1", tmp_path / "run.json"))
+    assert (tmp_path / "run.json").exists()
+    assert [p["outcome"] for p in data["picks"]] == ["picked", "failed"]
+    assert data["picks"][0]["joints_reached"] == {"base_yaw": 0.1001}
+    rows = list(csv.DictReader(io.StringIO(j.export_csv("r1", tmp_path / "run.csv"))))
+    assert len(rows) == 2
+    assert rows[0]["outcome"] == "picked" and float(rows[0]["reached_x_m"]) == pytest.approx(0.2)
+    assert rows[1]["reason"].startswith("unreachable")

@@ -1,0 +1,386 @@
+"""The state machine against real Zenoh queryables (test doubles speaking the real schemas)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from schemas.common import Empty
+from schemas.orchestrator import ControlRequest, Event, RunReply, RunRequest, StatusReply
+from services.common.bus import RemoteError, call, decode_sample, open_session
+from services.common.service import Service
+from services.orchestrator.config import OrchestratorConfig
+from services.orchestrator.journal import Journal
+from services.orchestrator.service import setup_orchestrator
+from tests.orchestrator.doubles import Station, World, orchestrator_yaml
+
+COLONIES = [(0.010, 0.012, 0.0012), (-0.015, 0.004, 0.0010), (0.004, -0.018, 0.0015),
+            (-0.008, -0.010, 0.0011), (0.020, -0.002, 0.0013)]  # fmt: skip
+
+
+class Harness:
+    def __init__(self, router: Any, tmp: Path, world: World, **cfg: Any) -> None:
+        self.world = world
+        bus_cfg = router.client_config()
+        self.doubles_session = open_session(bus_cfg)
+        self.station = Station(self.doubles_session, world)
+        self.session = open_session(bus_cfg)
+        self.cfg = OrchestratorConfig.model_validate(orchestrator_yaml(tmp, router.endpoint, **cfg))
+        self.events: list[Event] = []
+        self._sub = self.session.declare_subscriber(
+            self.station.keys.orchestrator_events, self._on_event
+        )
+        self.svc: Service | None = None
+        self.start_orchestrator()
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        self.events.append(decode_sample(sample, Event)[0])
+
+    def start_orchestrator(self) -> None:
+        self.orch_session = open_session(self.cfg.bus)
+        self.svc = Service("orchestrator", self.orch_session, "local")
+        self.orch = setup_orchestrator(self.svc, self.cfg)
+        self.svc.start()
+
+    def stop_orchestrator(self) -> None:
+        assert self.svc is not None
+        self.svc.close()
+        self.orch_session.close()
+        self.svc = None
+
+    def run(self, **req: Any) -> RunReply:
+        return call(
+            self.session, self.station.keys.orchestrator_run, RunRequest(**req), RunReply, 5
+        )
+
+    def status(self) -> StatusReply:
+        return call(self.session, self.station.keys.orchestrator_status, Empty(), StatusReply, 5)
+
+    def control(self, action: str) -> StatusReply:
+        return call(
+            self.session, self.station.keys.orchestrator_control,
+            ControlRequest(action=action), StatusReply, 5,  # type: ignore[arg-type]
+        )  # fmt: skip
+
+    def wait_state(self, *states: str, timeout_s: float = 30.0) -> StatusReply:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            st = self.status()
+            if st.state in states:
+                return st
+            time.sleep(0.05)
+        raise AssertionError(f"never reached {states}; last {st}")
+
+    def journal(self) -> Journal:
+        return Journal(self.cfg.journal_file())
+
+    def close(self) -> None:
+        if self.svc is not None:
+            self.stop_orchestrator()
+        self._sub.undeclare()
+        self.station.close()
+        self.session.close()
+        self.doubles_session.close()
+
+
+@pytest.fixture
+def harness(router, tmp_path):
+    made: list[Harness] = []
+
+    def make(world: World | None = None, **cfg: Any) -> Harness:
+        h = Harness(router, tmp_path, world or World(colonies=list(COLONIES)), **cfg)
+        made.append(h)
+        return h
+
+    yield make
+    for h in made:
+        h.close()
+
+
+def _nearest(p, colonies):
+    d = [np.hypot(p[0] - x, p[1] - y) for x, y, _r in colonies]
+    return int(np.argmin(d)), float(min(d))
+
+
+def test_a_full_run_picks_every_colony_once_inside_it(harness) -> None:
+    h = harness()
+    rep = h.run(plate="p1")
+    assert not rep.resumed
+    st = h.wait_state("DONE")
+    assert st.reason == "nothing found: all samples collected"
+    assert st.counts.found == 5 and st.counts.picked == 5 and st.counts.remaining == 0
+    j = h.journal()
+    picks = j.picks(rep.run_id)
+    hit = [_nearest(p.reached_point, COLONIES) for p in picks]
+    assert sorted(i for i, _d in hit) == list(range(5))  # each colony exactly once
+    for (i, d), p in zip(hit, picks, strict=True):
+        assert d < COLONIES[i][2] / 2, (p.colony_id, d)  # well inside the colony
+        assert p.reached_point[2] == pytest.approx(-0.0005)  # sampled just under the surface
+        assert p.joints_sent is not None and "syringe_plunger" not in p.joints_sent
+    # the arm aspirated once per colony, at the colony, and dispensed into slots 0..4 in order
+    assert len(h.world.samples) == 5
+    assert [round(d[1], 3) for d in h.world.dispenses] == [-0.05, -0.04, -0.03, -0.02, -0.01]
+    assert sorted(p.slot for p in picks) == [0, 1, 2, 3, 4]
+    run = j.run(rep.run_id)
+    assert run.state == "done" and Path(run.image_path).exists()
+    assert set(run.phase_times) >= {"hover", "capture", "segment", "plan"}
+    names = {e.event for e in h.events}
+    assert {"camera.capture.completed", "vision.segment.completed", "arm.move.started",
+            "pick.colony.completed", "run.start.completed"} <= names  # fmt: skip
+
+
+def test_without_hover_joints_it_finds_the_hover_pose_by_ik(harness) -> None:
+    h = harness(hover_joints=None, hover_height_m=0.12)
+    h.run()
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 5
+    hover = h.journal().run(st.run_id).hover_joints
+    assert hover["elbow_pitch"] == pytest.approx(0.12)  # the toy camera sits at the joint point
+
+
+def test_an_unreachable_colony_is_marked_and_the_run_goes_on(harness) -> None:
+    h = harness(World(colonies=list(COLONIES), unreachable_near=(0.020, -0.002)))
+    rep = h.run()
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 4 and st.counts.failed == 1
+    failed = [p for p in h.journal().picks(rep.run_id) if p.outcome == "failed"]
+    assert failed[0].reason.startswith("unreachable")
+    assert failed[0].slot is None  # its slot went to the next colony
+    assert any(e.event == "pick.colony.failed" for e in h.events)
+
+
+def test_undecodable_frames_are_captured_again(harness) -> None:
+    h = harness(World(colonies=list(COLONIES), corrupt_frames=2))
+    h.run()
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 5
+    fails = [e for e in h.events if e.event == "camera.capture.failed"]
+    assert len(fails) == 2 and fails[0].details["error"] == "frame does not decode"
+
+
+def test_a_device_fault_marks_the_colony_and_waits_for_resume(harness) -> None:
+    # moves: 1 hover, then 6 per colony; the 4th move is the first colony's descent... the 9th is
+    # the second colony's approach.
+    h = harness(World(colonies=list(COLONIES), fault_on_move=9))
+    rep = h.run()
+    st = h.wait_state("FAULT")
+    assert st.reason == "device_fault: arm/move: servo 2 stalled"
+    assert h.journal().run(rep.run_id).state == "fault"
+    time.sleep(0.3)
+    assert h.status().state == "FAULT"  # it waits for the operator
+    h.control("resume")
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 4 and st.counts.failed == 1
+    failed = [p for p in h.journal().picks(rep.run_id) if p.outcome == "failed"]
+    assert failed[0].reason.startswith("device_fault")
+
+
+def test_it_pauses_while_a_service_is_gone_and_resumes_when_it_is_back(harness) -> None:
+    h = harness(World(colonies=list(COLONIES), move_s=0.1))
+    h.run()
+    deadline = time.monotonic() + 20
+    while h.status().counts.picked < 1:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    h.station.stop("ik")
+    # The queryable goes before the token's loss reaches us: a call may first get no reply.
+    deadline = time.monotonic() + 10
+    want = "waiting for ik (no liveliness token)"
+    while not ((st := h.status()).state == "PAUSED" and st.reason == want):
+        assert time.monotonic() < deadline, st
+        time.sleep(0.05)
+    assert st.missing_services == ["ik"]
+    picked = st.counts.picked
+    time.sleep(0.5)
+    assert h.status().state == "PAUSED" and h.status().counts.picked <= picked + 1
+    h.station.start("ik")
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 5 and st.counts.failed == 0
+
+
+def test_operator_pause_resume_and_abort(harness) -> None:
+    h = harness(World(colonies=list(COLONIES), move_s=0.15))
+    rep = h.run()
+    h.wait_state("APPROACH", "SAMPLE", "RETRACT", "DISPENSE")
+    h.control("pause")
+    st = h.wait_state("PAUSED")
+    assert st.reason == "paused by the operator"
+    with pytest.raises(RemoteError) as exc:
+        h.run()
+    assert exc.value.code == "busy"
+    h.control("resume")
+    h.wait_state("APPROACH", "SAMPLE", "RETRACT", "DISPENSE")
+    h.control("abort")
+    h.wait_state("IDLE")
+    j = h.journal()
+    assert j.run(rep.run_id).state == "aborted"
+    outcomes = [p.outcome for p in j.picks(rep.run_id)]
+    assert "skipped" in outcomes and None not in outcomes
+
+
+def test_a_restarted_orchestrator_resumes_without_picking_twice(harness) -> None:
+    h = harness(World(colonies=list(COLONIES), move_s=0.05))
+    rep = h.run()
+    deadline = time.monotonic() + 20
+    while h.status().counts.picked < 2:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    h.stop_orchestrator()  # mid-run: the run stays unfinished in the journal
+    j = h.journal()
+    assert j.unfinished_run("local").run_id == rep.run_id
+    h.start_orchestrator()  # resumes at start-up
+    st = h.wait_state("DONE")
+    assert st.run_id == rep.run_id and st.counts.picked == 5
+    hit = sorted(_nearest(s, COLONIES)[0] for s in h.world.samples)
+    assert len(set(hit)) == 5  # every colony sampled...
+    assert len(hit) <= 6  # ...and at most the interrupted one sampled again before its phase saved
+    assert sorted(p.slot for p in h.journal().picks(rep.run_id)) == [0, 1, 2, 3, 4]
+
+
+def test_bad_requests_get_typed_errors_and_the_service_keeps_serving(harness) -> None:
+    h = harness()
+    replies = list(h.session.get(h.station.keys.orchestrator_run, payload=b'{"max_colonies": 0}',
+                                 timeout=5))  # fmt: skip
+    assert replies[0].err is not None
+    with pytest.raises(RemoteError) as exc:
+        h.control("pause")
+    assert exc.value.code == "not_ready"
+    assert h.status().state == "IDLE"
+    h.run(max_colonies=2)
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 2
+
+
+def test_the_report_shows_every_pick_with_its_error(harness) -> None:
+    from services.orchestrator.report import Outline, ScoredPick, write_report
+    from services.sim.scoring import Footprint, match_colony, score_pick
+
+    h = harness()
+    rep = h.run()
+    h.wait_state("DONE")
+    j = h.journal()
+    fps = [Footprint(i, (x, y), 0.0, r) for i, (x, y, r) in enumerate(COLONIES)]
+    scores = []
+    for p in j.picks(rep.run_id):
+        fp = match_colony(p.target, fps)
+        s = score_pick(p.reached_point, fp)
+        scores.append(ScoredPick(p.colony_id, fp.colony_id, s.error_m, s.inside))
+    outlines = [
+        Outline(
+            i, np.array([[x + r * np.cos(t), y + r * np.sin(t)] for t in np.linspace(0, 6.2, 32)])
+        )
+        for i, (x, y, r) in enumerate(COLONIES)
+    ]
+    path = write_report(j, rep.run_id, h.cfg.runs_dir, scores, outlines, {"inside_rate": 1.0})
+    text = path.read_text()
+    folder = path.parent
+    for name in ("overlay.png", "points.png", "run.json", "picks.csv", "capture.png"):
+        assert (folder / name).stat().st_size > 0, name
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and "| picked |" in ln]
+    assert len(rows) == 5
+    assert all("| yes |" in r for r in rows)
+    assert "| approach |" in text and "| capture |" in text
+
+
+def test_colonypick_run_waits_with_a_progress_bar_and_prints_the_status(harness, router) -> None:
+    import json
+    import os
+    import subprocess
+
+    from services.common.supervisor import REPO_ROOT, colonypick_argv
+
+    h = harness()
+    proc = subprocess.run(
+        colonypick_argv("run", "--json", "--connect", router.endpoint, "--timeout", "60"),
+        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT,
+        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    final = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert final["state"] == "DONE" and final["counts"]["picked"] == 5
+    assert "picking" in proc.stderr  # the tqdm bar
+    assert h.journal().counts(final["run_id"])["picked"] == 5
+    # a second run on the same stack starts a fresh run (the first one is finished)
+    proc2 = subprocess.run(
+        colonypick_argv("run", "--no-wait", "--json", "--connect", router.endpoint),
+        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT,
+        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+    )  # fmt: skip
+    assert proc2.returncode == 0, proc2.stderr
+    second = json.loads(proc2.stdout.strip().splitlines()[-1])
+    assert second["run_id"] != final["run_id"] and not second["resumed"]
+
+
+def test_an_empty_plate_ends_with_nothing_found(harness) -> None:
+    h = harness(World(colonies=[]))
+    rep = h.run()
+    st = h.wait_state("DONE")
+    assert st.reason == "nothing found: all samples collected"
+    assert st.counts.found == 0 and st.counts.picked == 0
+    assert h.journal().run(rep.run_id).state == "done"
+    assert h.world.samples == []
+
+
+def test_unpickable_colonies_are_recorded_with_their_reason_and_never_visited(harness) -> None:
+    tiny = (0.0, 0.025, 0.0001)  # ~1 px across: vision says "area"
+    h = harness(World(colonies=[*COLONIES[:3], tiny]))
+    rep = h.run()
+    st = h.wait_state("DONE")
+    assert st.counts.found == 4 and st.counts.pickable == 3 and st.counts.picked == 3
+    j = h.journal()
+    dets = j.detections(rep.run_id)
+    refused = [d for d in dets if not d.pickable]
+    assert len(refused) == 1 and refused[0].reason == "area"
+    assert refused[0].colony_id not in {p.colony_id for p in j.picks(rep.run_id)}
+    assert all(np.hypot(s[0] - tiny[0], s[1] - tiny[1]) > 0.005 for s in h.world.samples)
+
+
+def test_demo_figures_score_the_run_against_the_scene(harness) -> None:
+    from services.orchestrator.demo import figures_of, score_run
+    from services.sim.scene import ColonyModel, PlateModel, Scene
+
+    h = harness(World(colonies=list(COLONIES), unreachable_near=(0.020, -0.002)))
+    rep = h.run()
+    h.wait_state("DONE")
+    scene = Scene(
+        plate=PlateModel(center_m=(0.0, 0.0), agar_z_m=0.0),
+        colonies=[ColonyModel(id=i + 1, x_m=x, y_m=y, radius_m=r)
+                  for i, (x, y, r) in enumerate(COLONIES)],
+    )  # fmt: skip
+    j = h.journal()
+    scores = score_run(j, rep.run_id, scene)
+    assert len(scores) == 4  # the unreachable one never reached its sample
+    assert {s.scene_colony for s in scores} == {1, 2, 3, 4}
+    figs = figures_of(j, rep.run_id, scene, scores, 12.5, "r.md")
+    assert set(figs) == {
+        "colonies_in_scene", "pickable", "picked", "failed", "inside_rate", "pick_error_mm_mean",
+        "pick_error_mm_max", "compute_ms_per_pick_median", "cycle_s_per_colony_median", "wall_s",
+        "report",
+    }  # fmt: skip
+    assert figs["colonies_in_scene"] == 5 and figs["pickable"] == 5
+    assert figs["picked"] == 4 and figs["failed"] == 1
+    assert figs["inside_rate"] == 1.0 and figs["pick_error_mm_max"] == 0.0
+    assert 0 < figs["compute_ms_per_pick_median"] < 1000
+    assert 0 < figs["cycle_s_per_colony_median"] < 5
+    # a scene shifted by 4 mm makes every pick miss by a few mm
+    moved = scene.model_copy(
+        update={"colonies": [c.model_copy(update={"x_m": c.x_m + 0.004}) for c in scene.colonies]}
+    )
+    miss = figures_of(j, rep.run_id, moved, score_run(j, rep.run_id, moved), 1.0, "r.md")
+    assert miss["inside_rate"] == 0.0 and miss["pick_error_mm_mean"] > 2.0
+
+
+def test_a_device_fault_while_hovering_waits_then_the_run_starts_over(harness) -> None:
+    h = harness(World(colonies=list(COLONIES), fault_on_move=1))
+    rep = h.run()
+    st = h.wait_state("FAULT")
+    assert st.reason == "device_fault: arm/move: servo 2 stalled"
+    assert not h.journal().is_planned(rep.run_id)
+    h.control("resume")
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 5 and st.counts.failed == 0

@@ -1,0 +1,183 @@
+"""The real stack in simulation: `colonypick up --sim` with the firmware in simavr, the rendered
+camera, the trained U-Net and IK model.
+
+- the demo picks a small scene and scores every pick;
+- under `colonypick up`, each service is SIGKILLed in turn in the middle of one run (camera while
+  hovering, vision while segmenting, then the orchestrator, ik and arm while picking): the run
+  completes after the restarts with every planned colony picked exactly once (the journal).
+
+These need the shipped weights; they are skipped on a checkout without them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from schemas.common import Empty
+from schemas.keys import Keys
+from schemas.orchestrator import RunReply, RunRequest, StatusReply
+from services.common.bus import BusConfig, CallError, call, open_session
+from services.common.supervisor import colonypick_argv, free_port
+from services.orchestrator.demo import station_config
+from services.orchestrator.journal import Journal
+
+REPO = Path(__file__).resolve().parents[2]
+IK_MODEL = REPO / "services" / "ik" / "models" / "reference_arm" / "model.pt"
+VISION_WEIGHTS = REPO / "services" / "vision" / "weights" / "default.pt"
+
+pytestmark = pytest.mark.skipif(
+    not (IK_MODEL.exists() and VISION_WEIGHTS.exists()),
+    reason="the shipped IK model and U-Net weights are not in this checkout",
+)
+
+
+def small_scene(tmp: Path, n: int = 3) -> Path:
+    from services.sim.scene import load_scene, save_scene
+
+    scene = load_scene()
+    keep = set(scene.isolated(4e-3)[:n])
+    # No marker writing on the lid: telling ink from colonies is the vision tests' business;
+    # here every detection should be a colony, so a miss means the chain is wrong.
+    plate = scene.plate.model_copy(update={"marker": 0})
+    small = scene.model_copy(
+        update={"plate": plate, "colonies": [c for c in scene.colonies if c.id in keep]}
+    )
+    path = tmp / "scene.yaml"
+    save_scene(small, path)
+    return path
+
+
+def test_the_demo_picks_a_small_plate_inside_every_colony(tmp_path: Path) -> None:
+    scene = small_scene(tmp_path, 3)
+    proc = subprocess.run(
+        colonypick_argv("demo", "--json", "--quiet", "--scene", str(scene),
+                        "--runs-dir", str(tmp_path / "runs"), "--timeout", "300"),
+        capture_output=True, text=True, timeout=420, cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    figs = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert figs["colonies_in_scene"] == 3
+    assert figs["pickable"] >= 2
+    assert figs["picked"] == figs["pickable"] and figs["failed"] == 0
+    assert figs["inside_rate"] >= 0.95
+    assert figs["pick_error_mm_mean"] <= 1.0
+    report = Path(figs["report"])
+    text = report.read_text()
+    assert (report.parent / "overlay.png").exists() and "| picked |" in text
+    # with --quiet the services' logs go to a file; the last lines say everything stopped
+    (log,) = (tmp_path / "runs" / ".demo").glob("*/services.log")
+    assert log.read_text().rstrip().endswith("stopped router (0)")
+    # every colony of the scene was hit (the scene is the ground truth, not vision's count)
+    from services.sim.scene import load_scene
+
+    truth = load_scene(scene)
+    (db,) = (tmp_path / "runs" / ".demo").glob("*/journal.sqlite")
+    j = Journal(db)
+    run_id = report.parent.name
+    hit = [truth.colony_at(*p.reached_point[:2]) for p in j.picks(run_id)]
+    assert {c.id for c in hit if c is not None} == {c.id for c in truth.colonies}
+
+
+def _status(session, keys) -> StatusReply | None:
+    try:
+        return call(session, keys.orchestrator_status, Empty(), StatusReply, timeout_s=1.0)
+    except CallError:
+        return None
+
+
+def _pids(port: int) -> dict[str, int]:
+    out = subprocess.run(
+        colonypick_argv("status", "--json", "--connect", f"tcp/127.0.0.1:{port}"),
+        capture_output=True, text=True, timeout=30, cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )  # fmt: skip
+    data = json.loads(out.stdout.strip().splitlines()[-1])
+    return {s["service"]: s["pid"] for s in data["services"] if "pid" in s}
+
+
+ORDER = ["HOVER", "CAPTURE", "SEGMENT", "PLAN", "APPROACH", "SAMPLE", "RETRACT", "DISPENSE"]
+
+
+def test_sigkill_each_service_mid_run_under_colonypick_up(tmp_path: Path) -> None:
+    from services.sim.scene import load_scene
+
+    scene_path = small_scene(tmp_path, 3)
+    scene = load_scene(scene_path)
+    cfg = station_config(scene, str(scene_path), tmp_path, str(tmp_path / "runs"))
+    cfg_path = tmp_path / "station.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    port = free_port()
+    log = open(tmp_path / "up.log", "w")  # noqa: SIM115
+    up = subprocess.Popen(
+        colonypick_argv("up", "--sim", "--port", str(port), "--config", str(cfg_path)),
+        cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )  # fmt: skip
+    keys = Keys("local")
+    killed: list[str] = []
+    try:
+        with open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"])) as session:
+            deadline = time.monotonic() + 240
+            while set(_pids(port)) < {"camera", "vision", "ik", "arm", "orchestrator"}:
+                assert time.monotonic() < deadline, (tmp_path / "up.log").read_text()[-3000:]
+                time.sleep(1)
+            run = call(session, keys.orchestrator_run, RunRequest(), RunReply, timeout_s=10)
+            plan = [("camera", "HOVER", 0), ("vision", "SEGMENT", 0),
+                    ("orchestrator", "APPROACH", 1), ("ik", "RETRACT", 1),
+                    ("arm", "APPROACH", 2)]  # fmt: skip
+            for victim, state, picked in plan:
+                deadline = time.monotonic() + 180
+                while True:
+                    st = _status(session, keys)
+                    if (
+                        st is not None
+                        and st.state in ORDER
+                        and st.counts.picked >= picked
+                        and (ORDER.index(st.state) >= ORDER.index(state))
+                    ):
+                        break
+                    if st is not None and st.state in ("DONE", "FAULT"):
+                        break
+                    assert time.monotonic() < deadline, f"never reached {state} for {victim}"
+                    time.sleep(0.05)
+                if st is not None and st.state in ("DONE", "FAULT"):
+                    break
+                pid = _pids(port)[victim]
+                os.kill(pid, signal.SIGKILL)
+                killed.append(victim)
+                deadline = time.monotonic() + 90
+                while _pids(port).get(victim) in (None, pid):
+                    assert time.monotonic() < deadline, f"{victim} did not come back"
+                    time.sleep(0.5)
+            deadline = time.monotonic() + 300
+            while (st := _status(session, keys)) is None or st.state not in ("DONE", "FAULT"):
+                assert time.monotonic() < deadline, "the run did not finish"
+                time.sleep(0.2)
+        assert st.state == "DONE", st
+        assert st.run_id == run.run_id
+    finally:
+        up.send_signal(signal.SIGTERM)
+        code = up.wait(timeout=60)
+        log.close()
+    assert code == 0
+    assert len(killed) >= 4, killed
+    j = Journal(cfg["orchestrator"]["journal_path"])
+    picks = j.picks(run.run_id)
+    assert picks and all(p.outcome == "picked" for p in picks), [
+        (p.colony_id, p.reason) for p in picks
+    ]
+    hit = [scene.colony_at(p.reached_point[0], p.reached_point[1]) for p in picks]
+    ids = [c.id for c in hit if c is not None]
+    assert len(ids) == len(picks) and len(set(ids)) == len(ids)  # inside, each colony once
+    text = (tmp_path / "up.log").read_text()
+    for victim in killed:
+        assert f"{victim} exited with -9" in text
