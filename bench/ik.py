@@ -1,9 +1,10 @@
 """IK benchmark: the MDN + checked refinement vs pytorch-kinematics' numerical IK, same targets.
 
 For each arm (the reference arm with its shipped model, the gantry, SO-101, KUKA iiwa, and random
-arms generated here that nobody tuned for), an MDN is trained with the default recipe (the
-paper's) unless a model folder exists for it, then both solvers get the same reachable targets
-(FK of uniform joints) and the same targets outside the workspace.
+arms generated here that nobody tuned for), an MDN is trained with the default recipe (position +
+tool pitch; ``--recipe paper``: the paper's) unless a model folder exists for it, then both
+solvers get the same reachable targets (FK of uniform joints) and the same targets outside the
+workspace.
 
 Baseline: ``pytorch_kinematics.PseudoInverseIK``, position only (orientation weight 0), 10 random
 restarts, joint limits enforced, 0.1 mm position tolerance, early stop when any restart
@@ -21,6 +22,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +37,7 @@ from services.ik.evaluate import outside_targets  # noqa: E402
 from services.ik.kinematics import Kinematics  # noqa: E402
 from services.ik.random_arm import random_arm_urdf  # noqa: E402
 from services.ik.solver import IKSolver  # noqa: E402
-from services.ik.train import Recipe, train_mdn  # noqa: E402
+from services.ik.train import RECIPES, Recipe, train_mdn  # noqa: E402
 
 ARMS: dict[str, tuple[str, str]] = {
     "reference": ("robots/reference_arm.urdf", "syringe_tip"),
@@ -137,12 +139,15 @@ def main() -> int:
     ap.add_argument("--n-outside", type=int, default=300, help="outside targets per arm")
     ap.add_argument("--n-latency", type=int, default=100, help="single-target solves timed")
     ap.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="default")
     ap.add_argument("--work", default=str(ROOT / "runs" / "bench_ik"), help="model cache")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    recipe = Recipe() if args.epochs is None else Recipe(epochs=args.epochs)
-    work = Path(args.work)
+    recipe = RECIPES[args.recipe]()
+    if args.epochs is not None:
+        recipe = replace(recipe, epochs=args.epochs)
+    work = Path(args.work) / args.recipe
     results: dict[str, Any] = {}
     for name in args.arms.split(","):
         spec, tip = ARMS[name]

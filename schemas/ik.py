@@ -59,7 +59,9 @@ class IKSolution(BaseModel):
     raw_error_m: float = Field(description="Error of the MDN prediction before refinement [m].")
     mode: int = Field(
         description="Index of the mixture component that won; -1 when the start from `near` "
-        "won, -2 when a training-set neighbour or random start did (no mode converged)."
+        "won, -2 when a training-set neighbour or random start did (no mode converged). A "
+        "pitch-conditioned model queried at several pitches (no approach constraint) numbers "
+        "its components pitch_index * K + component."
     )
     mode_weight: float = Field(description="Mixture weight of that component.")
     approach_error_rad: float | None = Field(

@@ -42,11 +42,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output .npz")
     p.set_defaults(func=cmd_dataset)
 
-    p = sub.add_parser("train", help="train the MDN (the paper's recipe by default)")
+    p = sub.add_parser("train", help="train the MDN (--recipe paper: the paper's own)")
     p.add_argument("--urdf", required=True, help="URDF file")
     p.add_argument("--tip", required=True, help="tip link name")
     p.add_argument("--out", required=True, help="model folder to write")
     p.add_argument("--dataset", default=None, help="dataset .npz (default: sample --n fresh)")
+    p.add_argument(
+        "--recipe", choices=["default", "paper"], default="default",
+        help="default: position + tool pitch as inputs; paper: the paper's recipe (position only)",
+    )
     p.add_argument("--n", type=int, default=None, help="samples when making the dataset")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)
@@ -111,10 +115,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     from services.ik.dataset import IKDataset
     from services.ik.kinematics import Kinematics, KinematicsError
-    from services.ik.train import Recipe, train_mdn
+    from services.ik.train import RECIPES, train_mdn
 
     _one_thread(args.device)
-    recipe = Recipe()
+    recipe = RECIPES[args.recipe]()
     for arg, name in [
         ("n", "n_samples"), ("epochs", "epochs"), ("batch_size", "batch_size"), ("lr", "lr"),
         ("k", "k"), ("seed", "seed"),
@@ -162,6 +166,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         keys = [
             "success_rate_0_1mm", "raw_error_mm_median", "error_mm_median", "latency_ms_median",
             "throughput_per_s", "unreachable_rejected_rate", "path_max_joint_step_deg",
+            "down_success_rate_0_1mm", "down_raw_error_mm_median",
         ]
         (Path(model) / "eval.json").write_text(
             json.dumps({k: figures[k] for k in keys}, indent=2) + "\n"

@@ -63,6 +63,68 @@ def straight_paths(
     return paths
 
 
+def down_targets(
+    solver: IKSolver, n: int, rng: np.random.Generator, tolerance_rad: float
+) -> np.ndarray:
+    """``n`` points (n, 3) [m] that the tip reaches with its tool axis straight down.
+
+    Rejection sampling in joint space (no solver involved): FK of uniform configurations whose
+    tool axis lies within ``tolerance_rad`` of straight down. Fewer than ``n`` (maybe none) when
+    such configurations are rare.
+    """
+    kin = solver.kin
+    found: list[np.ndarray] = []
+    total = 0
+    for _ in range(20):
+        q = kin.sample(50_000, rng)
+        keep = kin.tool_pitch(q, solver.pitch_axis) <= tolerance_rad
+        found.append(kin.fk(q[keep]))
+        total += int(keep.sum())
+        if total >= n:
+            break
+    return np.concatenate(found)[:n]
+
+
+def evaluate_down(
+    solver: IKSolver,
+    n: int,
+    rng: np.random.Generator,
+    options: SolveOptions | None = None,
+    n_latency: int = 100,
+) -> dict[str, Any]:
+    """Figures for targets solved with the approach constraint (syringe straight down).
+
+    The raw answer is the heaviest mode of the MDN (at pitch 0 for a pitch-conditioned MDN).
+    Returns ``down_n_targets``, ``down_success_rate_0_1mm``, ``down_raw_error_mm_median``,
+    ``down_raw_error_mm_p90``, ``down_error_mm_max``, ``down_approach_error_deg_max``,
+    ``down_latency_ms_median``.
+    """
+    from dataclasses import replace
+
+    opt = replace(options or SolveOptions(), approach=True)
+    targets = down_targets(solver, n, rng, opt.approach_tolerance_rad)
+    if len(targets) == 0:
+        return {"down_n_targets": 0}
+    res = solver.solve(targets, opt)
+    assert res.approach_error_rad is not None
+    ok = res.ok & (res.error_m <= 1e-4)
+    lat = []
+    for i in range(min(n_latency, len(targets))):
+        t = time.perf_counter()
+        solver.solve(targets[i : i + 1], opt)
+        lat.append(time.perf_counter() - t)
+    return {
+        "down_n_targets": len(targets),
+        "down_success_rate_0_1mm": float(ok.mean()),
+        "down_raw_error_mm_median": float(np.median(res.raw_error_m) * 1e3),
+        "down_raw_error_mm_p90": float(np.percentile(res.raw_error_m, 90) * 1e3),
+        "down_error_mm_max": float(res.error_m.max() * 1e3),
+        "down_approach_error_deg_max": float(np.degrees(res.approach_error_rad[ok].max()))
+        if ok.any() else None,
+        "down_latency_ms_median": float(np.median(lat) * 1e3),
+    }
+
+
 def evaluate(
     solver: IKSolver,
     n: int = 1000,
@@ -72,14 +134,19 @@ def evaluate(
     n_paths: int = 20,
     path_points: int = 15,
     options: SolveOptions | None = None,
+    n_down: int = 300,
 ) -> dict[str, Any]:
     """All figures of ``colonypick ik eval`` (see the module docstring).
+
+    ``n_down`` targets are also solved with the approach constraint (tool axis straight down,
+    how the picker asks), see :func:`evaluate_down`; their figures have the prefix ``down_``.
 
     Returns:
         a dict with ``success_rate_0_1mm``, ``success_rate_1mm``, ``raw_error_mm_median``,
         ``error_mm_median``, ``error_mm_p99``, ``error_mm_max``, ``joint_error_deg_median``,
         ``latency_ms_median``, ``throughput_per_s``, ``unreachable_rejected_rate``,
-        ``path_max_joint_step_deg``, ``n_targets`` (and a few more).
+        ``path_max_joint_step_deg``, ``n_targets``, ``down_raw_error_mm_median``,
+        ``down_success_rate_0_1mm`` (and a few more).
     """
     opt = options or SolveOptions()
     kin = solver.kin
@@ -97,14 +164,19 @@ def evaluate(
     joint_err = np.abs(res.joints - q_true)[:, rev] if rev.any() else np.zeros((n, 0))
     joint_err_deg = float(np.degrees(np.median(joint_err))) if joint_err.size else None
 
-    raw_best = None
+    raw_best = raw_true_pitch = None
     if solver.net is not None:
-        _, mu = solver.net(targets)
+        _, mu, _, _ = solver._propose(targets, opt, None)
         k = mu.shape[1]
         mode_err = np.linalg.norm(
             kin.fk(mu.reshape(-1, kin.n)).reshape(n, k, 3) - targets[:, None, :], axis=2
         )
         raw_best = float(np.median(mode_err.min(axis=1)) * 1e3)
+        if solver.conditioned:
+            # Oracle figure: the heaviest mode at the pitch of the generating configuration.
+            pitch = kin.tool_pitch(q_true, solver.pitch_axis)
+            raw_q = solver.net.predict(targets, pitch)
+            raw_true_pitch = float(np.median(np.linalg.norm(kin.fk(raw_q) - targets, axis=1)) * 1e3)
 
     lat = []
     for i in range(min(n_latency, n)):
@@ -131,6 +203,8 @@ def evaluate(
             if steps.size:
                 max_step = max(max_step, float(np.degrees(steps.max())))
 
+    down = evaluate_down(solver, n_down, rng, opt, n_latency=min(n_latency, 100)) if n_down else {}
+
     figures = {
         "robot": kin.robot_name,
         "tip_link": kin.tip_link,
@@ -139,6 +213,7 @@ def evaluate(
         "success_rate_1mm": float(within_1mm.mean()),
         "raw_error_mm_median": float(np.median(res.raw_error_m) * 1e3),
         "raw_best_mode_error_mm_median": raw_best,
+        "raw_true_pitch_error_mm_median": raw_true_pitch,
         "error_mm_median": float(np.median(err_mm)),
         "error_mm_p99": float(np.percentile(err_mm, 99)),
         "error_mm_max": float(err_mm.max()),
@@ -152,6 +227,7 @@ def evaluate(
         "fallback_targets": int(res.stats.get("fallback_targets", 0)),
         "n_targets": n,
         "n_outside": n_out,
+        **down,
     }
     log.info("evaluation: %s", figures)
     return figures

@@ -356,6 +356,22 @@ class Kinematics:
         p, _, _, _ = self.fk_jacobian(flat, with_jacobian=False)
         return p.reshape(*q.shape[:-1], 3)
 
+    def tool_pitch(
+        self,
+        q: np.ndarray,
+        axis: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 1.0),
+        direction: tuple[float, float, float] | np.ndarray = (0.0, 0.0, -1.0),
+    ) -> np.ndarray:
+        """Tool pitch [rad], shape (B,): the angle between the tool axis and ``direction``.
+
+        ``q`` (B, n) chain joints; ``axis`` the tool axis in the tip frame (the syringe: +z);
+        ``direction`` in the base frame (default straight down, so 0 = syringe vertical).
+        """
+        _, rot = self.fk_pose(q)
+        a = rot @ np.asarray(axis, dtype=float)
+        cosang = a @ np.asarray(direction, dtype=float)
+        return np.arccos(np.clip(cosang, -1.0, 1.0))
+
     def fk_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tip position (B, 3) [m] and rotation (B, 3, 3) of chain joints ``q`` (B, n)."""
         p, rot, _, _ = self.fk_jacobian(np.atleast_2d(q), with_jacobian=False)

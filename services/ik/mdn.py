@@ -1,6 +1,8 @@
 """The paper's mixture density network: tip position -> a mixture of K Gaussians over the joints.
 
-Inputs are tip positions normalised by the training set's mean and standard deviation; outputs are
+Inputs are tip positions (the paper), or tip positions plus the tool pitch (the angle of the tool
+axis from straight down, ``condition="pitch"``), normalised by the training set's mean and
+standard deviation; outputs are
 joints normalised to [-1, 1] by the joint limits. A forward pass gives, per sample, mixture
 weights (softmax), means and softplus standard deviations; the loss is the negative log-likelihood
 of the true joints under the mixture, computed with log-sum-exp so it never overflows.
@@ -28,7 +30,8 @@ MIN_STD = 1e-4
 class Normaliser:
     """Affine maps between SI units and the network's normalised units.
 
-    ``x_mean``/``x_std`` (3,) for positions [m]; ``q_lower``/``q_upper`` (n,) the joint limits.
+    ``x_mean``/``x_std`` (d,) for the inputs (d = 3: positions [m]; d = 4: positions and the
+    pitch [rad]); ``q_lower``/``q_upper`` (n,) the joint limits.
     """
 
     x_mean: np.ndarray
@@ -37,7 +40,7 @@ class Normaliser:
     q_upper: np.ndarray
 
     def x(self, pos: np.ndarray) -> np.ndarray:
-        """Positions (..., 3) [m] -> normalised network inputs (..., 3)."""
+        """Inputs (..., d) (positions [m], pitch [rad]) -> normalised network inputs (..., d)."""
         return (pos - self.x_mean) / self.x_std
 
     def q(self, joints: np.ndarray) -> np.ndarray:
@@ -65,7 +68,7 @@ class MDN(nn.Module):
         n_joints: output dimension n.
         k: number of Gaussians K.
         hidden, layers: width and depth of the trunk.
-        in_dim: input dimension (3: a position).
+        in_dim: input dimension (3: a position; 4: a position and the tool pitch).
     """
 
     def __init__(
@@ -87,7 +90,7 @@ class MDN(nn.Module):
         """Mixture parameters.
 
         Args:
-            x: normalised positions, shape (B, in_dim).
+            x: normalised inputs, shape (B, in_dim).
 
         Returns:
             log_pi (B, K) log mixture weights; mu (B, K, n) means; sigma (B, K, n) std (> 0),
@@ -137,6 +140,7 @@ class NumpyMDN:
     def __init__(self, model: MDN, norm: Normaliser):
         self.k = model.k
         self.n = model.n_joints
+        self.in_dim = model.in_dim
         self.norm = norm
         self.weights = [
             (
@@ -147,17 +151,32 @@ class NumpyMDN:
             if isinstance(m, nn.Linear)
         ]
 
-    def __call__(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    @property
+    def conditioned(self) -> bool:
+        """True when the network also takes the tool pitch as input (in_dim 4)."""
+        return self.in_dim == 4
+
+    def __call__(
+        self, pos: np.ndarray, pitch: np.ndarray | float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Mixture weights and means in joint units.
 
         Args:
             pos: target positions [m], shape (B, 3).
+            pitch: tool pitch [rad], shape (B,) or a scalar; required when :attr:`conditioned`,
+                ignored otherwise.
 
         Returns:
             pi (B, K) weights summing to 1; mu (B, K, n) mode means clipped to the joint limits
             [rad or m].
         """
-        h = self.norm.x(np.asarray(pos, dtype=float))
+        x = np.asarray(pos, dtype=float)
+        if self.conditioned:
+            if pitch is None:
+                raise ValueError("this MDN is conditioned on the tool pitch: pass pitch")
+            pc = np.broadcast_to(np.asarray(pitch, dtype=float), (x.shape[0],))
+            x = np.concatenate([x, pc[:, None]], axis=1)
+        h = self.norm.x(x)
         for w, b in self.weights[:-1]:
             h = _silu(h @ w + b)
         w, b = self.weights[-1]
@@ -169,7 +188,10 @@ class NumpyMDN:
         mu = self.norm.q_inv(np.clip(out[:, k : k + k * n].reshape(-1, k, n), -1.0, 1.0))
         return pi, mu
 
-    def predict(self, pos: np.ndarray) -> np.ndarray:
-        """The paper's prediction: the mean of the heaviest mode, shape (B, n)."""
-        pi, mu = self(pos)
+    def predict(self, pos: np.ndarray, pitch: np.ndarray | float | None = None) -> np.ndarray:
+        """The paper's prediction: the mean of the heaviest mode, shape (B, n).
+
+        ``pos`` (B, 3) [m]; ``pitch`` (B,) or scalar [rad] for a conditioned network.
+        """
+        pi, mu = self(pos, pitch)
         return mu[np.arange(mu.shape[0]), pi.argmax(axis=1)]

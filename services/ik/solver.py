@@ -1,13 +1,15 @@
 """Checked IK: the MDN proposes, FK verifies, damped least squares refines within the limits.
 
-For each target the solver takes every mode of the mixture (and, when given, the arm's current
-joints as one more start), refines all of them at once with a batched Levenberg-Marquardt
-damped-least-squares loop that clamps every step to the joint limits, and checks each result by
-forward kinematics. A result counts only when its FK position lies within ``tolerance_m`` of the
-target (and, with the approach constraint, its tool axis within ``approach_tolerance_rad`` of
-straight down). If no mode makes it, nearest neighbours from the training set and random
-configurations get one more try; a target still not reached is reported as not ok, and the service
-answers it as ``unreachable`` — never a guess.
+For each target the solver takes every mode of the mixture (for a pitch-conditioned MDN: at the
+pitch the approach constraint asks for, or at a few pitches without one) and, when given, the
+arm's current joints as one more start, refines all of them at once with a batched
+Levenberg-Marquardt damped-least-squares loop that clamps every step to the joint limits, and
+checks each result by forward kinematics. A result counts only when its FK position lies within
+``tolerance_m`` of the target (and, with the approach constraint, its tool axis within
+``approach_tolerance_rad`` of straight down). If no mode makes it, nearest neighbours from the
+training set and random configurations get one more try (and, with the approach constraint, a
+lighter axis weight); a target still not reached is reported as not ok, and the service answers
+it as ``unreachable`` — never a guess.
 
 Among valid results the one closest to ``near`` wins (so consecutive points of a path never flip
 the elbow); without ``near``, the heaviest valid mode (the paper's preference).
@@ -32,6 +34,11 @@ log = logging.getLogger(__name__)
 
 #: Targets refined at once; larger batches are solved in chunks of this size.
 CHUNK = 2048
+
+#: Pitches a pitch-conditioned MDN is queried at when the request fixes none.
+N_PITCHES = 4
+#: How far [rad] beyond the training pitches a requested pitch may go before it is clipped.
+PITCH_MARGIN = 0.1
 
 #: ``mode`` value of a result that started from the ``near`` joints.
 SEED_NEAR = -1
@@ -75,7 +82,8 @@ class SolveResult:
         ok: (B,) within tolerance (and approach) and within limits.
         mode: (B,) winning mixture component, or SEED_NEAR / SEED_FALLBACK.
         mode_weight: (B,) mixture weight of that component (0 for other starts).
-        raw_joints: (B, n) the paper's prediction (mean of the heaviest mode).
+        raw_joints: (B, n) the MDN's raw prediction, no refinement (the mean of the heaviest
+            mode; for a pitch-conditioned MDN see :meth:`IKSolver._propose`).
         raw_error_m: (B,) FK error of the raw prediction [m].
         approach_error_rad: (B,) angle of the tool axis to the wanted direction, or None.
     """
@@ -97,8 +105,8 @@ class IKSolver:
 
     Args:
         kin: the chain.
-        net: a callable ``pos (B, 3) -> (pi (B, K), mu (B, K, n))`` (a :class:`NumpyMDN`), or None
-            to start from random configurations only (no learned model).
+        net: a callable ``(pos (B, 3)[, pitch (B,)]) -> (pi (B, K), mu (B, K, n))`` (a
+            :class:`NumpyMDN`), or None to start from random configurations only (no model).
         seeds: optional (joints (M, n), positions (M, 3)) training pairs for the fallback.
         metrics: the model's recorded metrics (for ``ik/info``).
     """
@@ -192,15 +200,14 @@ class IKSolver:
         b, n = x.shape[0], self.kin.n
 
         if self.net is not None:
-            pi, mu = self.net(x)
+            pi, mu, raw, raw_err = self._propose(x, opt, near)
         else:
             k0 = 8
             pi = np.full((b, k0), 1.0 / k0)
             mu = self.kin.sample(b * k0, self._rng).reshape(b, k0, n)
+            raw = mu[np.arange(b), np.argmax(pi, axis=1)]
+            raw_err = np.linalg.norm(self.kin.fk(raw) - x, axis=1)
         k = pi.shape[1]
-        order = np.argsort(-pi, axis=1)
-        raw = mu[np.arange(b), order[:, 0]]
-        raw_err = np.linalg.norm(self.kin.fk(raw) - x, axis=1)
 
         starts = [mu]
         modes = [np.broadcast_to(np.arange(k), (b, k))]
@@ -232,6 +239,24 @@ class IKSolver:
             for key in res:
                 res[key][failed[better]] = res2[key][better]
             stats["fallback_targets"] = int(failed.size)
+
+        failed = np.flatnonzero(~res["ok"])
+        if opt.approach and failed.size:
+            # The approach residual pulls the tool axis to exactly the wanted direction; where
+            # that is impossible (the edge of the down-reachable workspace) the compromise can
+            # miss the position while the axis is well within its tolerance. A lighter approach
+            # weight from the best attempt trades axis for position; the same checks decide.
+            for scale in (0.1, 0.01):
+                q_fb = res["q"][failed][:, None, :]
+                cand3 = self._refine(x[failed], q_fb, opt, max_iter=100, aw_scale=scale)
+                res3 = self._choose(
+                    cand3, res["mode"][failed][:, None], res["w"][failed][:, None], near, opt
+                )
+                for key in res:
+                    res[key][failed[res3["ok"]]] = res3[key][res3["ok"]]
+                failed = np.flatnonzero(~res["ok"])
+                if not failed.size:
+                    break
 
         ok = res["ok"] & self.kin.within_limits(res["q"])
         stats["solve_ms"] = (time.perf_counter() - t0) * 1e3
@@ -265,6 +290,86 @@ class IKSolver:
         return _concat(parts)
 
     # ------------------------------------------------------------------------------ internals
+
+    @property
+    def conditioned(self) -> bool:
+        """True when the MDN takes the tool pitch as a fourth input (``condition="pitch"``)."""
+        return bool(getattr(self.net, "conditioned", False))
+
+    @property
+    def pitch_axis(self) -> np.ndarray:
+        """The tool axis (tip frame) whose angle from straight down the MDN was trained on."""
+        return np.asarray(self.recipe.get("pitch_axis", (0.0, 0.0, 1.0)), dtype=float)
+
+    @property
+    def pitch_grid(self) -> np.ndarray:
+        """Pitches [rad] (P,) queried when the request fixes none: quantiles of the data's."""
+        if not hasattr(self, "_pitch_grid"):
+            q = self._seed_q if self._seed_q is not None else self.kin.sample(4096, self._rng)
+            pitch = self.kin.tool_pitch(q, self.pitch_axis, (0.0, 0.0, -1.0))
+            self._pitch_grid = np.quantile(pitch, (np.arange(N_PITCHES) + 0.5) / N_PITCHES)
+            self._pitch_range = (float(pitch.min()), float(pitch.max()))
+        return self._pitch_grid
+
+    @property
+    def pitch_range(self) -> tuple[float, float]:
+        """Smallest and largest pitch [rad] of the training pairs the solver holds."""
+        self.pitch_grid  # noqa: B018 (computes both)
+        return self._pitch_range
+
+    def requested_pitch(self, opt: SolveOptions) -> float | None:
+        """The pitch [rad] an approach constraint asks for, or None (no usable constraint)."""
+        if not opt.approach or not np.allclose(opt.approach_axis, self.pitch_axis):
+            return None
+        d = np.asarray(opt.approach_direction, dtype=float)
+        want = float(np.arccos(np.clip(-d[2] / np.linalg.norm(d), -1.0, 1.0)))
+        # Never ask the network far outside what it saw (an arm whose tool cannot point that
+        # way): the nearest pitch it knows still gives in-distribution starts; checks decide.
+        lo, hi = self.pitch_range
+        return float(np.clip(want, lo - PITCH_MARGIN, hi + PITCH_MARGIN))
+
+    def _propose(
+        self, x: np.ndarray, opt: SolveOptions, near: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The MDN's modes as starts, and its raw answer (no refinement).
+
+        Returns pi (B, K') weights, mu (B, K', n) means, raw (B, n), raw_err (B,) [m]. A
+        position-only MDN (the paper): its K modes, raw = the heaviest mode's mean. A
+        pitch-conditioned MDN: with an approach constraint, the K modes at the requested pitch
+        (raw = the heaviest); otherwise the modes at each pitch of :attr:`pitch_grid` (plus the
+        pitch of ``near``), K' = K x P, weights divided by P, and raw = the heaviest mode at
+        ``near``'s pitch, or without ``near`` the heaviest mode of the pitch whose mean lands
+        closest (one FK per pitch, no iteration).
+        """
+        b = x.shape[0]
+        rows = np.arange(b)
+        if not self.conditioned:
+            pi, mu = self.net(x)
+            raw = mu[rows, np.argmax(pi, axis=1)]
+            return pi, mu, raw, np.linalg.norm(self.kin.fk(raw) - x, axis=1)
+        want = self.requested_pitch(opt)
+        if want is not None:
+            pi, mu = self.net(x, want)
+            raw = mu[rows, np.argmax(pi, axis=1)]
+            return pi, mu, raw, np.linalg.norm(self.kin.fk(raw) - x, axis=1)
+        pitches = list(self.pitch_grid)
+        if near is not None:
+            pitches.append(float(self.kin.tool_pitch(near[None], self.pitch_axis)[0]))
+        p = len(pitches)
+        # One network pass over all (target, pitch) pairs: (P*B, 4) inputs.
+        pi_all, mu_all = self.net(np.tile(x, (p, 1)), np.repeat(pitches, b))
+        k, n = pi_all.shape[1], mu_all.shape[2]
+        pi_all = pi_all.reshape(p, b, k)
+        mu_all = mu_all.reshape(p, b, k, n)
+        heavy = np.argmax(pi_all, axis=2)  # (P, B)
+        cand = mu_all[np.arange(p)[:, None], rows[None, :], heavy]  # (P, B, n)
+        cand_err = np.linalg.norm(self.kin.fk(cand) - x[None], axis=2)  # (P, B)
+        pick = np.full(b, p - 1) if near is not None else np.argmin(cand_err, axis=0)
+        raw = cand[pick, rows]
+        raw_err = cand_err[pick, rows]
+        pi = pi_all.transpose(1, 0, 2).reshape(b, p * k) / p
+        mu = mu_all.transpose(1, 0, 2, 3).reshape(b, p * k, n)
+        return pi, mu, raw, raw_err
 
     def _check_targets(self, targets: Any) -> np.ndarray:
         try:
@@ -304,7 +409,7 @@ class IKSolver:
         return np.concatenate(parts, axis=1)
 
     def _residual(
-        self, x: np.ndarray, q: np.ndarray, opt: SolveOptions
+        self, x: np.ndarray, q: np.ndarray, opt: SolveOptions, aw_scale: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Residual r (M, m), Jacobian (M, m, n), tip p (M, 3), position and angle errors (M,)."""
         p, rot, jp, jw = self.kin.fk_jacobian(q)
@@ -316,7 +421,7 @@ class IKSolver:
         a = rot @ np.asarray(opt.approach_axis, dtype=float)
         d = np.asarray(opt.approach_direction, dtype=float)
         ang = np.arccos(np.clip(a @ d, -1.0, 1.0))
-        w = self._approach_weight
+        w = self._approach_weight * aw_scale
         ja = cross(jw.transpose(0, 2, 1), a[:, None, :]).transpose(0, 2, 1)
         return (
             np.concatenate([r, w * (d - a)], axis=1),
@@ -336,7 +441,12 @@ class IKSolver:
         return self._aw
 
     def _refine(
-        self, x: np.ndarray, q0: np.ndarray, opt: SolveOptions, max_iter: int | None = None
+        self,
+        x: np.ndarray,
+        q0: np.ndarray,
+        opt: SolveOptions,
+        max_iter: int | None = None,
+        aw_scale: float = 1.0,
     ) -> dict[str, Any]:
         """Levenberg-Marquardt DLS from starts ``q0`` (B, S, n) towards targets ``x`` (B, 3)."""
         b, s, n = q0.shape
@@ -344,7 +454,7 @@ class IKSolver:
         q = q0.reshape(b * s, n).copy()
         conv_pos = min(1e-6, 0.01 * opt.tolerance_m)
         conv_ang = 0.25 * opt.approach_tolerance_rad
-        r, jac, p, err, ang = self._residual(xs, q, opt)
+        r, jac, p, err, ang = self._residual(xs, q, opt, aw_scale)
         cost = np.einsum("ij,ij->i", r, r)
         lam = np.full(b * s, 1e-3)
         active = np.arange(b * s)
@@ -377,7 +487,7 @@ class IKSolver:
             scale = np.max(np.abs(dq) / self._max_step, axis=1)
             dq = dq / np.maximum(scale, 1.0)[:, None]
             q_new = np.clip(qa + dq, self.kin.lower, self.kin.upper)
-            r2, j2, p2, e2, a2 = self._residual(xs[active], q_new, opt)
+            r2, j2, p2, e2, a2 = self._residual(xs[active], q_new, opt, aw_scale)
             c2 = np.einsum("ij,ij->i", r2, r2)
             better = c2 < cost[active]
             idx = active[better]

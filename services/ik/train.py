@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -28,19 +29,68 @@ N_SEEDS = 4096
 
 @dataclass
 class Recipe:
-    """Training hyper-parameters; the defaults are the paper's recipe."""
+    """Training hyper-parameters (the default recipe; :func:`paper_recipe` gives the paper's).
 
+    The paper's network (K = 5 Gaussians, 3 x 128 SiLU, NLL, Adam from lr 1e-2, step decay) with
+    three changes that bring the raw prediction of the redundant reference arm below 1 mm:
+
+    - ``condition="pitch"`` feeds the tool pitch (angle of ``pitch_axis`` in the tip frame from
+      straight down, from FK of each sampled configuration) as a fourth input. One point and one
+      pitch leave a few discrete configurations instead of a curve, so a mode's mean lies on a
+      solution, not between them. ``condition="position"`` is the paper's input.
+    - 30,000 samples (the dataset is cheap: FK of uniform joints) in batches of 512.
+    - 500 epochs with lr x 0.6 every 50 (ends at 6e-5 instead of the paper's 3.5e-3, which is
+      too coarse for sub-millimetre means); 29k optimiser steps against the paper's 39k.
+    """
+
+    condition: str = "pitch"
+    pitch_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     k: int = 5
     hidden: int = 128
     layers: int = 3
     lr: float = 1e-2
-    lr_decay: float = 0.9
-    lr_decay_every: int = 100
-    epochs: int = 1000
-    batch_size: int = 256
-    n_samples: int = 10_000
+    lr_decay: float = 0.6
+    lr_decay_every: int = 50
+    epochs: int = 500
+    batch_size: int = 512
+    n_samples: int = 30_000
     grad_clip: float = 10.0
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
+        self.pitch_axis = tuple(float(v) for v in self.pitch_axis)  # type: ignore[assignment]
+
+
+#: Network inputs: the tip position alone (the paper), or the position and the tool pitch.
+CONDITIONS = ("position", "pitch")
+#: Straight down in the base frame: the reference of the tool pitch.
+DOWN = (0.0, 0.0, -1.0)
+
+
+#: The paper's recipe: position input, 10,000 pairs, batch 256, 1000 epochs, lr x 0.9 every 100.
+PAPER = {
+    "condition": "position", "lr_decay": 0.9, "lr_decay_every": 100, "epochs": 1000,
+    "batch_size": 256, "n_samples": 10_000,
+}
+
+
+def paper_recipe(**overrides: Any) -> Recipe:
+    """The paper's recipe exactly (:data:`PAPER`), with optional field overrides."""
+    return Recipe(**{**PAPER, **overrides})
+
+
+#: Named recipes of ``colonypick ik train --recipe``.
+RECIPES: dict[str, Callable[..., Recipe]] = {"default": Recipe, "paper": paper_recipe}
+
+
+def training_inputs(kin: Kinematics, dataset: IKDataset, recipe: Recipe) -> np.ndarray:
+    """Network inputs in SI units, shape (N, 3) positions [m] or (N, 4) with the pitch [rad]."""
+    if recipe.condition == "position":
+        return dataset.positions
+    pitch = kin.tool_pitch(dataset.joints, recipe.pitch_axis, DOWN)
+    return np.concatenate([dataset.positions, pitch[:, None]], axis=1)
 
 
 def train_mdn(
@@ -81,15 +131,18 @@ def train_mdn(
     dataset.check_matches(kin)
 
     torch.manual_seed(recipe.seed)
+    inputs = training_inputs(kin, dataset, recipe)
     norm = Normaliser(
-        x_mean=dataset.positions.mean(axis=0),
-        x_std=np.maximum(dataset.positions.std(axis=0), 1e-6),
+        x_mean=inputs.mean(axis=0),
+        x_std=np.maximum(inputs.std(axis=0), 1e-6),
         q_lower=kin.lower.copy(),
         q_upper=kin.upper.copy(),
     )
-    x = torch.as_tensor(norm.x(dataset.positions), dtype=torch.float32, device=device)
+    x = torch.as_tensor(norm.x(inputs), dtype=torch.float32, device=device)
     y = torch.as_tensor(norm.q(dataset.joints), dtype=torch.float32, device=device)
-    model = MDN(kin.n, k=recipe.k, hidden=recipe.hidden, layers=recipe.layers).to(device)
+    model = MDN(
+        kin.n, k=recipe.k, hidden=recipe.hidden, layers=recipe.layers, in_dim=inputs.shape[1]
+    ).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=recipe.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, recipe.lr_decay_every, gamma=recipe.lr_decay)
     n = x.shape[0]
@@ -121,7 +174,9 @@ def train_mdn(
     q_eval = kin.sample(n_eval, rng)
     p_eval = kin.fk(q_eval)
     net = NumpyMDN(model, norm)
-    err_mm = np.linalg.norm(kin.fk(net.predict(p_eval)) - p_eval, axis=1) * 1e3
+    # For a pitch-conditioned net: the pitch of the configuration that generated each target.
+    pitch_eval = kin.tool_pitch(q_eval, recipe.pitch_axis, DOWN) if net.conditioned else None
+    err_mm = np.linalg.norm(kin.fk(net.predict(p_eval, pitch_eval)) - p_eval, axis=1) * 1e3
     metrics = {
         "train_wall_s": round(train_s, 2),
         "final_nll": losses[-1],

@@ -10,7 +10,7 @@ import torch
 
 from services.ik.kinematics import Kinematics
 from services.ik.solver import IKSolver
-from services.ik.train import Recipe, train_mdn
+from services.ik.train import Recipe, paper_recipe, train_mdn
 
 ROBOTS = Path(__file__).resolve().parents[2] / "robots"
 
@@ -22,7 +22,11 @@ ARMS = {
     "iiwa": ("kuka_iiwa.urdf", "lbr_iiwa_link_7", 7),
 }
 
-TINY = Recipe(epochs=30, n_samples=3000, lr_decay_every=10, seed=0)
+TINY = Recipe(
+    epochs=30, n_samples=3000, batch_size=256, lr_decay=0.9, lr_decay_every=10, seed=0
+)
+#: The same with the paper's position-only input.
+TINY_PAPER = paper_recipe(epochs=30, n_samples=3000, lr_decay_every=10, seed=0)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -46,12 +50,20 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             kinematics(name), d, TINY, progress=False, plots=(name == "reference"), n_eval=100
         )
         out[name] = d
+    d = tmp_path_factory.mktemp("ik_reference_paper")
+    train_mdn(kinematics("reference"), d, TINY_PAPER, progress=False, plots=False, n_eval=100)
+    out["reference_paper"] = d
     return out
 
 
 @pytest.fixture(scope="session")
 def ref_solver(tiny_models: dict[str, Path]) -> IKSolver:
     return IKSolver.load(tiny_models["reference"])
+
+
+@pytest.fixture(scope="session")
+def ref_paper_solver(tiny_models: dict[str, Path]) -> IKSolver:
+    return IKSolver.load(tiny_models["reference_paper"])
 
 
 @pytest.fixture

@@ -93,9 +93,33 @@ def test_trained_model_folder(tiny_models: dict[str, Path]) -> None:
     assert metrics["raw_error_mm_median"] > 0 and metrics["train_wall_s"] > 0
 
 
-def test_default_recipe_is_the_papers() -> None:
-    from services.ik.train import Recipe
+def test_paper_recipe_is_the_papers_and_the_default_adds_the_pitch() -> None:
+    from services.ik.train import RECIPES, Recipe, paper_recipe
 
-    r = Recipe()
-    assert (r.k, r.hidden, r.layers, r.lr, r.lr_decay, r.lr_decay_every, r.epochs, r.batch_size,
-            r.n_samples) == (5, 128, 3, 1e-2, 0.9, 100, 1000, 256, 10_000)
+    r = paper_recipe()
+    assert (r.condition, r.k, r.hidden, r.layers, r.lr, r.lr_decay, r.lr_decay_every, r.epochs,
+            r.batch_size, r.n_samples) == ("position", 5, 128, 3, 1e-2, 0.9, 100, 1000, 256, 10_000)
+    d = Recipe()
+    assert (d.condition, d.k, d.hidden, d.layers, d.lr) == ("pitch", 5, 128, 3, 1e-2)
+    assert paper_recipe(epochs=7).epochs == 7
+    assert RECIPES["paper"]() == paper_recipe() and RECIPES["default"]() == Recipe()
+    with pytest.raises(ValueError):
+        Recipe(condition="orientation")
+
+
+def test_pitch_conditioned_and_paper_networks(tiny_models: dict[str, Path]) -> None:
+    from services.ik.solver import IKSolver
+
+    cond = IKSolver.load(tiny_models["reference"])
+    paper = IKSolver.load(tiny_models["reference_paper"])
+    assert cond.conditioned and cond.net.in_dim == 4 and len(cond.net.norm.x_mean) == 4
+    assert not paper.conditioned and paper.net.in_dim == 3
+    x = cond.kin.fk(cond.kin.sample(5, np.random.default_rng(0)))
+    with pytest.raises(ValueError, match="pitch"):
+        cond.net(x)
+    # The pitch input changes the answer (it is really used) ...
+    _, mu0 = cond.net(x, 0.0)
+    _, mu1 = cond.net(x, 1.0)
+    assert np.abs(mu0 - mu1).max() > 1e-3
+    # ... and a scalar pitch means the same pitch for every target.
+    np.testing.assert_allclose(cond.net(x, np.zeros(5))[1], mu0)

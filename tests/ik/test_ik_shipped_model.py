@@ -23,7 +23,10 @@ def test_it_was_trained_on_robots_reference_arm_with_the_default_recipe(shipped:
     assert shipped.kin.urdf_sha256 == urdf_sha256((ROBOTS / "reference_arm.urdf").read_text())
     assert shipped.kin.tip_link == "syringe_tip"
     assert shipped.recipe == {**Recipe().__dict__}
-    assert shipped.metrics["raw_error_mm_median"] < 10
+    assert shipped.conditioned
+    # The aim: the raw MDN prediction below the paper's ~1 mm (eval.json, fresh targets).
+    assert shipped.metrics["raw_error_mm_median"] < 1.0
+    assert shipped.metrics["down_raw_error_mm_median"] < 1.0
 
 
 def test_it_solves_the_source_dish_with_the_syringe_down(shipped: IKSolver) -> None:

@@ -54,12 +54,74 @@ def test_joint_limits_hold_even_for_targets_at_the_edge(ref_solver: IKSolver) ->
     assert res.ok.mean() >= 0.99
 
 
-def test_raw_prediction_is_the_heaviest_mode(ref_solver: IKSolver) -> None:
-    x = ref_solver.kin.fk(ref_solver.kin.sample(5, np.random.default_rng(0)))
-    res = ref_solver.solve(x)
-    np.testing.assert_allclose(res.raw_joints, ref_solver.net.predict(x))
-    raw_err = np.linalg.norm(ref_solver.kin.fk(res.raw_joints) - x, axis=1)
+def test_paper_raw_prediction_is_the_heaviest_mode(ref_paper_solver: IKSolver) -> None:
+    s = ref_paper_solver
+    x = s.kin.fk(s.kin.sample(5, np.random.default_rng(0)))
+    res = s.solve(x)
+    np.testing.assert_allclose(res.raw_joints, s.net.predict(x))
+    raw_err = np.linalg.norm(s.kin.fk(res.raw_joints) - x, axis=1)
     np.testing.assert_allclose(res.raw_error_m, raw_err)
+    assert res.ok.all()
+
+
+def test_pitch_conditioned_raw_prediction(ref_solver: IKSolver) -> None:
+    """Syringe down: the heaviest mode at pitch 0; free: the best pitch of the grid, by FK."""
+    s = ref_solver
+    kin = s.kin
+    x = kin.fk(kin.sample(6, np.random.default_rng(0)))
+    down = s.solve(x, SolveOptions(approach=True, fallback=False))
+    np.testing.assert_allclose(down.raw_joints, s.net.predict(x, 0.0))
+    free = s.solve(x)
+    per_pitch = np.stack([s.net.predict(x, p) for p in s.pitch_grid])  # (P, B, n)
+    err = np.linalg.norm(kin.fk(per_pitch) - x, axis=2)
+    np.testing.assert_allclose(free.raw_error_m, err.min(axis=0))
+    np.testing.assert_allclose(free.raw_joints, per_pitch[err.argmin(axis=0), np.arange(6)])
+    # With `near`, the raw answer is the heaviest mode at the pitch of `near`.
+    near = kin.sample(1, np.random.default_rng(1))[0]
+    r = s.solve(x, SolveOptions(near=near))
+    np.testing.assert_allclose(
+        r.raw_joints, s.net.predict(x, float(kin.tool_pitch(near[None])[0]))
+    )
+    # An approach axis other than the one the pitch was trained on falls back to the grid.
+    other = SolveOptions(approach=True, approach_axis=(1.0, 0.0, 0.0))
+    assert s.requested_pitch(other) is None
+    assert s.requested_pitch(SolveOptions(approach=True)) == pytest.approx(0.0)
+    # A pitch the arm never showed in training is clipped to near the ones it did.
+    lo, hi = s.pitch_range
+    assert 0.0 <= lo < 0.05 and hi > 1.0
+    s._pitch_range = (0.5, 1.0)
+    try:
+        assert s.requested_pitch(SolveOptions(approach=True)) == pytest.approx(0.4)
+    finally:
+        s._pitch_range = (lo, hi)
+
+
+def test_tool_pitch_is_the_solvers_approach_angle(ref_solver: IKSolver) -> None:
+    kin = ref_solver.kin
+    x = kin.fk(kin.sample(50, np.random.default_rng(3)))
+    res = ref_solver.solve(x, SolveOptions(approach=True, approach_tolerance_rad=0.5))
+    assert res.approach_error_rad is not None and res.ok.any()
+    np.testing.assert_allclose(
+        kin.tool_pitch(res.joints[res.ok]), res.approach_error_rad[res.ok], atol=1e-9
+    )
+    # The angle to the tool axis itself is 0, to its opposite pi.
+    _, rot = kin.fk_pose(res.joints[:1])
+    a = rot[0, :, 2]
+    assert kin.tool_pitch(res.joints[:1], (0, 0, 1), a)[0] == pytest.approx(0.0, abs=1e-6)
+    assert kin.tool_pitch(res.joints[:1], (0, 0, 1), -a)[0] == pytest.approx(np.pi, abs=1e-6)
+
+
+def test_down_targets_are_reachable_with_the_syringe_down(ref_paper_solver: IKSolver) -> None:
+    from services.ik.evaluate import down_targets, evaluate_down
+
+    rng = np.random.default_rng(9)
+    x = down_targets(ref_paper_solver, 40, rng, 0.035)
+    assert x.shape == (40, 3)
+    res = ref_paper_solver.solve(x, SolveOptions(approach=True))
+    assert res.ok.all()
+    figs = evaluate_down(ref_paper_solver, 30, rng, n_latency=3)
+    assert figs["down_n_targets"] == 30 and figs["down_success_rate_0_1mm"] == 1.0
+    assert figs["down_raw_error_mm_median"] > 0
 
 
 def test_dish_is_reachable_with_the_syringe_straight_down(ref_solver: IKSolver) -> None:
