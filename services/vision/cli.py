@@ -122,7 +122,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             crop=None if args.crop == 0 else (args.crop, args.crop), base=args.base,
             depth=args.depth, val_fraction=args.val_fraction, seed=args.seed,
             device=args.device, threads=args.threads, max_minutes=args.max_minutes,
-            zoom=args.zoom, pos_weight=args.pos_weight,
+            zoom=args.zoom, ink=args.ink, gap=args.gap, pos_weight=args.pos_weight,
+            loader_workers=args.loader_workers,
             init=Path(args.init) if args.init else None,
             extra_meta={"command": "colonypick vision " + " ".join(sys.argv[2:])
                         if len(sys.argv) > 2 else "train"},
@@ -240,6 +241,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--augment", type=int, default=16, help="expansion factor of augmentation")
     p.add_argument("--zoom", type=float, default=0.0,
                    help="fraction of augmented copies that zoom in x1.5-3 (close-up photos)")
+    p.add_argument("--ink", type=float, default=0.0,
+                   help="fraction of augmented copies with pen writing drawn on the background "
+                   "(hard negatives)")
+    p.add_argument("--gap", action="store_true",
+                   help="cut touching colonies apart in the training masks (2 px separation "
+                   "borders; needs instance labels or box labels)")
+    p.add_argument("--loader-workers", type=int, default=0,
+                   help="processes preparing augmented batches (0 = in the training process)")
     p.add_argument("--input-size", type=_size, default=(320, 240), help="model input WxH")
     p.add_argument("--crop", type=int, default=192, help="training crop side [px]; 0 = whole")
     p.add_argument("--base", type=int, default=8, help="U-Net channels at full scale")

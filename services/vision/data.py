@@ -77,27 +77,55 @@ def read_yolo_boxes(path: Path, w: int, h: int) -> np.ndarray:
     return np.asarray(rows, np.float64).reshape(-1, 4)
 
 
-def boxes_to_mask(boxes: np.ndarray, shape: tuple[int, int], shrink: float = 0.85) -> np.ndarray:
+def boxes_to_mask(boxes: np.ndarray, shape: tuple[int, int], shrink: float = 0.85,
+                  gap: bool = False) -> np.ndarray:
     """Mask (H, W) uint8 {0,1} with an ellipse inscribed in each box (cx, cy, bw, bh) [px].
 
     The ellipse axes are `shrink` times the box: box labels are drawn loosely around colonies.
+    gap: cut touching ellipses apart (see :func:`separate`).
     """
-    m = np.zeros(shape, np.uint8)
-    for cx, cy, bw, bh in boxes:
+    m = np.zeros(shape, np.int32 if gap else np.uint8)
+    for i, (cx, cy, bw, bh) in enumerate(boxes):
         axes = (max(1, round(bw * shrink / 2)), max(1, round(bh * shrink / 2)))
-        cv2.ellipse(m, (round(cx), round(cy)), axes, 0, 0, 360, 1, -1)
-    return m
+        cv2.ellipse(m, (round(cx), round(cy)), axes, 0, 0, 360, i + 1 if gap else 1, -1)
+    return separate(m) if gap else m
 
 
-def load_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
-    """Read a pair: RGB uint8 (H, W, 3) and mask uint8 {0, 1} (H, W) of the same size."""
+def separate(labels: np.ndarray) -> np.ndarray:
+    """Binary mask (H, W) uint8 {0,1} of instance labels (H, W) with touching instances cut apart.
+
+    Every colony pixel with a differently labelled colony among its 8 neighbours is cleared, so
+    colonies that touch are separated by a 2 px gap (the U-Net paper's separation borders): the
+    network then learns to draw the contact, and connected components become colonies.
+    """
+    lf = labels.astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    big = np.float32(max(1, int(labels.max())) + 1)
+    lmax = cv2.dilate(lf, k)
+    lmin = cv2.erode(np.where(labels > 0, lf, big), k)
+    inner = (labels > 0) & (lmax <= lf) & (lmin >= lf)
+    return inner.astype(np.uint8)
+
+
+def load_pair(pair: Pair, gap: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Read a pair: RGB uint8 (H, W, 3) and mask uint8 {0, 1} (H, W) of the same size.
+
+    gap: touching colonies cut apart (see :func:`separate`): box ellipses, and PNG masks that
+    have a 16-bit instance label image of the same name in a sibling `instances/` folder (the
+    synthetic sets); other masks are read as they are.
+    """
     bgr = cv2.imread(str(pair.image), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"cannot read image {pair.image}")
     img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     h, w = img.shape[:2]
     if pair.kind == "yolo":
-        return img, boxes_to_mask(read_yolo_boxes(pair.mask, w, h), (h, w))
+        return img, boxes_to_mask(read_yolo_boxes(pair.mask, w, h), (h, w), gap=gap)
+    inst_path = pair.mask.parent.parent / "instances" / pair.mask.name
+    if gap and inst_path.is_file():
+        inst = cv2.imread(str(inst_path), cv2.IMREAD_UNCHANGED)
+        if inst is not None and inst.shape[:2] == (h, w) and inst.ndim == 2:
+            return img, separate(inst.astype(np.int32))
     m = cv2.imread(str(pair.mask), cv2.IMREAD_GRAYSCALE)
     if m is None:
         raise ValueError(f"cannot read mask {pair.mask}")
@@ -229,6 +257,52 @@ def zoom(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
     return img, (m >= 0.5).astype(np.uint8)
 
 
+INK_COLOURS = ((20, 20, 26), (26, 38, 115), (128, 20, 26), (26, 77, 38), (60, 60, 60))
+INK_LETTERS = "abcdefghijklmnopqrstuvwxyzABCDEFGHKLMNPRSTE0123456789-/.:#"
+
+
+def ink(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator, words: int = 0
+        ) -> tuple[np.ndarray, np.ndarray]:
+    """Pen writing drawn over the background of a pair: hard negatives (never colony).
+
+    Lids and plate bottoms carry marker labels; their letter loops and dots are colony-sized,
+    compact blobs. 1-3 (or `words`) random words in a script, plain or simplex Hershey font,
+    0.015-0.07 of the image height tall, strokes 1-4 px, a dark ink colour at 60-95 % opacity,
+    mostly near the middle of the frame, at any angle, plus sometimes a few dots. Colony pixels
+    (the mask grown by 1 px) are left untouched so the mask stays true. Same (H, W) out.
+    """
+    h, w = mask.shape
+    layer = np.zeros((h, w), np.uint8)
+    fonts = (cv2.FONT_HERSHEY_SCRIPT_SIMPLEX, cv2.FONT_HERSHEY_SCRIPT_COMPLEX,
+             cv2.FONT_HERSHEY_PLAIN, cv2.FONT_HERSHEY_SIMPLEX)
+    for _ in range(words or int(rng.integers(1, 4))):
+        n = int(rng.integers(2, 9))
+        word = "".join(INK_LETTERS[int(i)] for i in rng.integers(0, len(INK_LETTERS), n))
+        font = fonts[int(rng.integers(0, len(fonts)))]
+        scale = float(rng.uniform(0.015, 0.07)) * h / 22.0
+        thick = int(rng.integers(1, 5))
+        (tw, th), base = cv2.getTextSize(word, font, scale, thick)
+        patch = np.zeros((th + base + 2 * thick + 2, tw + 2 * thick + 2), np.uint8)
+        cv2.putText(patch, word, (thick, th + thick), font, scale, 255, thick, cv2.LINE_AA)
+        cx = float(np.clip(rng.normal(w / 2, w / 4), 0, w))  # mostly over the plate
+        cy = float(np.clip(rng.normal(h / 2, h / 4), 0, h))
+        mat = cv2.getRotationMatrix2D((patch.shape[1] / 2, patch.shape[0] / 2),
+                                      float(rng.uniform(0, 360)), 1.0)
+        mat[0, 2] += cx - patch.shape[1] / 2
+        mat[1, 2] += cy - patch.shape[0] / 2
+        np.maximum(layer, cv2.warpAffine(patch, mat, (w, h), flags=cv2.INTER_LINEAR), out=layer)
+    for _ in range(int(rng.integers(0, 4))):  # dots and short dashes
+        p0 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        cv2.circle(layer, p0, int(rng.integers(1, 5)), 255, -1, cv2.LINE_AA)
+    keep = cv2.dilate(mask, np.ones((3, 3), np.uint8)) > 0
+    a = layer.astype(np.float32) / 255.0 * float(rng.uniform(0.6, 0.95))
+    a[keep] = 0
+    colour = np.asarray(INK_COLOURS[int(rng.integers(0, len(INK_COLOURS)))], np.float32)
+    colour = np.clip(colour * rng.uniform(0.7, 1.3), 0, 255)
+    out = img.astype(np.float32) * (1 - a[..., None]) + colour * a[..., None]
+    return np.ascontiguousarray(np.clip(out + 0.5, 0, 255).astype(np.uint8)), mask
+
+
 def fit_pair(img: np.ndarray, mask: np.ndarray, max_wh: tuple[int, int]
              ) -> tuple[np.ndarray, np.ndarray]:
     """Scale a pair to fit inside `max_wh` keeping the aspect ratio (the inference rule)."""
@@ -253,11 +327,15 @@ class SegDataset:
     a seed fixed per (pair, copy, epoch) so a run is reproducible. A `zoom_fraction` of the
     augmented copies of mask-labelled images first zoom in x1.5-3 (see :func:`zoom`). A random
     crop of `crop` (w, h) is taken when given (pad by reflection when the image is smaller).
+    An `ink_fraction` of the augmented copies (any kind) get pen writing drawn on their
+    background first (see :func:`ink`). `gap`: touching colonies cut apart in the targets
+    (see :func:`load_pair`).
     """
 
     def __init__(self, pairs: Sequence[Pair], input_wh: tuple[int, int], factor: int = 16,
                  crop: tuple[int, int] | None = None, seed: int = 0, augment_copies: bool = True,
-                 zoom_fraction: float = 0.0) -> None:
+                 zoom_fraction: float = 0.0, ink_fraction: float = 0.0, gap: bool = False
+                 ) -> None:
         self.pairs = list(pairs)
         self.input_wh = input_wh
         self.factor = max(1, factor)
@@ -266,14 +344,21 @@ class SegDataset:
         self.epoch = 0
         self.augment_copies = augment_copies
         self.zoom_fraction = zoom_fraction
+        self.ink_fraction = ink_fraction
+        self.gap = gap
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
         return len(self.pairs) * self.factor
 
+    def preload(self) -> None:
+        """Decode and scale every pair now (before forking loader workers)."""
+        for k in range(len(self.pairs)):
+            self._load(k)
+
     def _load(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         if k not in self._cache:
-            img, mask = load_pair(self.pairs[k])
+            img, mask = load_pair(self.pairs[k], self.gap)
             self._cache[k] = fit_pair(img, mask, self.input_wh)
         return self._cache[k]
 
@@ -287,6 +372,8 @@ class SegDataset:
             # zoom only whole-plate renders (PNG masks); box tiles are close-ups already
             if self.pairs[k].kind == "png" and rng.random() < self.zoom_fraction:
                 img, mask = zoom(img, mask, rng)
+            if self.ink_fraction > 0 and rng.random() < self.ink_fraction:
+                img, mask = ink(img, mask, rng)
             img, mask = augment(img, mask, rng)
         if self.crop is not None:
             img, mask = _random_crop(img, mask, self.crop, rng)

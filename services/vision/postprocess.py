@@ -56,11 +56,14 @@ class PostConfig:
     threshold: float = 0.5
     strategy: str = "inscribed"
     min_detect_area_px: float = 4.0  # below this a blob is noise, not a colony
+    min_score: float = 0.0  # mean probability a blob needs to be a colony at all
     min_area_px: float = 12.0
     max_area_px: float | None = None
     min_circularity: float = 0.55
     isolation_px: float = 6.0
-    split_min_radius_px: float = 2.5  # touching colonies are split only above this size
+    split_min_radius_px: float = 1.0  # touching colonies are split only above this size
+    # two cores are one colony when the mask between them stays this deep (of the shallower)
+    split_ridge: float = 0.85
     edge_margin_px: float = 2.0
 
 
@@ -129,13 +132,13 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     return DishRegion(u=cx / s, v=cy / s, radius_px=0.98 * r / s)
 
 
-def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float = 0.0
-                    ) -> np.ndarray:
+def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float = 0.0,
+                    ridge: float = 0.7) -> np.ndarray:
     """Instance labels (H, W) int32 from a binary mask (H, W) uint8 {0,1}, touching discs split.
 
     Markers are the local maxima of the distance transform (colony cores at least
     `min_radius_px` deep and at least 0.3 of the deepest point of their blob). Two markers are
-    one colony when the straight line between them stays deep (>= 0.7 of the shallower core):
+    one colony when the straight line between them stays deep (>= `ridge` of the shallower core):
     that is a lobe, not a neck. Each pixel of a blob with several colonies goes to the core
     with the smallest distance / core depth, which for touching discs cuts through the point
     where they touch. Blobs smaller than `min_area_px` are dropped (specks).
@@ -152,7 +155,7 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
             continue
         blob = cc[y:y + h, x:x + w] == i
         sub = labels[y:y + h, x:x + w]
-        cores = _cores(dist[y:y + h, x:x + w] * blob, blob, int(area), min_radius_px)
+        cores = _cores(dist[y:y + h, x:x + w] * blob, blob, int(area), min_radius_px, ridge)
         if len(cores) <= 1:
             sub[blob] = next_label
             next_label += 1
@@ -165,11 +168,11 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     return labels
 
 
-def _cores(d: np.ndarray, blob: np.ndarray, area: int, min_radius_px: float
+def _cores(d: np.ndarray, blob: np.ndarray, area: int, min_radius_px: float, ridge: float = 0.7
            ) -> list[tuple[float, float, float]]:
     """Colony cores (x, y, depth) of one blob crop; d is its distance transform (H, W)."""
     dmax = float(d.max())
-    if dmax < 2 * min_radius_px or area < 30:
+    if dmax < 2 * min_radius_px or area < 4.8 * min_radius_px**2:  # 30 px^2 at 2.5 px
         return []
     k = max(3, 2 * int(min_radius_px) + 1)
     peaks = (d >= cv2.dilate(d, np.ones((k, k), np.uint8))) & (d >= max(min_radius_px, 0.3 * dmax))
@@ -194,8 +197,7 @@ def _cores(d: np.ndarray, blob: np.ndarray, area: int, min_radius_px: float
             t = np.linspace(0, 1, steps)
             ry = np.round(ya + t * (yb - ya)).astype(int)
             rx = np.round(xa + t * (xb - xa)).astype(int)
-            ridge = d[ry, rx]
-            if float(ridge.min()) >= 0.7 * min(da, db):
+            if float(d[ry, rx].min()) >= ridge * min(da, db):
                 parent[root(a)] = root(b)
     groups: dict[int, tuple[float, float, float]] = {}
     for a, c in enumerate(cores):
@@ -235,14 +237,19 @@ def postprocess(prob: np.ndarray, image_rgb: np.ndarray, cfg: PostConfig,
     mask = (prob >= cfg.threshold).astype(np.uint8)
     if dish is not None:
         mask &= dish.mask(mask.shape)
-    labels = _split_touching(mask, cfg.split_min_radius_px, cfg.min_detect_area_px)
+    labels = _split_touching(mask, cfg.split_min_radius_px, cfg.min_detect_area_px,
+                             cfg.split_ridge)
     n = int(labels.max())
     if n == 0:
         return PostResult(labels=labels, colonies=[])
     area = np.bincount(labels.ravel(), minlength=n + 1).astype(np.float64)
     keep = area >= cfg.min_detect_area_px
+    if cfg.min_score > 0:  # blobs the model is unsure of as a whole are not colonies
+        mean_p = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n + 1) / np.maximum(
+            area, 1.0)
+        keep &= mean_p >= cfg.min_score
     keep[0] = False
-    if not keep[1:].all():  # split pieces under the detection floor: drop, renumber
+    if not keep[1:].all():  # split pieces under the floors: drop, renumber
         remap = np.zeros(n + 1, np.int32)
         remap[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
         labels = remap[labels]

@@ -40,6 +40,8 @@ class TrainConfig:
     init: Path | None = None  # warm start from this checkpoint (same architecture)
     augment_factor: int = 16
     zoom: float = 0.0  # fraction of augmented copies that zoom in x1.5-3
+    gap: bool = False  # cut touching colonies apart in the targets (separation borders)
+    ink: float = 0.0  # fraction of augmented copies with pen writing drawn on the background
     input_size: tuple[int, int] = (320, 240)
     crop: tuple[int, int] | None = (192, 192)
     base: int = 8
@@ -47,6 +49,7 @@ class TrainConfig:
     val_fraction: float = 0.2
     seed: int = 0
     device: str = "auto"
+    loader_workers: int = 0  # processes preparing augmented batches (0 = this one)
     threads: int = 1  # one thread: on a shared CPU, 2+ threads were 20x slower per step
     # a time budget: the one-cycle schedule then follows the elapsed fraction of it (so the
     # learning rate anneals within the budget whatever the machine's speed) and training stops
@@ -111,13 +114,15 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if not train_pairs or not val_pairs:
         raise ValueError("need at least one training and one validation image")
     ds = SegDataset(train_pairs, cfg.input_size, cfg.augment_factor, cfg.crop, cfg.seed,
-                    zoom_fraction=cfg.zoom)
-    val_ds = SegDataset(val_pairs, cfg.input_size, 1, None, cfg.seed)
+                    zoom_fraction=cfg.zoom, ink_fraction=cfg.ink, gap=cfg.gap)
+    val_ds = SegDataset(val_pairs, cfg.input_size, 1, None, cfg.seed, gap=cfg.gap)
     gen = torch.Generator().manual_seed(cfg.seed)
+    if cfg.loader_workers > 0:
+        ds.preload()  # the forked workers share the decoded images
     loader: DataLoader[Any] = DataLoader(
         ds,  # type: ignore[arg-type]  # a map-style dataset: __len__ and __getitem__
         batch_size=cfg.batch_size, shuffle=True, generator=gen, collate_fn=_collate,
-        drop_last=len(ds) > cfg.batch_size,
+        drop_last=len(ds) > cfg.batch_size, num_workers=cfg.loader_workers,
     )
     model = create_model(cfg.model_name, base=cfg.base, depth=cfg.depth).to(device)
     if cfg.init is not None:

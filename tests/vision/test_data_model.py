@@ -17,10 +17,12 @@ from services.vision.data import (
     augment,
     boxes_to_mask,
     import_labelme,
+    ink,
     labelme_to_mask,
     load_pair,
     mask_folder_pairs,
     read_yolo_boxes,
+    separate,
     split,
     yolo_pairs,
 )
@@ -87,6 +89,31 @@ def test_yolo_boxes_should_become_ellipses() -> None:
     assert m[50, 59] == 1 and m[50, 61] == 0 and m[54, 50] == 1 and m[56, 50] == 0
 
 
+def test_gap_should_cut_touching_colonies_apart(tmp_path: Path) -> None:
+    inst = np.zeros((60, 90), np.int32)
+    cv2.circle(inst, (25, 30), 12, 1, -1)
+    cv2.circle(inst, (46, 30), 10, 2, -1)  # drawn over the first: they touch
+    cv2.circle(inst, (78, 30), 6, 3, -1)  # alone
+    m = separate(inst)
+    assert cv2.connectedComponents((inst > 0).astype(np.uint8))[0] == 3
+    assert cv2.connectedComponents(m, connectivity=8)[0] == 4  # background + 3
+    alone = np.zeros_like(m)
+    cv2.circle(alone, (78, 30), 6, 1, -1)
+    assert np.array_equal(m[:, 70:], alone[:, 70:])  # a lone colony keeps its whole mask
+    # a synthetic set's instances are used when asked; box ellipses are cut too
+    for sub in ("images", "masks", "instances"):
+        (tmp_path / sub).mkdir()
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), np.zeros((60, 90, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "masks" / "a.png"), ((inst > 0) * 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "instances" / "a.png"), inst.astype(np.uint16))
+    pair = mask_folder_pairs(tmp_path / "images", tmp_path / "masks")[0]
+    assert np.array_equal(load_pair(pair)[1], (inst > 0).astype(np.uint8))
+    assert np.array_equal(load_pair(pair, gap=True)[1], m)
+    boxes = np.array([[25, 30, 28, 28], [46, 30, 24, 24]], np.float64)
+    assert cv2.connectedComponents(boxes_to_mask(boxes, (60, 90)))[0] == 2
+    assert cv2.connectedComponents(boxes_to_mask(boxes, (60, 90), gap=True))[0] == 3
+
+
 def test_split_should_be_seeded_disjoint_and_80_20() -> None:
     tr, va = split(50, 0.2, seed=7)
     assert len(va) == 10 and len(tr) == 40 and not set(tr) & set(va)
@@ -113,6 +140,26 @@ def test_augment_should_keep_mask_aligned_with_image() -> None:
             outer = cv2.dilate(m, np.ones((9, 9), np.uint8)) == 0
             if inner.any() and outer.any():
                 assert a[inner].mean() > a[outer].mean() + 40
+
+
+def test_ink_should_write_on_the_background_only_and_keep_the_mask() -> None:
+    img = np.full((240, 320, 3), (200, 170, 110), np.uint8)
+    mask = np.zeros((240, 320), np.uint8)
+    cv2.circle(mask, (160, 120), 30, 1, -1)
+    img[mask > 0] = (250, 250, 240)
+    changed_any = False
+    for seed in range(6):
+        a, m = ink(img, mask, np.random.default_rng(seed), words=3)
+        assert a.shape == img.shape and a.dtype == np.uint8
+        assert np.array_equal(m, mask)
+        assert np.array_equal(a[mask > 0], img[mask > 0])  # colony pixels untouched
+        changed = np.abs(a.astype(int) - img.astype(int)).sum(axis=2) > 30
+        assert not changed[mask > 0].any()
+        # ink is darker than the agar it covers
+        if changed.any():
+            changed_any = True
+            assert a[changed].mean() < img[changed].mean() - 30
+    assert changed_any
 
 
 def test_dataset_expands_x16_with_the_original_first(tmp_path: Path) -> None:

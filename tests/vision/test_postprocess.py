@@ -71,6 +71,27 @@ def test_it_should_not_split_an_elongated_single_colony() -> None:
     assert len(_run(m)) == 1
 
 
+def test_unsure_blobs_should_be_dropped_below_min_score() -> None:
+    prob = np.zeros((60, 120), np.float32)
+    cv2.circle(prob, (30, 30), 8, 0.95, -1)  # sure
+    cv2.circle(prob, (80, 30), 8, 0.6, -1)  # above the mask threshold, but unsure
+    img = np.full((60, 120, 3), 120, np.uint8)
+    assert len(postprocess(prob, img, PostConfig()).colonies) == 2
+    res = postprocess(prob, img, PostConfig(min_score=0.8))
+    assert len(res.colonies) == 1 and res.colonies[0].centroid[0] == pytest.approx(30, abs=1)
+    assert res.labels.max() == 1 and (res.labels[:, 60:] == 0).all()
+
+
+def test_a_higher_split_ridge_should_split_overlapping_discs() -> None:
+    m = np.zeros((60, 80), np.uint8)
+    cv2.circle(m, (30, 30), 10, 1, -1)
+    cv2.circle(m, (43, 30), 10, 1, -1)  # centres 1.3 radii apart: a deep neck
+    assert len(_run(m, split_min_radius_px=2.5, split_ridge=0.7)) == 1
+    cols = _run(m, split_min_radius_px=2.5, split_ridge=0.95)
+    assert len(cols) == 2
+    assert sorted(round(c.centroid[0]) for c in cols) == pytest.approx([28, 45], abs=2)
+
+
 def test_inscribed_pick_should_stay_inside_a_non_convex_colony() -> None:
     m = np.zeros((80, 80), np.uint8)
     cv2.circle(m, (40, 40), 25, 1, -1)
