@@ -215,11 +215,7 @@ def load(args: argparse.Namespace) -> CameraConfig:
 
 def main(args: argparse.Namespace) -> int:
     """Entry of `colonypick serve camera`; returns the exit code."""
-    try:
-        cfg = load(args)
-    except ConfigError as exc:
-        logger.error("%s", exc)
-        return 2
+    cfg = load(args)
 
     def setup(svc: Service) -> None:
         setup_camera(svc, cfg)

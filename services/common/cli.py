@@ -264,7 +264,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    return int(module.main(args))
+    from services.common.config import ConfigError
+
+    try:
+        return int(module.main(args))
+    except ConfigError as exc:  # every service's config errors end the same way
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 def build_parser() -> argparse.ArgumentParser:

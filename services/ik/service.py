@@ -280,14 +280,10 @@ def _velocities(text: str) -> dict[str, float]:
 def main(args: argparse.Namespace) -> int:
     """Entry of ``colonypick serve ik`` (args: config, connect, listen, station, mode)."""
     from services.common.cli import bus_overrides
-    from services.common.config import ConfigError, load_config
+    from services.common.config import load_config
     from services.common.service import Service, run_service
 
-    try:
-        cfg = load_config(IKConfig, getattr(args, "config", None), "ik", bus_overrides(args))
-    except ConfigError as exc:
-        log.error("%s", exc)
-        return 2
+    cfg = load_config(IKConfig, getattr(args, "config", None), "ik", bus_overrides(args))
 
     def setup(svc: Service) -> None:
         handlers = IKHandlers.from_config(cfg)

@@ -453,14 +453,7 @@ class Journal:
         """
         now = time.time()
         with self._tx() as db:
-            r = db.execute(
-                "SELECT outcome, slot FROM picks WHERE run_id=? AND colony_id=?",
-                (run_id, colony_id),
-            ).fetchone()
-            if r is None:
-                raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
-            if r["outcome"] is not None:
-                raise JournalError(f"colony {colony_id} is already finished ({r['outcome']})")
+            r = _open_pick(db, run_id, colony_id, "outcome, slot")
             slot = r["slot"]
             if slot is None:
                 used = {
@@ -499,14 +492,7 @@ class Journal:
         `phase_time` is (phase name, seconds) and adds to that phase's time.
         """
         with self._tx() as db:
-            r = db.execute(
-                "SELECT phase, outcome, phase_times FROM picks WHERE run_id=? AND colony_id=?",
-                (run_id, colony_id),
-            ).fetchone()
-            if r is None:
-                raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
-            if r["outcome"] is not None:
-                raise JournalError(f"colony {colony_id} is already finished ({r['outcome']})")
+            r = _open_pick(db, run_id, colony_id, "phase, outcome, phase_times")
             sets: list[str] = []
             vals: list[Any] = []
             if phase is not None:
@@ -548,14 +534,7 @@ class Journal:
         if outcome not in PICK_OUTCOMES:
             raise JournalError(f"unknown outcome {outcome!r}")
         with self._tx() as db:
-            r = db.execute(
-                "SELECT outcome, phase FROM picks WHERE run_id=? AND colony_id=?",
-                (run_id, colony_id),
-            ).fetchone()
-            if r is None:
-                raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
-            if r["outcome"] is not None:
-                raise JournalError(f"colony {colony_id} is already finished ({r['outcome']})")
+            r = _open_pick(db, run_id, colony_id, "outcome, phase")
             if outcome == "picked" and r["phase"] != "sampled":
                 raise JournalError(f"colony {colony_id} cannot be picked from phase {r['phase']}")
             phase = "done" if outcome == "picked" else r["phase"]
@@ -641,3 +620,15 @@ class Journal:
         if path is not None:
             Path(path).write_text(text)
         return text
+
+
+def _open_pick(db: sqlite3.Connection, run_id: str, colony_id: int, cols: str) -> sqlite3.Row:
+    """The row (`cols`, which must include `outcome`) of an unfinished pick, or JournalError."""
+    r = db.execute(
+        f"SELECT {cols} FROM picks WHERE run_id=? AND colony_id=?", (run_id, colony_id)
+    ).fetchone()
+    if r is None:
+        raise JournalError(f"colony {colony_id} is not planned in run {run_id!r}")
+    if r["outcome"] is not None:
+        raise JournalError(f"colony {colony_id} is already finished ({r['outcome']})")
+    return r

@@ -13,7 +13,7 @@ from typing import Any
 from schemas.common import Empty
 from schemas.orchestrator import ControlRequest, Event, RunRequest
 from services.common import bus
-from services.common.config import ConfigError, load_config
+from services.common.config import load_config
 from services.common.service import Service, run_service
 from services.orchestrator.config import OrchestratorConfig
 from services.orchestrator.journal import Journal
@@ -62,11 +62,7 @@ def load(args: argparse.Namespace) -> OrchestratorConfig:
 
 def main(args: argparse.Namespace) -> int:
     """Entry of `colonypick serve orchestrator`; returns the exit code."""
-    try:
-        cfg = load(args)
-    except ConfigError as exc:
-        logger.error("%s", exc)
-        return 2
+    cfg = load(args)
 
     def setup(svc: Service) -> None:
         setup_orchestrator(svc, cfg)

@@ -155,15 +155,11 @@ def setup(svc: Any, cfg: VisionConfig) -> VisionHandler:
 def main(args: argparse.Namespace) -> int:
     """Entry of `colonypick serve vision`."""
     from services.common.cli import bus_overrides
-    from services.common.config import ConfigError, load_config
+    from services.common.config import load_config
     from services.common.service import run_service
 
-    try:
-        cfg = load_config(VisionConfig, getattr(args, "config", None), "vision",
-                          bus_overrides(args))
-    except ConfigError as exc:
-        logger.error("%s", exc)
-        return 2
+    cfg = load_config(VisionConfig, getattr(args, "config", None), "vision", bus_overrides(args))
+
     def _setup(svc: Any) -> None:
         setup(svc, cfg)
 

@@ -130,3 +130,11 @@ def test_schemas_export_every_model_as_valid_json_schema(tmp_path):
         jsonschema.Draft202012Validator.check_schema(schema)
     endpoints = json.loads((tmp_path / "endpoints.json").read_text())
     assert endpoints["ik/solve"] == {"request": "SolveRequest", "reply": "SolveReply"}
+
+
+def test_serve_with_a_bad_config_exits_2_naming_the_field(tmp_path):
+    bad = tmp_path / "station.yaml"
+    bad.write_text("camera:\n  backnd: sim\n")
+    r = run_cli("serve", "camera", "--config", str(bad))
+    assert r.returncode == 2
+    assert "backnd" in r.stderr
