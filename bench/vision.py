@@ -1,15 +1,18 @@
 """Vision figures: service latency per 640x480 frame, synthetic accuracy, real tile detection.
 
-1. Latency, end to end inside the service: the `vision/segment` handler (decode of the PNG/JPEG
-   bytes, dish search, network, post-processing, reply model) on held-out 640x480 synthetic
-   frames, median and p95 over `--n` calls after a warm-up; for each backend asked.
+1. Latency, end to end inside the service: the `vision/segment` handler (decode of the
+   encoded bytes, dish search, network, post-processing, reply model) on held-out 640x480
+   synthetic frames encoded as the camera service sends them by default (JPEG, quality 92;
+   `--encoding png` for lossless frames), median and p95 over `--n` calls after a warm-up; for
+   each backend and thread count asked.
 2. Held-out synthetic test set (rendered with a seed the training never used): pixel IoU, Dice,
    colony precision/recall/F1 (pick point inside the ground-truth instance; ground-truth colonies
    under 12 px^2 are don't-care).
 3. Real tiles (colony_v1i_yolov8 valid and test, 100x100, YOLO boxes): detection recall and
    precision (pick point inside the box grown by 1 px, one-to-one), dish search off.
 
-    .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--json]
+    .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--encoding jpeg|png]
+                                     [--skip-accuracy] [--json]
 """
 
 from __future__ import annotations
@@ -61,6 +64,17 @@ def latency(weights: Path | None, backend: str, threads: int, frames: list[bytes
     }
 
 
+def encode_frame(path: Path, encoding: str) -> bytes:
+    """The bytes of an image file as the camera would send them: PNG as is, or JPEG q92."""
+    if encoding == "png":
+        return path.read_bytes()
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", cv2.imread(str(path)), [cv2.IMWRITE_JPEG_QUALITY, 92])
+    assert ok
+    return bytes(buf)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
@@ -70,6 +84,8 @@ def main() -> int:
     ap.add_argument("--n", type=int, default=50, help="latency calls")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--backends", nargs="+", default=["onnx", "torch"])
+    ap.add_argument("--encoding", choices=["jpeg", "png"], default="jpeg",
+                    help="how the latency frames are encoded (the camera's default: jpeg)")
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -88,8 +104,8 @@ def main() -> int:
         from services.vision.synth import generate
 
         generate(synth, args.n_test, 2)
-    frames = [p.read_bytes() for p in sorted((synth / "images").iterdir())[:20]]
-    out: dict[str, Any] = {"latency": []}
+    frames = [encode_frame(p, args.encoding) for p in sorted((synth / "images").iterdir())[:20]]
+    out: dict[str, Any] = {"latency": [], "encoding": args.encoding}
     lat: list[dict[str, Any]] = out["latency"]
     for backend in args.backends:
         for th in args.threads:

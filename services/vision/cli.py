@@ -120,7 +120,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
             dice_weight=args.dice_weight, augment_factor=args.augment, input_size=args.input_size,
             crop=None if args.crop == 0 else (args.crop, args.crop), base=args.base,
-            depth=args.depth, val_fraction=args.val_fraction, seed=args.seed,
+            depth=args.depth, s2d=args.s2d, max_channels=args.max_channels, focus=args.focus,
+            val_fraction=args.val_fraction, seed=args.seed,
             device=args.device, threads=args.threads, max_minutes=args.max_minutes,
             zoom=args.zoom, ink=args.ink, gap=args.gap, pos_weight=args.pos_weight,
             loader_workers=args.loader_workers,
@@ -249,10 +250,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "borders; needs instance labels or box labels)")
     p.add_argument("--loader-workers", type=int, default=0,
                    help="processes preparing augmented batches (0 = in the training process)")
-    p.add_argument("--input-size", type=_size, default=(320, 240), help="model input WxH")
-    p.add_argument("--crop", type=int, default=192, help="training crop side [px]; 0 = whole")
-    p.add_argument("--base", type=int, default=8, help="U-Net channels at full scale")
+    p.add_argument("--input-size", type=_size, default=(480, 360), help="model input WxH")
+    p.add_argument("--crop", type=int, default=160, help="training crop side [px]; 0 = whole")
+    p.add_argument("--base", type=int, default=16, help="U-Net channels at the top level")
     p.add_argument("--depth", type=int, default=4, help="U-Net poolings")
+    p.add_argument("--s2d", type=int, default=2, help="space-to-depth factor: the U-Net runs at "
+                   "1/S of the input resolution on SxS pixel blocks (2: faster and wider)")
+    p.add_argument("--max-channels", type=int, default=64,
+                   help="channel cap of the deeper levels (0: base * 2**level)")
+    p.add_argument("--focus", type=float, default=0.5,
+                   help="share of augmented crops centred on a colony pixel")
     p.add_argument("--val-fraction", type=float, default=0.2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda")

@@ -217,15 +217,30 @@ def augment(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator
                          borderMode=cv2.BORDER_REFLECT_101)
     mask = cv2.warpAffine(np.ascontiguousarray(mask), mat, (w, h), flags=cv2.INTER_NEAREST,
                           borderMode=cv2.BORDER_REFLECT_101)
-    f: np.ndarray = img.astype(np.float32) / 255.0
-    # colour: hue rotation and saturation in HSV, then contrast/brightness/gamma and a cast
-    hsv = cv2.cvtColor(f, cv2.COLOR_RGB2HSV)
-    hsv[..., 0] = (hsv[..., 0] + rng.uniform(-25, 25)) % 360.0
-    hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(0.6, 1.4), 0, 1)
-    f = np.asarray(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), np.float32)
-    f = (f - 0.5) * rng.uniform(0.7, 1.3) + 0.5 + rng.uniform(-0.12, 0.12)
-    f = f * rng.uniform(0.9, 1.1, size=3).astype(np.float32)
-    f = np.clip(f, 0, 1) ** rng.uniform(0.75, 1.33)
+    return colour_jitter(img, rng), np.ascontiguousarray(mask)
+
+
+def colour_jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The photometric half of :func:`augment` on an RGB uint8 image (H, W, 3).
+
+    Hue rotation and saturation in HSV, contrast/brightness/gamma and a colour cast, sometimes
+    a Gaussian blur, sensor noise and JPEG re-encoding.
+    """
+    # hue rotation and saturation in HSV (8-bit: hue in 2-degree steps)
+    hsv = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2HSV)
+    hue_lut = ((np.arange(256) + round(rng.uniform(-25, 25) / 2)) % 180).astype(np.uint8)
+    sat_lut = np.clip(np.arange(256) * rng.uniform(0.6, 1.4), 0, 255).astype(np.uint8)
+    hsv[..., 0] = hue_lut[hsv[..., 0]]
+    hsv[..., 1] = sat_lut[hsv[..., 1]]
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    # contrast, brightness, a colour cast and gamma: one lookup table per channel
+    x = np.arange(256, dtype=np.float32) / 255.0
+    x = (x - 0.5) * rng.uniform(0.7, 1.3) + 0.5 + rng.uniform(-0.12, 0.12)
+    cast = rng.uniform(0.9, 1.1, size=3)
+    gamma = rng.uniform(0.75, 1.33)
+    lut = np.stack([np.clip(x * c, 0, 1) ** gamma for c in cast], axis=1)  # (256, 3)
+    lut8 = (lut * 255 + 0.5).astype(np.uint8).reshape(256, 1, 3)
+    f: np.ndarray = cv2.LUT(rgb, lut8).astype(np.float32) / 255.0
     if rng.random() < 0.4:
         sigma = float(rng.uniform(0.3, 1.5))
         f = cv2.GaussianBlur(f, (0, 0), sigma)
@@ -236,7 +251,7 @@ def augment(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator
         ok, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 90))])
         if ok:
             out = np.asarray(cv2.imdecode(enc, cv2.IMREAD_UNCHANGED), np.uint8)
-    return np.ascontiguousarray(out), np.ascontiguousarray(mask)
+    return np.ascontiguousarray(out)
 
 
 def zoom(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator,
@@ -261,8 +276,8 @@ INK_COLOURS = ((20, 20, 26), (26, 38, 115), (128, 20, 26), (26, 77, 38), (60, 60
 INK_LETTERS = "abcdefghijklmnopqrstuvwxyzABCDEFGHKLMNPRSTE0123456789-/.:#"
 
 
-def ink(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator, words: int = 0
-        ) -> tuple[np.ndarray, np.ndarray]:
+def ink(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator, words: int = 0,
+        ref_height: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pen writing drawn over the background of a pair: hard negatives (never colony).
 
     Lids and plate bottoms carry marker labels; their letter loops and dots are colony-sized,
@@ -270,8 +285,11 @@ def ink(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator, words: int 
     0.015-0.07 of the image height tall, strokes 1-4 px, a dark ink colour at 60-95 % opacity,
     mostly near the middle of the frame, at any angle, plus sometimes a few dots. Colony pixels
     (the mask grown by 1 px) are left untouched so the mask stays true. Same (H, W) out.
+    `ref_height`: the height [px] the letter sizes refer to, when `img` is a crop of a larger
+    view (default: the image's own height).
     """
     h, w = mask.shape
+    ref_h = float(ref_height or h)
     layer = np.zeros((h, w), np.uint8)
     fonts = (cv2.FONT_HERSHEY_SCRIPT_SIMPLEX, cv2.FONT_HERSHEY_SCRIPT_COMPLEX,
              cv2.FONT_HERSHEY_PLAIN, cv2.FONT_HERSHEY_SIMPLEX)
@@ -279,7 +297,7 @@ def ink(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator, words: int 
         n = int(rng.integers(2, 9))
         word = "".join(INK_LETTERS[int(i)] for i in rng.integers(0, len(INK_LETTERS), n))
         font = fonts[int(rng.integers(0, len(fonts)))]
-        scale = float(rng.uniform(0.015, 0.07)) * h / 22.0
+        scale = float(rng.uniform(0.015, 0.07)) * ref_h / 22.0
         thick = int(rng.integers(1, 5))
         (tw, th), base = cv2.getTextSize(word, font, scale, thick)
         patch = np.zeros((th + base + 2 * thick + 2, tw + 2 * thick + 2), np.uint8)
@@ -329,13 +347,15 @@ class SegDataset:
     crop of `crop` (w, h) is taken when given (pad by reflection when the image is smaller).
     An `ink_fraction` of the augmented copies (any kind) get pen writing drawn on their
     background first (see :func:`ink`). `gap`: touching colonies cut apart in the targets
-    (see :func:`load_pair`).
+    (see :func:`load_pair`). With a crop, augmented copies are warped straight into the crop
+    window (see :meth:`_augmented_crop`), a `focus` share of them centred on a colony. Whole
+    images (no crop) are padded to multiples of `pad_multiple` (the model's).
     """
 
     def __init__(self, pairs: Sequence[Pair], input_wh: tuple[int, int], factor: int = 16,
                  crop: tuple[int, int] | None = None, seed: int = 0, augment_copies: bool = True,
-                 zoom_fraction: float = 0.0, ink_fraction: float = 0.0, gap: bool = False
-                 ) -> None:
+                 zoom_fraction: float = 0.0, ink_fraction: float = 0.0, gap: bool = False,
+                 focus: float = 0.5, pad_multiple: int = 16) -> None:
         self.pairs = list(pairs)
         self.input_wh = input_wh
         self.factor = max(1, factor)
@@ -346,7 +366,10 @@ class SegDataset:
         self.zoom_fraction = zoom_fraction
         self.ink_fraction = ink_fraction
         self.gap = gap
+        self.focus = focus
+        self.pad_multiple = pad_multiple
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._fg: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.pairs) * self.factor
@@ -368,26 +391,73 @@ class SegDataset:
         k, copy = divmod(i, self.factor)
         img, mask = self._load(k)
         rng = np.random.default_rng([self.seed, k, copy, self.epoch])
-        if copy and self.augment_copies:
+        augmented = bool(copy and self.augment_copies)
+        if augmented and self.crop is not None:
+            img, mask = self._augmented_crop(k, img, mask, rng)
+        elif augmented:
             # zoom only whole-plate renders (PNG masks); box tiles are close-ups already
             if self.pairs[k].kind == "png" and rng.random() < self.zoom_fraction:
                 img, mask = zoom(img, mask, rng)
             if self.ink_fraction > 0 and rng.random() < self.ink_fraction:
                 img, mask = ink(img, mask, rng)
             img, mask = augment(img, mask, rng)
-        if self.crop is not None:
+        elif self.crop is not None:
             img, mask = _random_crop(img, mask, self.crop, rng)
+        if self.crop is None:
+            img, mask = _pad_to(img, mask, self.pad_multiple)
+        x = np.ascontiguousarray(img.transpose(2, 0, 1), np.float32) * np.float32(1 / 255)
+        y = np.ascontiguousarray(mask[None], np.float32)
+        return torch.from_numpy(x), torch.from_numpy(y)
+
+    def _augmented_crop(self, k: int, img: np.ndarray, mask: np.ndarray,
+                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """An augmented `crop` window of pair `k`, made cheaply.
+
+        The same augmentations as :func:`augment` (and :func:`zoom`, :func:`ink`), with the
+        geometry done by one warp that computes only the crop's pixels and the colour work done
+        on the crop, not on the whole image. A `focus` share of the windows is centred on a
+        random colony pixel, so small colonies (a few % of a plate's pixels) are seen often
+        enough to be learnt.
+        """
+        h, w = mask.shape
+        cw, ch = self.crop  # type: ignore[misc]
+        fg = self._colony_pixels(k, mask)
+        if len(fg) and rng.random() < self.focus:
+            v, u = divmod(int(fg[int(rng.integers(0, len(fg)))]), w)
+            centre = (u + rng.uniform(-0.3, 0.3) * cw, v + rng.uniform(-0.3, 0.3) * ch)
         else:
-            img, mask = _pad16(img, mask)
-        x = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float() / 255.0
-        y = torch.from_numpy(np.ascontiguousarray(mask[None])).float()
-        return x, y
+            centre = (rng.uniform(0, w), rng.uniform(0, h))
+        scale = float(np.exp(rng.uniform(np.log(0.75), np.log(1.33))))
+        z = 1.0
+        if self.pairs[k].kind == "png" and rng.random() < self.zoom_fraction:
+            z = float(rng.uniform(1.5, 3.0))
+        mat = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])),
+                                      float(rng.uniform(0, 360)), scale * z)
+        mat[0, 2] += cw / 2 - centre[0]
+        mat[1, 2] += ch / 2 - centre[1]
+        out = cv2.warpAffine(img, mat, (cw, ch), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_REFLECT_101)
+        m = cv2.warpAffine(mask, mat, (cw, ch), flags=cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_REFLECT_101)
+        if rng.random() < 0.5:
+            out, m = out[:, ::-1], m[:, ::-1]
+        if rng.random() < 0.5:
+            out, m = out[::-1], m[::-1]
+        out, m = np.ascontiguousarray(out), np.ascontiguousarray(m)
+        if self.ink_fraction > 0 and rng.random() < self.ink_fraction:
+            out, m = ink(out, m, rng, ref_height=h * scale * z)
+        return colour_jitter(out, rng), m
+
+    def _colony_pixels(self, k: int, mask: np.ndarray) -> np.ndarray:
+        if k not in self._fg:
+            self._fg[k] = np.flatnonzero(mask.ravel()).astype(np.int32)
+        return self._fg[k]
 
 
-def _pad16(img: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pad a pair at the bottom/right by edge replication to multiples of 16."""
+def _pad_to(img: np.ndarray, mask: np.ndarray, multiple: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pad a pair at the bottom/right by edge replication to multiples of `multiple`."""
     h, w = mask.shape
-    ph, pw = (-h) % 16, (-w) % 16
+    ph, pw = (-h) % multiple, (-w) % multiple
     if ph or pw:
         img = cv2.copyMakeBorder(img, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
         mask = cv2.copyMakeBorder(mask, 0, ph, 0, pw, cv2.BORDER_REPLICATE)

@@ -40,14 +40,18 @@ def fit_size(w: int, h: int, max_wh: tuple[int, int]) -> tuple[int, int, float]:
     return max(1, round(w * s)), max(1, round(h * s)), s
 
 
-def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int]) -> tuple[np.ndarray, int, int]:
-    """(H, W, 3) uint8 RGB -> (1, 3, H', W') float32 in [0, 1], plus the unpadded (w', h')."""
+def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int], multiple: int = PAD_MULTIPLE
+                   ) -> tuple[np.ndarray, int, int]:
+    """(H, W, 3) uint8 RGB -> (1, 3, H', W') float32 in [0, 1], plus the unpadded (w', h').
+
+    H' and W' are padded up to multiples of `multiple` (the model's ``cfg.pad_multiple``).
+    """
     h, w = image_rgb.shape[:2]
     nw, nh, s = fit_size(w, h, max_wh)
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
     small = cv2.resize(image_rgb, (nw, nh), interpolation=interp)
-    ph = (-nh) % PAD_MULTIPLE
-    pw = (-nw) % PAD_MULTIPLE
+    ph = (-nh) % multiple
+    pw = (-nw) % multiple
     if ph or pw:
         small = cv2.copyMakeBorder(small, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
     x = small.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
@@ -109,7 +113,7 @@ class Segmenter:
     def probability(self, image_rgb: np.ndarray) -> np.ndarray:
         """Colony probability (H, W) float32 in [0, 1] for an RGB uint8 image (H, W, 3)."""
         h, w = image_rgb.shape[:2]
-        x, nw, nh = to_model_input(image_rgb, self.input_size)
+        x, nw, nh = to_model_input(image_rgb, self.input_size, self.model.cfg.pad_multiple)
         if self._ort is not None:
             logits = self._ort.run(None, {"image": x})[0][0, 0]
         else:
@@ -163,8 +167,10 @@ def _onnx_session(model: UNet, input_size: tuple[int, int], threads: int) -> Any
     import torch
 
     buf = io.BytesIO()
+    multiple = model.cfg.pad_multiple
+
     def up(v: int) -> int:
-        return v + (-v) % PAD_MULTIPLE
+        return v + (-v) % multiple
 
     x = torch.zeros(1, 3, up(input_size[1]), up(input_size[0]))
     with warnings.catch_warnings():

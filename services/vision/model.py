@@ -6,6 +6,9 @@ Example:
     >>> net = create_model("unet", base=8, depth=3)
     >>> net(torch.zeros(1, 3, 240, 320)).shape
     torch.Size([1, 1, 240, 320])
+    >>> fast = create_model("unet", base=16, depth=4, s2d=2, max_channels=64)
+    >>> fast(torch.zeros(1, 3, 256, 320)).shape, fast.cfg.pad_multiple
+    (torch.Size([1, 1, 256, 320]), 32)
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from torch import nn
 
 logger = logging.getLogger(__name__)
 
-#: Inputs are padded to a multiple of this (2**depth for the deepest supported net).
+#: Inputs of the original architecture (s2d=1, depth <= 4) are padded to a multiple of this;
+#: a model's own multiple is :attr:`UNetConfig.pad_multiple`.
 PAD_MULTIPLE = 16
 
 
@@ -32,6 +36,21 @@ class UNetConfig:
     in_channels: int = 3
     base: int = 8
     depth: int = 3
+    # space-to-depth factor: the image enters as s2d x s2d pixel blocks stacked as channels
+    # (PixelUnshuffle) and the logits leave through PixelShuffle, so the U-Net runs at 1/s2d of
+    # the resolution with no pixel thrown away: 1 is the classic U-Net
+    s2d: int = 1
+    max_channels: int = 0  # cap on the channels of the deeper levels (0: base * 2**level)
+
+    @property
+    def pad_multiple(self) -> int:
+        """Input height and width must be multiples of this."""
+        return self.s2d * 2**self.depth
+
+    def channels(self) -> list[int]:
+        """Channels at each level, full scale first."""
+        c = [self.base * 2**i for i in range(self.depth + 1)]
+        return [min(v, self.max_channels) for v in c] if self.max_channels else c
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -49,26 +68,32 @@ def _block(c_in: int, c_out: int) -> nn.Sequential:
 class UNet(nn.Module):
     """U-Net (Ronneberger et al. 2015) with `depth` poolings and `base` channels at full scale.
 
-    Input (B, 3, H, W) float in [0, 1] (RGB), H and W multiples of 2**depth; output (B, 1, H, W)
-    logits of "colony".
+    Input (B, 3, H, W) float in [0, 1] (RGB), H and W multiples of ``cfg.pad_multiple``; output
+    (B, 1, H, W) logits of "colony". With ``s2d=2`` the network sees 2x2 pixel blocks as 12
+    channels and predicts the 4 logits of each block: half the resolution inside, twice the
+    channels for the same cost, which on a CPU is both faster and more accurate than the
+    full-resolution net of the same budget.
     """
 
     def __init__(self, cfg: UNetConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or UNetConfig()
-        c = [self.cfg.base * 2**i for i in range(self.cfg.depth + 1)]
-        self.stem = _block(self.cfg.in_channels, c[0])
+        c = self.cfg.channels()
+        k = self.cfg.s2d
+        self.stem = _block(self.cfg.in_channels * k * k, c[0])
         self.down = nn.ModuleList(_block(c[i], c[i + 1]) for i in range(self.cfg.depth))
         self.pool = nn.MaxPool2d(2)
         self.up = nn.ModuleList(
             nn.ConvTranspose2d(c[i + 1], c[i], 2, stride=2) for i in reversed(range(self.cfg.depth))
         )
         self.dec = nn.ModuleList(_block(2 * c[i], c[i]) for i in reversed(range(self.cfg.depth)))
-        self.head = nn.Conv2d(c[0], 1, 1)
+        self.head = nn.Conv2d(c[0], k * k, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Logits (B, 1, H, W) for images (B, 3, H, W) in [0, 1]."""
         x = x - 0.5  # centre the input: no separate normalisation step to forget at inference
+        if self.cfg.s2d > 1:
+            x = nn.functional.pixel_unshuffle(x, self.cfg.s2d)
         skips = [self.stem(x)]
         for down in self.down:
             skips.append(down(self.pool(skips[-1])))
@@ -77,6 +102,8 @@ class UNet(nn.Module):
             y = up(y)
             y = dec(torch.cat([y, skips.pop()], dim=1))
         out: torch.Tensor = self.head(y)
+        if self.cfg.s2d > 1:
+            out = nn.functional.pixel_shuffle(out, self.cfg.s2d)
         return out
 
 

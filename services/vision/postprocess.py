@@ -160,12 +160,41 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
             sub[blob] = next_label
             next_label += 1
             continue
-        yy, xx = np.nonzero(blob)
-        score = np.stack([np.hypot(xx - cx, yy - cy) / depth for cx, cy, depth in cores])
-        owner = np.argmin(score, axis=0)
-        sub[yy, xx] = next_label + owner
+        owner = _assign(blob, cores)
+        sub[blob] = next_label + owner[blob]
         next_label += len(cores)
     return labels
+
+
+def _assign(blob: np.ndarray, cores: list[tuple[float, float, float]]) -> np.ndarray:
+    """Index (H, W) int32 of the core owning each pixel of `blob`: least distance / depth.
+
+    Each core only competes within 4 depths of itself (a window, so a lawn of confluent growth
+    with a thousand cores costs a thousand small windows, not a thousand whole-blob maps); the
+    few pixels farther than that from every core go to the least distance / depth over all.
+    """
+    h, w = blob.shape
+    best = np.full((h, w), np.inf)
+    owner = np.full((h, w), -1, np.int32)
+    for j, (cx, cy, depth) in enumerate(cores):
+        r = int(4 * depth) + 2
+        x0, x1 = max(0, int(cx) - r), min(w, int(cx) + r + 1)
+        y0, y1 = max(0, int(cy) - r), min(h, int(cy) + r + 1)
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        sc = np.hypot(xx - cx, yy - cy) / depth
+        win, own = best[y0:y1, x0:x1], owner[y0:y1, x0:x1]
+        better = sc < win
+        win[better] = sc[better]
+        own[better] = j
+    left_y, left_x = np.nonzero(blob & (owner < 0))
+    if len(left_y):
+        lbest = np.full(len(left_y), np.inf)
+        for j, (cx, cy, depth) in enumerate(cores):
+            sc = np.hypot(left_x - cx, left_y - cy) / depth
+            better = sc < lbest
+            lbest[better] = sc[better]
+            owner[left_y[better], left_x[better]] = j
+    return owner
 
 
 def _cores(d: np.ndarray, blob: np.ndarray, area: int, min_radius_px: float, ridge: float = 0.7
@@ -190,15 +219,19 @@ def _cores(d: np.ndarray, blob: np.ndarray, area: int, min_radius_px: float, rid
             a = parent[a]
         return a
 
-    for a in range(len(cores)):
-        for b in range(a + 1, len(cores)):
-            (xa, ya, da), (xb, yb, db) = cores[a], cores[b]
-            steps = max(2, int(math.hypot(xb - xa, yb - ya)) + 1)
-            t = np.linspace(0, 1, steps)
-            ry = np.round(ya + t * (yb - ya)).astype(int)
-            rx = np.round(xa + t * (xb - xa)).astype(int)
-            if float(d[ry, rx].min()) >= ridge * min(da, db):
-                parent[root(a)] = root(b)
+    xyd = np.asarray(cores)
+    apart = np.hypot(xyd[:, None, 0] - xyd[None, :, 0], xyd[:, None, 1] - xyd[None, :, 1])
+    # only neighbours can be lobes of one colony: cores farther apart than 8 depths of the
+    # deeper one are two colonies (and a lawn of a thousand cores needs no million line tests)
+    near = apart <= 8 * np.maximum(xyd[:, None, 2], xyd[None, :, 2])
+    for a, b in zip(*np.nonzero(np.triu(near, 1)), strict=True):
+        (xa, ya, da), (xb, yb, db) = cores[int(a)], cores[int(b)]
+        steps = max(2, int(math.hypot(xb - xa, yb - ya)) + 1)
+        t = np.linspace(0, 1, steps)
+        ry = np.round(ya + t * (yb - ya)).astype(int)
+        rx = np.round(xa + t * (xb - xa)).astype(int)
+        if float(d[ry, rx].min()) >= ridge * min(da, db):
+            parent[root(int(a))] = root(int(b))
     groups: dict[int, tuple[float, float, float]] = {}
     for a, c in enumerate(cores):
         r = root(a)

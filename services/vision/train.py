@@ -42,10 +42,15 @@ class TrainConfig:
     zoom: float = 0.0  # fraction of augmented copies that zoom in x1.5-3
     gap: bool = False  # cut touching colonies apart in the targets (separation borders)
     ink: float = 0.0  # fraction of augmented copies with pen writing drawn on the background
-    input_size: tuple[int, int] = (320, 240)
-    crop: tuple[int, int] | None = (192, 192)
-    base: int = 8
+    # the architecture of the shipped weights: 480x360 input, 2x2 space-to-depth, 16 channels
+    # at the top, capped at 64 below
+    input_size: tuple[int, int] = (480, 360)
+    crop: tuple[int, int] | None = (160, 160)
+    base: int = 16
     depth: int = 4
+    s2d: int = 2  # space-to-depth factor of the U-Net (see UNetConfig)
+    max_channels: int = 64  # channel cap of the deeper levels (0: none)
+    focus: float = 0.5  # share of augmented crops centred on a colony
     val_fraction: float = 0.2
     seed: int = 0
     device: str = "auto"
@@ -113,9 +118,16 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         train_pairs, val_pairs = list(cfg.train_pairs), list(cfg.val_pairs)
     if not train_pairs or not val_pairs:
         raise ValueError("need at least one training and one validation image")
+    model = create_model(cfg.model_name, base=cfg.base, depth=cfg.depth, s2d=cfg.s2d,
+                         max_channels=cfg.max_channels).to(device)
+    multiple = model.cfg.pad_multiple
+    if cfg.crop is not None and (cfg.crop[0] % multiple or cfg.crop[1] % multiple):
+        raise ValueError(f"crop {cfg.crop} must be a multiple of {multiple} for this model")
     ds = SegDataset(train_pairs, cfg.input_size, cfg.augment_factor, cfg.crop, cfg.seed,
-                    zoom_fraction=cfg.zoom, ink_fraction=cfg.ink, gap=cfg.gap)
-    val_ds = SegDataset(val_pairs, cfg.input_size, 1, None, cfg.seed, gap=cfg.gap)
+                    zoom_fraction=cfg.zoom, ink_fraction=cfg.ink, gap=cfg.gap,
+                    focus=cfg.focus)
+    val_ds = SegDataset(val_pairs, cfg.input_size, 1, None, cfg.seed, gap=cfg.gap,
+                        pad_multiple=multiple)
     gen = torch.Generator().manual_seed(cfg.seed)
     if cfg.loader_workers > 0:
         ds.preload()  # the forked workers share the decoded images
@@ -124,7 +136,6 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         batch_size=cfg.batch_size, shuffle=True, generator=gen, collate_fn=_collate,
         drop_last=len(ds) > cfg.batch_size, num_workers=cfg.loader_workers,
     )
-    model = create_model(cfg.model_name, base=cfg.base, depth=cfg.depth).to(device)
     if cfg.init is not None:
         from services.vision.model import load_checkpoint as _load
 
@@ -206,7 +217,9 @@ def _meta(cfg: TrainConfig, recipe: dict[str, Any], data_desc: dict[str, Any],
     from services.vision.model import count_parameters
 
     return {
-        "model_name": cfg.extra_meta.get("model_name", f"unet-b{cfg.base}d{cfg.depth}"),
+        "model_name": cfg.extra_meta.get("model_name", f"unet-b{cfg.base}d{cfg.depth}" + (
+            f"s{cfg.s2d}" if cfg.s2d > 1 else "") + (
+            f"c{cfg.max_channels}" if cfg.max_channels else "")),
         "input_size": list(cfg.input_size),
         "parameters": count_parameters(model),
         "recipe": recipe,

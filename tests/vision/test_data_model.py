@@ -206,3 +206,40 @@ def test_checkpoint_roundtrip_keeps_outputs(tmp_path: Path) -> None:
     assert count_parameters(back) == count_parameters(net)
     with pytest.raises(ValueError, match="unknown model"):
         create_model("resnet")
+
+
+@pytest.mark.parametrize("s2d", [1, 2])
+def test_unet_variants_should_keep_the_size_and_refuse_a_bad_one(s2d: int) -> None:
+    net = create_model("unet", base=4, depth=2, s2d=s2d, max_channels=8).eval()
+    m = net.cfg.pad_multiple
+    assert m == 4 * s2d
+    with torch.no_grad():
+        assert net(torch.rand(1, 3, 3 * m, 5 * m)).shape == (1, 1, 3 * m, 5 * m)
+        if s2d == 2:
+            with pytest.raises(RuntimeError):
+                net(torch.rand(1, 3, 3 * m + 2, 5 * m))  # not a multiple: no silent misalignment
+
+
+def test_augmented_crops_should_keep_the_mask_aligned_and_find_the_colonies(tmp_path: Path
+                                                                            ) -> None:
+    from tests.vision.drawn import write_set
+
+    d = write_set(tmp_path, 2, seed=3, size=(320, 240))
+    pairs = mask_folder_pairs(d / "images", d / "masks")
+    ds = SegDataset(pairs, (320, 240), factor=16, crop=(64, 64), focus=1.0, zoom_fraction=0.5)
+    frac = []
+    for i in range(len(ds)):
+        x, y = ds[i]
+        assert x.shape == (3, 64, 64) and y.shape == (1, 64, 64)
+        assert set(torch.unique(y).tolist()) <= {0.0, 1.0}
+        frac.append(float(y.mean()))
+    _, mask = load_pair(pairs[0])
+    # centred on colonies, augmented crops hold far more colony than the plate does on average
+    assert np.mean(frac[1:16]) > 2 * mask.mean()
+    assert torch.equal(ds[5][0], ds[5][0])  # deterministic per (pair, copy, epoch)
+    ds.epoch = 1
+    assert not torch.equal(ds[5][0], SegDataset(pairs, (320, 240), 16, (64, 64), focus=1.0)[5][0])
+    # the drawn colonies are bright discs: where the crop's mask says colony, it is brighter
+    bright = [float(x[:, y[0] > 0].mean() - x[:, y[0] == 0].mean())
+              for x, y in (ds[i] for i in range(1, 16)) if 0 < float(y.mean()) < 1]
+    assert np.median(bright) > 0.1

@@ -182,3 +182,18 @@ def test_dish_mask_and_overlay_shapes() -> None:
     # green circles drawn at pickable pick points
     green = (ov[..., 1] == 255) & (ov[..., 0] == 0) & (ov[..., 2] == 0)
     assert green.sum() > 0
+
+
+def test_a_lawn_of_touching_colonies_should_split_into_each_colony() -> None:
+    # confluent growth: 40 x 30 touching discs in one blob (1200 cores): every one found, and
+    # cores far apart are never merged as one colony's lobes
+    r, mask = 5, np.zeros((320, 420), np.uint8)
+    centres = [(10 + 2 * r * i, 10 + 2 * r * j) for i in range(40) for j in range(30)]
+    for x, y in centres:
+        cv2.circle(mask, (x, y), r, 1, -1)
+    assert cv2.connectedComponents(mask)[0] == 2  # one blob
+    cols = _run(mask, split_min_radius_px=2.0)
+    assert abs(len(cols) - len(centres)) <= len(centres) // 50
+    inner = [c for c in cols if 20 < c.pick[0] < 400 and 20 < c.pick[1] < 300]
+    near = [min(math.hypot(c.pick[0] - x, c.pick[1] - y) for x, y in centres) for c in inner]
+    assert max(near) <= 2.5

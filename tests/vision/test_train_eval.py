@@ -211,3 +211,21 @@ def test_training_stops_within_its_time_budget(drawn_set: Path, tmp_path: Path) 
     hist = meta["metrics"]["history"]
     assert 1 <= len(hist) < 1000
     assert hist[-1]["elapsed_s"] < 0.05 * 60 + 30  # one last validation after the budget
+
+
+def test_space_to_depth_model_runs_on_any_size_and_both_backends_agree(tmp_path: Path) -> None:
+    from services.vision.model import create_model, save_checkpoint
+
+    net = create_model("unet", base=8, depth=3, s2d=2, max_channels=16)
+    assert net.cfg.pad_multiple == 16 and net.cfg.channels() == [8, 16, 16, 16]
+    save_checkpoint(tmp_path / "s2d.pt", net.eval(), {"input_size": [200, 150]})
+    onnx = Segmenter(tmp_path / "s2d.pt", backend="onnx", threads=1)
+    ref = Segmenter(tmp_path / "s2d.pt", backend="torch", threads=1)
+    rng = np.random.default_rng(1)
+    for w, h in [(640, 480), (100, 100), (333, 211)]:
+        img = rng.integers(0, 255, (h, w, 3)).astype(np.uint8)
+        x, _, _ = to_model_input(img, (200, 150), net.cfg.pad_multiple)
+        assert x.shape[2] % 16 == 0 and x.shape[3] % 16 == 0
+        p = onnx.probability(img)
+        assert p.shape == (h, w)
+        np.testing.assert_allclose(p, ref.probability(img), atol=1e-3)
