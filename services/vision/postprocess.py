@@ -76,12 +76,14 @@ class PostResult:
 
 
 def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
-              min_radius_frac: float = 0.15) -> DishRegion | None:
+              min_radius_frac: float = 0.15, min_held: float = 0.5) -> DishRegion | None:
     """Find the Petri dish as a large circle of edges; None when there is none.
 
     image_rgb: (H, W, 3) uint8. prob: optional colony probability (H', W') of the same image
     (any size): among the circles with rim support, the one holding most of the colony mass
-    wins, so an inner reflection or a wall ring does not cut colonies off.
+    wins, so an inner reflection or a wall ring does not cut colonies off; a circle holding less
+    than `min_held` of that mass is no dish (in a close-up the rim may be out of the frame, and
+    the best circle left is some ring across the agar: better no dish than half the colonies).
 
     Candidates are Hough circles on a blurred copy scaled to 128 px on the long side (the blur
     removes colony edges, the rim stays). A candidate needs at least 40 % of its circumference
@@ -123,6 +125,8 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
         key = support * visible**0.5
         if colony is not None and total > 0:
             held = float(colony[(xx - cx) ** 2 + (yy - cy) ** 2 <= r * r].sum()) / total
+            if held < min_held:
+                continue  # a ring inside the dish (a close-up whose rim leaves the frame)
             key *= held**2
         if best is None or key > best[3]:
             best = (float(cx), float(cy), float(r), key)

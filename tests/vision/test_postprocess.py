@@ -197,3 +197,23 @@ def test_a_lawn_of_touching_colonies_should_split_into_each_colony() -> None:
     inner = [c for c in cols if 20 < c.pick[0] < 400 and 20 < c.pick[1] < 300]
     near = [min(math.hypot(c.pick[0] - x, c.pick[1] - y) for x, y in centres) for c in inner]
     assert max(near) <= 2.5
+
+
+def test_a_ring_across_a_close_up_should_not_be_taken_for_the_dish() -> None:
+    # a close-up: agar fills the frame, the rim is outside it, and a faint ring (a reflection
+    # of the lid) crosses the agar with colonies on both sides of it
+    img = np.full((480, 640, 3), (150, 130, 75), np.uint8)
+    cv2.circle(img, (330, 230), 150, (200, 180, 120), -1)
+    cv2.circle(img, (330, 230), 150, (225, 225, 230), 4)
+    prob = np.zeros((480, 640), np.float32)
+    inside, outside = [(300, 200), (360, 260)], [(60, 60), (580, 80), (80, 420), (560, 420)]
+    for x, y in inside + outside:
+        cv2.circle(img, (x, y), 12, (250, 250, 245), -1)
+        cv2.circle(prob, (x, y), 12, 1.0, -1)
+    assert find_dish(img) is not None  # the ring alone looks like a dish
+    assert find_dish(img, prob) is None  # but it holds a third of the colonies: no dish
+    only_inside = np.zeros_like(prob)
+    for x, y in inside:
+        cv2.circle(only_inside, (x, y), 12, 1.0, -1)
+    ring = find_dish(img, only_inside)
+    assert ring is not None and ring.radius_px == pytest.approx(150, rel=0.1)
