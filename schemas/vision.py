@@ -40,6 +40,13 @@ class SegmentRequest(Message):
         "unpickable "
         "[px] (the syringe could touch the neighbour).",
     )
+    min_pick_score: float = Field(
+        default=0.75,
+        ge=0,
+        le=1,
+        description="A colony whose mean mask probability (its score) is below this is found "
+        "but not picked: the model is unsure it is a colony (marker writing, a reflection).",
+    )
     threshold: float = Field(default=0.5, gt=0, lt=1, description="Mask probability threshold.")
     return_mask: bool = Field(
         default=False, description="Also return the instance mask PNG as the reply payload."
@@ -82,7 +89,8 @@ class Colony(BaseModel):
     )
     pickable: bool = Field(description="Passes every filter of the request.")
     reject_reason: str | None = Field(
-        default=None, description="Why it is not pickable (area, circularity, isolation, edge)."
+        default=None, description="Why it is not pickable (area_small, area_large, circularity, "
+        "isolation, edge, low_score)."
     )
 
 

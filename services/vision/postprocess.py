@@ -61,6 +61,9 @@ class PostConfig:
     max_area_px: float | None = None
     min_circularity: float = 0.55
     isolation_px: float = 6.0
+    # a colony the model is unsure of (mean probability) is reported but not picked: on held-out
+    # renders 0.75 kept 90 % of the correct pickable detections and 43 % of the wrong ones
+    min_pick_score: float = 0.75
     split_min_radius_px: float = 1.0  # touching colonies are split only above this size
     # two cores are one colony when the mask between them stays this deep (of the shallower)
     split_ridge: float = 0.85
@@ -406,6 +409,8 @@ def _reject_reason(c: ColonyProps, cfg: PostConfig, dish: DishRegion | None,
         return "circularity"
     if c.nearest_neighbour_px is not None and c.nearest_neighbour_px < cfg.isolation_px:
         return "isolation"
+    if c.score < cfg.min_pick_score:
+        return "low_score"
     x, y, bw, bh = c.bbox
     h, w = shape
     if x <= 0 or y <= 0 or x + bw >= w or y + bh >= h:

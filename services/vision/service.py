@@ -124,7 +124,8 @@ class VisionHandler:
             )
         post = PostConfig(threshold=req.threshold, strategy=req.strategy,
                           min_area_px=req.min_area_px, max_area_px=req.max_area_px,
-                          min_circularity=req.min_circularity, isolation_px=req.isolation_px)
+                          min_circularity=req.min_circularity, isolation_px=req.isolation_px,
+                          min_pick_score=req.min_pick_score)
         with self._lock:
             try:
                 seg = self.segmenter.segment(img, post, req.dish_mode)

@@ -217,3 +217,16 @@ def test_a_ring_across_a_close_up_should_not_be_taken_for_the_dish() -> None:
         cv2.circle(only_inside, (x, y), 12, 1.0, -1)
     ring = find_dish(img, only_inside)
     assert ring is not None and ring.radius_px == pytest.approx(150, rel=0.1)
+
+
+def test_an_unsure_colony_should_be_found_but_not_picked() -> None:
+    prob = np.zeros((120, 200), np.float32)
+    cv2.circle(prob, (50, 60), 10, 0.95, -1)  # sure
+    cv2.circle(prob, (140, 60), 10, 0.65, -1)  # above the mask threshold, but unsure
+    img = np.full((120, 200, 3), 120, np.uint8)
+    cols = sorted(postprocess(prob, img, PostConfig()).colonies, key=lambda c: c.centroid[0])
+    assert len(cols) == 2
+    assert cols[0].pickable and cols[1].reject_reason == "low_score"
+    assert cols[1].score == pytest.approx(0.65, abs=0.01)
+    relaxed = postprocess(prob, img, PostConfig(min_pick_score=0.6)).colonies
+    assert all(c.pickable for c in relaxed)
