@@ -230,3 +230,21 @@ def test_an_unsure_colony_should_be_found_but_not_picked() -> None:
     assert cols[1].score == pytest.approx(0.65, abs=0.01)
     relaxed = postprocess(prob, img, PostConfig(min_pick_score=0.6)).colonies
     assert all(c.pickable for c in relaxed)
+
+
+def test_filter_defaults_agree_in_the_request_the_cli_and_post_config() -> None:
+    # the defaults are written three times (wire contract, library, shell); they must not drift
+    import argparse
+
+    from schemas.vision import SegmentRequest
+    from services.vision.cli import _post_config, register
+
+    ap = argparse.ArgumentParser()
+    register(ap.add_subparsers())
+    from_cli = _post_config(ap.parse_args(["vision", "segment", "x.png"]))
+    req = SegmentRequest()
+    lib = PostConfig()
+    assert from_cli == lib
+    for field in ("threshold", "strategy", "min_area_px", "max_area_px", "min_circularity",
+                  "isolation_px", "min_pick_score"):
+        assert getattr(req, field) == getattr(lib, field), field
