@@ -83,10 +83,12 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     """Find the Petri dish as a large circle of edges; None when there is none.
 
     image_rgb: (H, W, 3) uint8. prob: optional colony probability (H', W') of the same image
-    (any size): among the circles with rim support, the one holding most of the colony mass
-    wins, so an inner reflection or a wall ring does not cut colonies off; a circle holding less
-    than `min_held` of that mass is no dish (in a close-up the rim may be out of the frame, and
-    the best circle left is some ring across the agar: better no dish than half the colonies).
+    (any size): among the circles with rim support, the one holding most of the colony blobs
+    (counted, not weighed: one large false blob outside the dish, a glove or a label, must not
+    outvote the colonies inside) wins, so an inner reflection or a wall ring does not cut
+    colonies off; a circle holding less than `min_held` of the blobs is no dish (in a close-up
+    the rim may be out of the frame, and the best circle left is some ring across the agar:
+    better no dish than half the colonies).
 
     Candidates are Hough circles on a blurred copy scaled to 128 px on the long side (the blur
     removes colony edges, the rim stays). A candidate needs at least 40 % of its circumference
@@ -107,12 +109,14 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
         return None
     edges = cv2.dilate(cv2.Canny(gray, 25, 50), np.ones((3, 3), np.uint8))
     theta = np.linspace(0, 2 * np.pi, 360, endpoint=False)
-    colony = None
+    blobs = None
     if prob is not None:
-        colony = cv2.resize((prob > 0.5).astype(np.float32), (sw, sh),
-                            interpolation=cv2.INTER_AREA)
-        yy, xx = np.mgrid[0:sh, 0:sw]
-        total = float(colony.sum())
+        # colony blobs, one vote each (a large false blob, a glove or a label, outside the dish
+        # must not outvote the colonies inside it), as centres in the small image's pixels
+        n, _, stats, cents = cv2.connectedComponentsWithStats(
+            (prob > 0.5).astype(np.uint8), connectivity=8)
+        ps = np.array([sw / prob.shape[1], sh / prob.shape[0]])
+        blobs = (cents[1:][stats[1:, cv2.CC_STAT_AREA] >= 4] + 0.5) * ps - 0.5
     best: tuple[float, float, float, float] | None = None
     for cx, cy, r in circles[0][:40]:
         xs = cx + r * np.cos(theta)
@@ -126,8 +130,8 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
         if support < 0.3:
             continue
         key = support * visible**0.5
-        if colony is not None and total > 0:
-            held = float(colony[(xx - cx) ** 2 + (yy - cy) ** 2 <= r * r].sum()) / total
+        if blobs is not None and len(blobs):
+            held = float(np.mean((blobs[:, 0] - cx) ** 2 + (blobs[:, 1] - cy) ** 2 <= r * r))
             if held < min_held:
                 continue  # a ring inside the dish (a close-up whose rim leaves the frame)
             key *= held**2

@@ -219,6 +219,24 @@ def test_a_ring_across_a_close_up_should_not_be_taken_for_the_dish() -> None:
     assert ring is not None and ring.radius_px == pytest.approx(150, rel=0.1)
 
 
+def test_a_large_false_blob_outside_should_not_outvote_the_colonies_in_the_dish() -> None:
+    # a glove or a label beside the dish, taken for colony by the model, with more pixels
+    # than the five colonies inside: the dish still holds most colonies and must be found
+    img = np.full((480, 640, 3), (90, 90, 95), np.uint8)
+    cv2.circle(img, (300, 240), 170, (200, 170, 120), -1)
+    cv2.circle(img, (300, 240), 170, (235, 235, 240), 5)
+    prob = np.zeros((480, 640), np.float32)
+    for x, y in [(250, 200), (340, 210), (300, 290), (230, 280), (360, 300)]:
+        cv2.circle(img, (x, y), 8, (250, 250, 245), -1)
+        cv2.circle(prob, (x, y), 8, 1.0, -1)
+    cv2.rectangle(img, (520, 300), (630, 470), (40, 40, 200), -1)
+    cv2.rectangle(prob, (520, 300), (630, 470), 1.0, -1)
+    dish = find_dish(img, prob)
+    assert dish is not None and dish.radius_px == pytest.approx(170, rel=0.1)
+    r = postprocess(prob, img, PostConfig(), dish)
+    assert len(r.colonies) == 5 and not r.labels[300:470, 520:630].any()
+
+
 def test_an_unsure_colony_should_be_found_but_not_picked() -> None:
     prob = np.zeros((120, 200), np.float32)
     cv2.circle(prob, (50, 60), 10, 0.95, -1)  # sure
