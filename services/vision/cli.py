@@ -127,6 +127,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             val_fraction=args.val_fraction, seed=args.seed,
             device=args.device, threads=args.threads, max_minutes=args.max_minutes,
             zoom=args.zoom, ink=args.ink, gap=args.gap, pos_weight=args.pos_weight,
+            tile_repeat=args.tile_repeat,
             loader_workers=args.loader_workers,
             init=Path(args.init) if args.init else None,
             extra_meta={"command": "colonypick vision " + " ".join(sys.argv[2:])
@@ -251,6 +252,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--gap", action="store_true",
                    help="cut touching colonies apart in the training masks (2 px separation "
                    "borders; needs instance labels or box labels)")
+    p.add_argument("--tile-repeat", type=int, default=1,
+                   help="box-labelled tiles (real photos) appear N times in the training split")
     p.add_argument("--loader-workers", type=int, default=0,
                    help="processes preparing augmented batches (0 = in the training process)")
     p.add_argument("--input-size", type=_size, default=(480, 360), help="model input WxH")

@@ -42,6 +42,10 @@ class TrainConfig:
     zoom: float = 0.0  # fraction of augmented copies that zoom in x1.5-3
     gap: bool = False  # cut touching colonies apart in the targets (separation borders)
     ink: float = 0.0  # fraction of augmented copies with pen writing drawn on the background
+    # box-labelled tiles (the real photos, few beside the renders) appear this many times in the
+    # training split, each time with other augmentations; the split is made first, so no copy
+    # of a validation tile is trained on
+    tile_repeat: int = 1
     # the architecture of the shipped weights: 480x360 input, 2x2 space-to-depth, 16 channels
     # at the top, capped at 64 below
     input_size: tuple[int, int] = (480, 360)
@@ -86,6 +90,11 @@ def mask_scores(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float, float]:
     return iou, dice, acc
 
 
+def repeat_tiles(pairs: list[Pair], n: int) -> list[Pair]:
+    """`pairs` with each box-labelled tile (kind "yolo") present `n` times in all."""
+    return pairs + [p for p in pairs if p.kind == "yolo"] * (max(1, n) - 1)
+
+
 def _collate(batch: list[tuple[Any, Any]]) -> tuple[Any, Any]:
     import torch
 
@@ -118,12 +127,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         train_pairs, val_pairs = list(cfg.train_pairs), list(cfg.val_pairs)
     if not train_pairs or not val_pairs:
         raise ValueError("need at least one training and one validation image")
+    ds_pairs = repeat_tiles(train_pairs, cfg.tile_repeat)
     model = create_model(cfg.model_name, base=cfg.base, depth=cfg.depth, s2d=cfg.s2d,
                          max_channels=cfg.max_channels).to(device)
     multiple = model.cfg.pad_multiple
     if cfg.crop is not None and (cfg.crop[0] % multiple or cfg.crop[1] % multiple):
         raise ValueError(f"crop {cfg.crop} must be a multiple of {multiple} for this model")
-    ds = SegDataset(train_pairs, cfg.input_size, cfg.augment_factor, cfg.crop, cfg.seed,
+    ds = SegDataset(ds_pairs, cfg.input_size, cfg.augment_factor, cfg.crop, cfg.seed,
                     zoom_fraction=cfg.zoom, ink_fraction=cfg.ink, gap=cfg.gap,
                     focus=cfg.focus)
     val_ds = SegDataset(val_pairs, cfg.input_size, 1, None, cfg.seed, gap=cfg.gap,

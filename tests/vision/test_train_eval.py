@@ -229,3 +229,16 @@ def test_space_to_depth_model_runs_on_any_size_and_both_backends_agree(tmp_path:
         p = onnx.probability(img)
         assert p.shape == (h, w)
         np.testing.assert_allclose(p, ref.probability(img), atol=1e-3)
+
+
+def test_tile_repeat_repeats_only_box_tiles() -> None:
+    from services.vision.data import Pair
+    from services.vision.train import repeat_tiles
+
+    renders = [Pair(Path(f"r{i}.png"), Path(f"m{i}.png")) for i in range(3)]
+    tiles = [Pair(Path(f"t{i}.jpg"), Path(f"t{i}.txt"), "yolo") for i in range(2)]
+    out = repeat_tiles(renders + tiles, 4)
+    assert sorted(map(str, (p.image for p in out))) == sorted(
+        ["r0.png", "r1.png", "r2.png"] + ["t0.jpg", "t1.jpg"] * 4)
+    assert repeat_tiles(renders + tiles, 1) == renders + tiles
+    assert repeat_tiles(renders, 5) == renders
