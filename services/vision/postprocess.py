@@ -113,7 +113,7 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     if prob is not None:
         # colony blobs, one vote each (a large false blob, a glove or a label, outside the dish
         # must not outvote the colonies inside it), as centres in the small image's pixels
-        n, _, stats, cents = cv2.connectedComponentsWithStats(
+        _, _, stats, cents = cv2.connectedComponentsWithStats(
             (prob > 0.5).astype(np.uint8), connectivity=8)
         ps = np.array([sw / prob.shape[1], sh / prob.shape[0]])
         blobs = (cents[1:][stats[1:, cv2.CC_STAT_AREA] >= 4] + 0.5) * ps - 0.5
