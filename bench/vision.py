@@ -4,10 +4,12 @@
    encoded bytes, dish search, network, post-processing, reply model) on held-out 640x480
    synthetic frames encoded as the camera service sends them by default (JPEG, quality 92;
    `--encoding png` for lossless frames), median and p95 over `--n` calls after a warm-up; for
-   each backend and thread count asked.
+   each backend (int8: ONNX Runtime on the int8 copy of the weights; onnx: float32; torch) and
+   thread count asked.
 2. Held-out synthetic test set (rendered with a seed the training never used): pixel IoU, Dice,
    colony precision/recall/F1 (pick point inside the ground-truth instance; ground-truth colonies
-   under 12 px^2 are don't-care).
+   under 12 px^2 are don't-care). 2 and 3 run on the backend the service picks (int8 when the
+   weights have an int8 copy).
 3. Real tiles (colony_v1i_yolov8 valid and test, 100x100, YOLO boxes): detection recall and
    precision (pick point inside the box grown by 1 px, one-to-one), dish search off.
 
@@ -83,7 +85,7 @@ def main() -> int:
     ap.add_argument("--n-test", type=int, default=100)
     ap.add_argument("--n", type=int, default=50, help="latency calls")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--backends", nargs="+", default=["onnx", "torch"])
+    ap.add_argument("--backends", nargs="+", default=["int8", "onnx", "torch"])
     ap.add_argument("--encoding", choices=["jpeg", "png"], default="jpeg",
                     help="how the latency frames are encoded (the camera's default: jpeg)")
     ap.add_argument("--skip-accuracy", action="store_true")
@@ -118,14 +120,15 @@ def main() -> int:
     out["latency_ms_median"] = best["median_ms"]
     out["latency_best"] = f"{best['backend']} x{best['threads']}"
     if not args.skip_accuracy:
-        seg = Segmenter(weights, threads=1)
+        seg = Segmenter(weights, threads=1)  # what the service runs: int8 when there is a copy
+        out["accuracy_backend"] = seg.backend
         cfg = PostConfig()
         s = evaluate(seg, synth / "images", cfg, masks=synth / "masks",
                      instances=synth / "instances", dish_mode="auto")
         out["synthetic"] = {k: s[k] for k in ("iou", "dice", "pixel_accuracy", "precision",
                                               "recall", "f1", "n_images", "n_no_dish")}
-        print(f"synthetic held-out ({s['n_images']} plates): IoU {s['iou']:.4f} Dice "
-              f"{s['dice']:.4f} P {s['precision']:.4f} R {s['recall']:.4f} F1 {s['f1']:.4f}",
+        print(f"synthetic held-out ({s['n_images']} plates, {seg.backend}): IoU {s['iou']:.4f} "
+              f"Dice {s['dice']:.4f} P {s['precision']:.4f} R {s['recall']:.4f} F1 {s['f1']:.4f}",
               flush=True)
         for split in ("valid", "test"):
             d = TILES / split

@@ -32,7 +32,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def _post_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None, help="checkpoint .pt (default: shipped weights)")
-    p.add_argument("--backend", choices=["auto", "onnx", "torch"], default="auto")
+    p.add_argument("--backend", choices=["auto", "int8", "onnx", "torch"], default="auto")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for the network")
     p.add_argument("--strategy", choices=["inscribed", "centroid"], default="inscribed",
                    help="pick point strategy")
@@ -201,6 +201,20 @@ def cmd_segment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_quantize(args: argparse.Namespace) -> int:
+    """Write the int8 copy of a checkpoint (ONNX Runtime, static QDQ) beside it or to --out."""
+    from services.vision.data import list_images
+    from services.vision.inference import DEFAULT_WEIGHTS, read_rgb
+    from services.vision.quantize import quantize
+
+    extra = [read_rgb(f) for d in args.images or [] for f in list_images(Path(d))]
+    res = quantize(Path(args.weights) if args.weights else DEFAULT_WEIGHTS,
+                   Path(args.out) if args.out else None, extra, args.n, args.seed)
+    print(json.dumps(res) if args.json else
+          f"wrote {res['out']} ({res['bytes'] / 1e6:.2f} MB; calibration: {res['calibration']})")
+    return 0
+
+
 def cmd_labelme(args: argparse.Namespace) -> int:
     """Convert a folder of Labelme JSON files to images/ + masks/ PNGs."""
     from services.vision.data import import_labelme
@@ -300,6 +314,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--overlay", default=None, help="write the overlay PNG here")
     _post_flags(p)
     p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("quantize", help="write the int8 copy of a checkpoint (fastest on CPU)")
+    p.add_argument("--weights", default=None, help="checkpoint .pt (default: shipped weights)")
+    p.add_argument("--out", default=None, help="default: <weights stem>.int8.onnx beside it")
+    p.add_argument("--n", type=int, default=16, help="synthetic calibration renders")
+    p.add_argument("--seed", type=int, default=7, help="seed of the calibration renders")
+    p.add_argument("--images", action="append", help="also calibrate on this image folder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_quantize)
 
     p = sub.add_parser("labelme", help="convert Labelme JSON to images/ + masks/")
     p.add_argument("src", help="folder of Labelme JSON files")

@@ -15,8 +15,10 @@ class VisionConfig(ServiceConfig):
     weights: str | None = Field(
         default=None, description="Checkpoint (.pt) to serve; None = the shipped default weights."
     )
-    backend: Literal["auto", "onnx", "torch"] = Field(
-        default="auto", description="Inference engine: ONNX Runtime (faster on CPU) or torch."
+    backend: Literal["auto", "int8", "onnx", "torch"] = Field(
+        default="auto",
+        description="Inference engine: int8 (ONNX Runtime on the int8 copy of the weights, "
+        "fastest on CPU), onnx (float32), torch; auto picks the first available.",
     )
     device: str = Field(default="cpu", description="torch device (cpu or cuda).")
     threads: int = Field(default=2, ge=1, description="CPU threads for the network.")

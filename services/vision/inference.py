@@ -10,7 +10,6 @@ every output (mask, centroid, pick point, area) is in the original image's pixel
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 import time
@@ -74,10 +73,13 @@ class Segmenter:
 
     def __init__(self, weights: Path | None = None, backend: str = "auto", threads: int = 2,
                  device: str = "cpu") -> None:
-        """Load `weights` (default: the shipped ones) for `backend` "auto"|"onnx"|"torch".
+        """Load `weights` (default: the shipped ones) for `backend` "auto"|"int8"|"onnx"|"torch".
 
-        "auto" uses ONNX Runtime on the CPU when `onnx` and `onnxruntime` are importable (about
-        twice as fast as torch here), torch otherwise; CUDA (device="cuda") always uses torch.
+        "int8": ONNX Runtime on the int8 copy beside the weights (see
+        :mod:`services.vision.quantize`), "onnx": ONNX Runtime in float32, "torch": PyTorch.
+        "auto" on the CPU takes the first of int8 (when a copy made from these weights is there),
+        onnx (when `onnx` and `onnxruntime` are importable), torch; CUDA (device="cuda") always
+        uses torch.
         """
         import torch
 
@@ -98,9 +100,17 @@ class Segmenter:
         self.name = str(self.meta.get("model_name", self.weights.stem))
         self.threads = threads
         self._ort: Any = None
+        int8 = _int8_copy(self.weights) if device == "cpu" and backend in ("auto", "int8") \
+            else None
         if backend == "auto":
-            backend = "torch" if device != "cpu" else ("onnx" if _has_onnx() else "torch")
-        if backend == "onnx":
+            backend = "torch" if device != "cpu" else (
+                ("int8" if int8 else "onnx") if _has_onnx() else "torch")
+        if backend == "int8":
+            if int8 is None:
+                raise FileNotFoundError(f"no int8 copy of {self.weights} made from it (run "
+                                        "`colonypick vision quantize`)")
+            self._ort = _onnx_session(None, self.input_size, threads, int8)
+        elif backend == "onnx":
             self._ort = _onnx_session(self.model, self.input_size, threads)
         elif backend != "torch":
             raise ValueError(f"unknown backend {backend!r}")
@@ -159,31 +169,39 @@ def _has_onnx() -> bool:
     return True
 
 
-def _onnx_session(model: UNet, input_size: tuple[int, int], threads: int) -> Any:
-    """Export `model` to ONNX in memory (dynamic H, W) and open an ONNX Runtime CPU session."""
-    import warnings
+def _onnx_session(model: UNet | None, input_size: tuple[int, int], threads: int,
+                  path: Path | None = None) -> Any:
+    """An ONNX Runtime CPU session of the file `path`, else of `model` (float32, in memory).
 
+    `path` is the int8 copy; the in-memory export has dynamic H and W.
+    """
     import onnxruntime as ort
-    import torch
 
-    buf = io.BytesIO()
-    multiple = model.cfg.pad_multiple
+    from services.vision.quantize import export_onnx
 
-    def up(v: int) -> int:
-        return v + (-v) % multiple
-
-    x = torch.zeros(1, 3, up(input_size[1]), up(input_size[0]))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(model.cpu().eval(), (x,), buf,  # type: ignore[arg-type]
-                          dynamo=False, input_names=["image"],
-                          output_names=["logits"], opset_version=17,
-                          dynamic_axes={"image": {2: "h", 3: "w"}, "logits": {2: "h", 3: "w"}})
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
-    return ort.InferenceSession(buf.getvalue(), so, providers=["CPUExecutionProvider"])
+    if path is not None:
+        return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    assert model is not None
+    return ort.InferenceSession(export_onnx(model, input_size), so,
+                                providers=["CPUExecutionProvider"])
+
+
+def _int8_copy(weights: Path) -> Path | None:
+    """The int8 copy of `weights` when there is one made from these very weights."""
+    from services.vision.quantize import file_sha256, int8_path, int8_source
+
+    path = int8_path(weights)
+    if not path.is_file():
+        return None
+    if int8_source(path) != file_sha256(weights):
+        logger.warning("%s was not made from %s as it is now (re-run `colonypick vision "
+                       "quantize`): using float32", path, weights)
+        return None
+    return path
 
 
 def decode_image(blob: bytes) -> np.ndarray:
