@@ -10,10 +10,13 @@ Tables:
   joints sent, the joints the firmware reached, the tip point those joints give, the phase reached,
   the outcome and timestamps.
 
-A pick goes `pending -> approach -> sampled -> done`. What a restarted orchestrator does follows
-from the phase stored before each motion: a pick that crashed before its sample is redone from the
-approach; one that crashed after the sample resumes at the dispense with the slot it already had;
-one marked `done` is never touched again. So no colony is sampled twice and none is lost.
+A pick goes `pending -> approach -> aspirate -> sampled -> done`. What a restarted orchestrator
+does follows from the phase stored before each motion: a pick that crashed before its sample is
+redone from the approach; one that crashed after the sample resumes at the dispense with the slot
+it already had; one marked `done` is never touched again. A pick that crashed while aspirating
+(`aspirate`: the command sent, its reply not yet stored) is decided by the syringe: the volume
+held before the command is stored with the phase, and the arm's state tells whether it has grown
+by the aspirated volume since. So no colony is sampled twice and none is lost.
 All lengths are metres, angles radians, times Unix seconds.
 """
 
@@ -40,7 +43,7 @@ RUN_ACTIVE_STATES = ("created", "running", "paused", "fault")
 """Run states a restarted orchestrator resumes."""
 RUN_FINAL_STATES = ("done", "aborted", "failed")
 
-PICK_PHASES = ("pending", "approach", "sampled", "done")
+PICK_PHASES = ("pending", "approach", "aspirate", "sampled", "done")
 PICK_OUTCOMES = ("picked", "failed", "skipped")
 
 _DDL = """
@@ -87,6 +90,7 @@ CREATE TABLE IF NOT EXISTS picks (
     phase_times TEXT NOT NULL DEFAULT '{}',
     started_s REAL,
     finished_s REAL,
+    held_before_ul REAL,
     PRIMARY KEY (run_id, colony_id),
     FOREIGN KEY (run_id, colony_id) REFERENCES detections(run_id, colony_id)
 );
@@ -139,6 +143,7 @@ class PickRecord:
     phase_times: dict[str, float] = field(default_factory=dict)
     started_s: float | None = None
     finished_s: float | None = None
+    held_before_ul: float | None = None  # syringe volume when the aspirate was sent [uL]
 
 
 @dataclass
@@ -186,6 +191,9 @@ class Journal:
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_DDL)
+        cols = {r["name"] for r in self._db.execute("PRAGMA table_info(picks)")}
+        if "held_before_ul" not in cols:  # a journal written before the aspirate phase existed
+            self._db.execute("ALTER TABLE picks ADD COLUMN held_before_ul REAL")
         with self._tx() as db:
             db.execute(
                 "INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)",
@@ -415,6 +423,7 @@ class Journal:
             phase_times=json.loads(r["phase_times"]),
             started_s=r["started_s"],
             finished_s=r["finished_s"],
+            held_before_ul=r["held_before_ul"],
         )
 
     def picks(self, run_id: str) -> list[PickRecord]:
@@ -486,6 +495,7 @@ class Journal:
         reached_point: Sequence[float] | None = None,
         compute_s: float | None = None,
         phase_time: tuple[str, float] | None = None,
+        held_before_ul: float | None = None,
     ) -> None:
         """Store what was measured on an unfinished pick; `phase` only moves forward.
 
@@ -513,6 +523,9 @@ class Journal:
                 if value is not None:
                     sets.append(f"{name}=?")
                     vals.append(json.dumps(list(value) if not isinstance(value, dict) else value))
+            if held_before_ul is not None:
+                sets.append("held_before_ul=?")
+                vals.append(float(held_before_ul))
             if compute_s is not None:
                 sets.append("compute_s=COALESCE(compute_s, 0) + ?")
                 vals.append(float(compute_s))

@@ -152,6 +152,9 @@ class Orchestrator:
             self.keys.alive_all, self._on_alive, history=True
         )
         self._arm_state = Latest(session, self.keys.arm_state, ArmState)
+        # the syringe volume the last stroke's reply gave; forgotten when the arm service goes or
+        # is homed (its firmware may have restarted), then arm/state says
+        self._last_held_ul: float | None = None
         self._query_alive()
 
     # liveliness -----------------------------------------------------------------------------------
@@ -165,6 +168,8 @@ class Orchestrator:
         with self._lock:
             if gone:
                 self._alive.discard(name)
+                if name == "arm":
+                    self._last_held_ul = None
             else:
                 self._alive.add(name)
             self._alive_changed.notify_all()
@@ -373,11 +378,14 @@ class Orchestrator:
         timeout_s: float,
         blob: bytes | None = None,
         with_blob: bool = False,
+        done: Callable[[], Any] | None = None,
     ) -> Any:
         """Call `key` until it answers: waits for the service, retries transient failures.
 
         Returns the reply (or `(reply, bytes)` with `with_blob`). Raises `RemoteError` for a
-        typed error that is not transient.
+        typed error that is not transient. `done`: for a command that must not run twice, asked
+        after a call went unanswered; a reply from it means the command took effect, and it is
+        returned instead of sending the command again.
         """
         transient = 0
         while True:
@@ -392,6 +400,8 @@ class Orchestrator:
                 transient += 1
                 what = f"{service} answered {exc.code}: {exc.error.message}"
             except (NoReply, CallTimeout) as exc:
+                if done is not None and (rep := done()) is not None:
+                    return rep
                 transient += 1
                 what = f"{service} did not answer: {exc}"
             except CallError as exc:  # a reply that does not match the schema
@@ -439,15 +449,28 @@ class Orchestrator:
             timeout_s=self.cfg.move_timeout_s,
         )
         self._event(f"arm.{action}.started", volume_ul=volume_ul)
+        before = self._held_ul()
+
+        def done() -> SyringeReply | None:
+            # the reply was lost, not necessarily the stroke: never draw or push twice
+            if not self._stroke_done(action, before, volume_ul):
+                return None
+            latest = self._arm_state.get(max_age_s=2.0)
+            held = float(latest[0].held_ul) if latest is not None else 0.0
+            self._event(f"arm.{action}.recovered", held_ul=held)
+            return SyringeReply(plunger_m=float("nan"), held_ul=held, elapsed_s=0.0)
+
         try:
             rep: SyringeReply = self._call(
-                "arm", self.keys.arm_syringe, req, SyringeReply, self.cfg.move_timeout_s + 5.0
+                "arm", self.keys.arm_syringe, req, SyringeReply, self.cfg.move_timeout_s + 5.0,
+                done=done,
             )
         except RemoteError as exc:
             self._event(f"arm.{action}.failed", code=exc.code, error=exc.error.message)
             if exc.code == "device_fault":
                 raise DeviceFault(f"arm/syringe: {exc.error.message}") from exc
             raise ColonyFailed(exc.code, f"arm/syringe: {exc.error.message}") from exc
+        self._last_held_ul = rep.held_ul
         self._event(f"arm.{action}.completed", held_ul=rep.held_ul)
         return rep
 
@@ -496,6 +519,48 @@ class Orchestrator:
             state: ArmState = latest[0]
             return dict(state.joints)
         return dict(self._joints)
+
+    def _held_ul(self) -> float | None:
+        """The syringe volume now [uL], None when it is not known.
+
+        As the last stroke's reply left it, else as arm/state reports it. The reply first:
+        arm/state may still show the volume from before that stroke.
+        """
+        if self._last_held_ul is not None:
+            return self._last_held_ul
+        latest = self._arm_state.get(max_age_s=2.0)
+        return None if latest is None else float(latest[0].held_ul)
+
+    def _stroke_done(self, action: str, before_ul: float | None, volume_ul: float) -> bool | None:
+        """Whether a syringe stroke sent when it held `before_ul` has happened.
+
+        It has when the volume moved by half the stroke or more the right way, once the plunger
+        is at rest (it finishes a stroke begun before a crash). None when that cannot be told
+        (no volume stored, no fresh arm/state).
+        """
+        if before_ul is None or before_ul < 0:
+            return None
+        deadline = time.monotonic() + min(self.cfg.move_timeout_s, 10.0)
+        while True:
+            latest = self._arm_state.get(max_age_s=2.0)
+            if latest is not None and not latest[0].moving:
+                moved = (float(latest[0].held_ul) - before_ul) * (1 if action == "aspirate" else -1)
+                return moved >= 0.5 * volume_ul
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.1)
+
+    def _aspirated(self, rec: PickRecord) -> bool:
+        """Whether the aspirate sent before a crash happened.
+
+        False when that cannot be told: then it is redone, as a pick that crashed before its
+        sample is.
+        """
+        done = self._stroke_done("aspirate", rec.held_before_ul, self.cfg.aspirate_ul)
+        if done is None:
+            logger.warning("colony %d: cannot tell whether its aspirate happened; redoing it",
+                           rec.colony_id)
+        return bool(done)
 
     # the run --------------------------------------------------------------------------------------
 
@@ -776,6 +841,7 @@ class Orchestrator:
                 self._alive_changed.wait(timeout=0.2)
         self.journal.set_run_state(run_id, "running", f"resumed after: {reason}")
         self._set_state(self._resume_state)
+        self._last_held_ul = None
         try:
             self._call(
                 "arm",
@@ -812,10 +878,22 @@ class Orchestrator:
         self.journal.update_pick(run_id, cid, compute_s=compute, phase_time=("compute", compute))
         q_above, q_sample, q_slot_above, q_slot = (s.joints for s in sol)
 
-        if rec.phase in ("pending", "approach"):
+        if rec.phase == "aspirate" and self._aspirated(rec):
+            # crashed between the aspirate command and its journal entry, and the syringe
+            # shows it happened: the colony is sampled, where the arm still is
+            reached = self._current_joints()
+            tip = self._fk(reached, self.cfg.tip_link)[:3, 3]
             self.journal.update_pick(
-                run_id, cid, phase="approach", joints_sent=arm_joints(q_sample), target=rec.target
-            )
+                run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
+                reached_point=[float(v) for v in tip],
+            )  # fmt: skip
+            self._event("pick.sample.recovered", colony=cid, reached_point=[float(v) for v in tip])
+        elif rec.phase in ("pending", "approach", "aspirate"):
+            if rec.phase != "aspirate":
+                self.journal.update_pick(
+                    run_id, cid, phase="approach", joints_sent=arm_joints(q_sample),
+                    target=rec.target,
+                )  # fmt: skip
             t0 = time.perf_counter()
             self._set_state("APPROACH")
             self._checkpoint()
@@ -824,6 +902,10 @@ class Orchestrator:
             self.journal.update_pick(run_id, cid, phase_time=("approach", time.perf_counter() - t0))
             t0 = time.perf_counter()
             self._set_state("SAMPLE")
+            held = self._held_ul()
+            self.journal.update_pick(
+                run_id, cid, phase="aspirate", held_before_ul=-1.0 if held is None else held
+            )
             self._syringe("aspirate", self.cfg.aspirate_ul)
             tip = self._fk(reached, self.cfg.tip_link)[:3, 3]
             self.journal.update_pick(

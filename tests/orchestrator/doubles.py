@@ -76,6 +76,14 @@ class World:
     samples: list[tuple[float, float, float]] = field(default_factory=list)
     dispenses: list[tuple[float, float, float]] = field(default_factory=list)
     joints: dict[str, float] = field(default_factory=lambda: dict.fromkeys(JOINTS, 0.0))
+    held_ul: float = 0.0  # the syringe, published on arm/state as the real arm does
+    # the reply to aspirate number `hold_aspirate` (1-based) waits for `release`: the syringe has
+    # moved, the orchestrator has not heard it (a crash in between can be staged)
+    hold_aspirate: int | None = None
+    lose_held_aspirate: bool = False  # ...and that aspirate never reached the syringe
+    syringe_calls: int = 0  # aspirate commands received
+    held_reply: threading.Event = field(default_factory=threading.Event)
+    release: threading.Event = field(default_factory=threading.Event)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -158,10 +166,11 @@ class Station:
         while not self._stop.is_set():
             if "arm" in self.doubles and self.doubles["arm"].token is not None:
                 with self.world.lock:
-                    j = dict(self.world.joints)
+                    j, held = dict(self.world.joints), self.world.held_ul
                 bus.publish(
                     self._state_pub,
-                    ArmState(stamp=time.time(), connected=True, joints=j, targets=j, moving=False),
+                    ArmState(stamp=time.time(), connected=True, joints=j, targets=j, moving=False,
+                             held_ul=held),
                 )
             self._stop.wait(0.1)
 
@@ -277,12 +286,25 @@ class Station:
     def syringe(self, req: SyringeRequest) -> SyringeReply:
         w = self.world
         with w.lock:
-            p = tuple(float(v) for v in fk_point(w.joints))
-            (w.samples if req.action == "aspirate" else w.dispenses).append(p)  # type: ignore[arg-type]
-            if req.action == "aspirate" and w.samples_path:
-                with open(w.samples_path, "a") as f:
-                    f.write(json.dumps(p) + "\n")
-        return SyringeReply(plunger_m=0.0, held_ul=0.0, elapsed_s=0.0)
+            w.syringe_calls += req.action == "aspirate"
+            hold = req.action == "aspirate" and w.syringe_calls == w.hold_aspirate
+            held = w.held_ul if hold and w.lose_held_aspirate else self._syringe_moves(req)
+        if hold:
+            w.held_reply.set()
+            w.release.wait(timeout=30)
+        return SyringeReply(plunger_m=0.0, held_ul=held, elapsed_s=0.0)
+
+    def _syringe_moves(self, req: SyringeRequest) -> float:
+        """The syringe acts at the tip's point (call with the world locked); the volume after."""
+        w = self.world
+        p = tuple(float(v) for v in fk_point(w.joints))
+        (w.samples if req.action == "aspirate" else w.dispenses).append(p)  # type: ignore[arg-type]
+        if req.action == "aspirate" and w.samples_path:
+            with open(w.samples_path, "a") as f:
+                f.write(json.dumps(p) + "\n")
+        w.held_ul = max(0.0, w.held_ul + (req.volume_ul if req.action == "aspirate"
+                                          else -req.volume_ul))
+        return w.held_ul
 
     def home(self, req: HomeRequest) -> JointsReply:
         with self.world.lock:

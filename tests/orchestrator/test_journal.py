@@ -187,3 +187,28 @@ def test_export_json_and_csv_carry_every_pick(tmp_path: Path) -> None:
     assert len(rows) == 2
     assert rows[0]["outcome"] == "picked" and float(rows[0]["reached_x_m"]) == pytest.approx(0.2)
     assert rows[1]["reason"].startswith("unreachable")
+
+
+def test_a_journal_from_before_the_aspirate_phase_opens_and_gains_its_column(
+        tmp_path: Path) -> None:
+    import sqlite3
+
+    path = tmp_path / "old.sqlite"
+    Journal(path).close()
+    db = sqlite3.connect(path)
+    db.execute("ALTER TABLE picks DROP COLUMN held_before_ul")  # as the first schema wrote it
+    db.commit()
+    db.close()
+    j = Journal(path)
+    j.create_run("r", "local", {})
+    j.add_detections("r", [DetectionRecord(colony_id=1, pick_u=1.0, pick_v=2.0, pickable=True,
+                                           target=[0.1, 0.0, 0.0])])
+    j.plan("r", [1])
+    j.begin_pick("r", 1, n_slots=1)
+    j.update_pick("r", 1, phase="aspirate", held_before_ul=20.0)
+    rec = j.pick("r", 1)
+    assert rec.phase == "aspirate" and rec.held_before_ul == 20.0
+    with pytest.raises(JournalError, match="cannot be picked"):
+        j.finish_pick("r", 1, "picked")  # the sample is not known to be taken
+    with pytest.raises(JournalError, match="cannot go back"):
+        j.update_pick("r", 1, phase="approach")

@@ -242,6 +242,58 @@ def test_a_restarted_orchestrator_resumes_without_picking_twice(harness) -> None
     assert sorted(p.slot for p in h.journal().picks(rep.run_id)) == [0, 1, 2, 3, 4]
 
 
+def test_a_crash_between_aspirate_and_its_journal_entry_does_not_sample_twice(harness) -> None:
+    # the syringe has drawn colony 2 but the orchestrator dies before it hears so: the restarted
+    # one must see in the syringe's volume that the sample was taken, not aspirate again
+    world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2)
+    h = harness(world)
+    rep = h.run()
+    assert world.held_reply.wait(timeout=20)
+    h.stop_orchestrator()
+    world.release.set()  # the old reply goes nowhere
+    assert [p.phase for p in h.journal().picks(rep.run_id)].count("aspirate") == 1
+    h.start_orchestrator()
+    st = h.wait_state("DONE")
+    assert st.run_id == rep.run_id and st.counts.picked == 5
+    hit = [_nearest(s, COLONIES)[0] for s in world.samples]
+    assert sorted(hit) == [0, 1, 2, 3, 4]  # every colony sampled exactly once
+    assert len(world.dispenses) == 5
+    assert sorted(p.slot for p in h.journal().picks(rep.run_id)) == [0, 1, 2, 3, 4]
+
+
+def test_a_lost_aspirate_reply_is_not_answered_by_aspirating_again(harness) -> None:
+    # the arm aspirates but its reply never comes: the call times out, and the syringe's volume
+    # (not a retry of the command) says the sample was taken
+    world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2)
+    h = harness(world, move_timeout_s=1.0)
+    rep = h.run()
+    deadline = time.monotonic() + 30
+    while not any(e.event == "arm.aspirate.recovered" for e in h.events):
+        assert time.monotonic() < deadline, [e.event for e in h.events]
+        time.sleep(0.05)
+    world.release.set()  # the late reply meets a call that gave up on it
+    st = h.wait_state("DONE")
+    assert st.run_id == rep.run_id and st.counts.picked == 5
+    assert world.syringe_calls == 5
+    assert sorted(_nearest(s, COLONIES)[0] for s in world.samples) == [0, 1, 2, 3, 4]
+    assert any(e.event == "arm.aspirate.recovered" for e in h.events)
+
+
+def test_an_aspirate_that_never_reached_the_syringe_is_redone_after_a_crash(harness) -> None:
+    # the journal says `aspirate` but the syringe holds what it held before: sample again
+    world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2, lose_held_aspirate=True)
+    h = harness(world)
+    rep = h.run()
+    assert world.held_reply.wait(timeout=20)
+    h.stop_orchestrator()
+    world.release.set()
+    h.start_orchestrator()
+    st = h.wait_state("DONE")
+    assert st.run_id == rep.run_id and st.counts.picked == 5
+    assert sorted(_nearest(s, COLONIES)[0] for s in world.samples) == [0, 1, 2, 3, 4]
+    assert world.syringe_calls == 6  # the lost one, then its redo
+
+
 def test_bad_requests_get_typed_errors_and_the_service_keeps_serving(harness) -> None:
     h = harness()
     replies = list(h.session.get(h.station.keys.orchestrator_run, payload=b'{"max_colonies": 0}',
