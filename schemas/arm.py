@@ -105,6 +105,15 @@ class ArmState(Message):
     fault: str | None = Field(default=None, description="Active fault, e.g. `device_fault: ...`.")
     pulse_us: list[int] = Field(default_factory=list, description="Pulse width per channel [us].")
     held_ul: float = Field(default=0.0, description="Volume in the syringe [uL].")
+    stopped: bool = Field(
+        default=False, description="Held where it was by arm/stop; the next move or home "
+        "releases it.",
+    )
+    latched_faults: list[str] = Field(
+        default_factory=list,
+        description="Faults the firmware latched since they were last cleared: watchdog_reset, "
+        "uart_overrun, brownout (the arm still works; a lab should know its Uno rebooted).",
+    )
 
 
 class ChannelLimit(BaseModel):

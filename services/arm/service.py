@@ -342,6 +342,8 @@ class ArmController:
             fault=fault,
             pulse_us=pulses,
             held_ul=self.held_ul(joints.get(self.cfg.syringe_joint)),
+            stopped=st.stopped,
+            latched_faults=st.fault_names(),
         )
 
     def info(self) -> ArmInfo:

@@ -162,10 +162,11 @@ def test_stop_holds_a_move_where_it_is(arm, session):
     rep = call(session, K.arm_stop, StopRequest(), JointsReply, 5)
     assert -1.4 < rep.joints["shoulder_pitch"] < -0.1
     st = states(session, 0.3)[-1]
-    assert not st.moving
+    assert not st.moving and st.stopped
     assert st.targets["shoulder_pitch"] == pytest.approx(rep.joints["shoulder_pitch"], abs=1e-3)
     home = call(session, K.arm_home, HomeRequest(), JointsReply, 20)
     assert home.joints["shoulder_pitch"] == pytest.approx(0.0, abs=1e-3)
+    assert not states(session, 0.3)[-1].stopped  # the next motion releases the stop
 
 
 def test_info_names_the_port_the_firmware_and_the_limits(arm, session):
@@ -263,3 +264,12 @@ def test_the_service_starts_its_own_sim_with_port_sim(router, built, tmp_path):
         svc.stop_event.set()
         t.join(timeout=10)
     assert sim_proc.poll() is not None  # the service stopped its sim
+
+
+def test_a_firmware_reboot_shows_as_a_latched_fault_on_arm_state(arm, session):
+    assert states(session, 0.3)[-1].latched_faults == []
+    assert arm.ctl is not None and arm.ctl.driver is not None
+    arm.ctl.driver.reboot()  # the watchdog resets the Uno, as a brownout or a hang would
+    deadline = time.monotonic() + 5
+    while "watchdog_reset" not in states(session, 0.2)[-1].latched_faults:
+        assert time.monotonic() < deadline, "arm/state never showed the reboot"
