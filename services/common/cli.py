@@ -95,8 +95,10 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     from services.common.bus import BusConfig, zenoh_config
 
-    listen = args.listen or ["tcp/127.0.0.1:7447"]
-    cfg = BusConfig(mode="router", listen=listen, connect=args.connect or [])
+    # a Zenoh file (TLS, access control) keeps its own endpoints unless --listen is given
+    listen = args.listen or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
+    cfg = BusConfig(mode="router", listen=listen, connect=args.connect or [],
+                    zenoh_config=args.zenoh_config)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s [router] %(levelname)s %(message)s")
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
@@ -107,7 +109,8 @@ def cmd_router(args: argparse.Namespace) -> int:
         print(f"error: cannot start the router on {listen}: {exc}", file=sys.stderr)
         return EXIT_NO_CONNECT
     with session:
-        print(f"colonypick router listening on {' '.join(listen)}", flush=True)
+        where = " ".join(listen) if listen else f"the endpoints of {args.zenoh_config}"
+        print(f"colonypick router listening on {where}", flush=True)
         while not stop.is_set():
             stop.wait(0.5)
     return 0
@@ -283,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("router", help="run a Zenoh router in-process")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 config (TLS, access control: docs/deployment.md), applied "
+                   "before --listen/--connect")
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("query", help="send one query and print the reply JSON")
