@@ -215,6 +215,22 @@ def cmd_quantize(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_average(args: argparse.Namespace) -> int:
+    """Write the weighted mean of checkpoints of one architecture to --out."""
+    from services.vision.model import average_checkpoints, save_checkpoint
+
+    try:
+        model, meta = average_checkpoints([Path(p) for p in args.checkpoints], args.mix)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    meta["command"] = "colonypick vision " + " ".join(sys.argv[2:])
+    save_checkpoint(Path(args.out), model, meta)
+    print(f"wrote {args.out}: mean of {len(args.checkpoints)} checkpoints "
+          f"({', '.join(f'{f:.2f}' for f in (args.mix or []))})")
+    return 0
+
+
 def cmd_labelme(args: argparse.Namespace) -> int:
     """Convert a folder of Labelme JSON files to images/ + masks/ PNGs."""
     from services.vision.data import import_labelme
@@ -323,6 +339,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--images", action="append", help="also calibrate on this image folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_quantize)
+
+    p = sub.add_parser("average", help="weighted mean of checkpoints (runs from one start)")
+    p.add_argument("checkpoints", nargs="+", help="two or more .pt of one architecture")
+    p.add_argument("--mix", type=float, nargs="+", default=None,
+                   help="fraction of each checkpoint, summing to 1 (default: equal)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_average)
 
     p = sub.add_parser("labelme", help="convert Labelme JSON to images/ + masks/")
     p.add_argument("src", help="folder of Labelme JSON files")

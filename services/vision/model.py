@@ -144,3 +144,38 @@ def load_checkpoint(path: Path, device: str = "cpu") -> tuple[UNet, dict[str, An
     model.load_state_dict(state)
     model.to(device).eval()
     return model, dict(ckpt.get("meta", {}))
+
+
+def average_checkpoints(paths: list[Path], fractions: list[float] | None = None
+                        ) -> tuple[UNet, dict[str, Any]]:
+    """The weighted mean of checkpoints of one architecture (a "model soup"); (model, meta).
+
+    Runs fine-tuned from one start stay in one basin, so their mean is a model too, often
+    better than each on what the other was tuned for. `fractions` (default equal) must be
+    positive and sum to 1. Integer buffers (BatchNorm's batch count) come from the first.
+    The meta is the first checkpoint's, with `metrics` replaced by the parents (path,
+    fraction, command, best validation figures) under `averaged_from`.
+    """
+    if len(paths) < 2:
+        raise ValueError("need at least two checkpoints to average")
+    fr = [1.0 / len(paths)] * len(paths) if fractions is None else [float(f) for f in fractions]
+    if len(fr) != len(paths) or min(fr) <= 0 or abs(sum(fr) - 1.0) > 1e-6:
+        raise ValueError(f"fractions {fr} must be one positive value per checkpoint, summing to 1")
+    loaded = [load_checkpoint(Path(p)) for p in paths]
+    first, meta = loaded[0]
+    for (m, _), p in zip(loaded[1:], paths[1:], strict=True):
+        if asdict(m.cfg) != asdict(first.cfg):
+            raise ValueError(f"{p} is another architecture ({m.cfg}) than {paths[0]} "
+                             f"({first.cfg})")
+    states = [m.state_dict() for m, _ in loaded]
+    mean = {k: (sum(f * st[k] for f, st in zip(fr, states, strict=True))
+                if v.is_floating_point() else v) for k, v in states[0].items()}
+    first.load_state_dict(mean)
+    out = {k: v for k, v in meta.items() if k not in ("metrics", "command", "train_time_s")}
+    out["averaged_from"] = [
+        {"path": str(p), "fraction": f, "command": m.get("command"),
+         "best": m.get("metrics", {}).get("best")}
+        for p, f, (_, m) in zip(paths, fr, loaded, strict=True)
+    ]
+    return first.eval(), out
+

@@ -242,3 +242,37 @@ def test_tile_repeat_repeats_only_box_tiles() -> None:
         ["r0.png", "r1.png", "r2.png"] + ["t0.jpg", "t1.jpg"] * 4)
     assert repeat_tiles(renders + tiles, 1) == renders + tiles
     assert repeat_tiles(renders, 5) == renders
+
+
+def test_average_is_the_weighted_mean_and_refuses_other_architectures(
+        tiny_ckpt: Path, tmp_path: Path) -> None:
+    import torch
+
+    from services.vision.model import (
+        average_checkpoints,
+        create_model,
+        load_checkpoint,
+        save_checkpoint,
+    )
+
+    a, meta = load_checkpoint(tiny_ckpt)
+    b = create_model("unet", **{k: v for k, v in a.cfg.__dict__.items()})
+    with torch.no_grad():
+        for p in b.parameters():
+            p.fill_(1.0)
+    save_checkpoint(tmp_path / "b.pt", b, {"command": "b"})
+    r = run_cli("vision", "average", str(tiny_ckpt), str(tmp_path / "b.pt"), "--mix", "0.25",
+                "0.75", "--out", str(tmp_path / "m.pt"), timeout=120)
+    assert r.returncode == 0, r.stderr
+    m, mmeta = load_checkpoint(tmp_path / "m.pt")
+    name, w = next(iter(a.named_parameters()))
+    want = (0.25 * w + 0.75).half().float()  # stored in half precision
+    assert torch.allclose(dict(m.named_parameters())[name], want, atol=2e-3)
+    assert [p["fraction"] for p in mmeta["averaged_from"]] == [0.25, 0.75]
+    assert mmeta["input_size"] == meta["input_size"]
+    other = create_model("unet", base=a.cfg.base * 2, depth=a.cfg.depth)
+    save_checkpoint(tmp_path / "o.pt", other, {})
+    with pytest.raises(ValueError, match="architecture"):
+        average_checkpoints([tiny_ckpt, tmp_path / "o.pt"])
+    with pytest.raises(ValueError, match="summing to 1"):
+        average_checkpoints([tiny_ckpt, tmp_path / "b.pt"], [0.5, 0.6])
