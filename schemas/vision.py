@@ -41,7 +41,7 @@ class SegmentRequest(Message):
         "[px] (the syringe could touch the neighbour).",
     )
     min_pick_score: float = Field(
-        default=0.75,
+        default=0.8,
         ge=0,
         le=1,
         description="A colony whose mean mask probability (its score) is below this is found "

@@ -42,7 +42,7 @@ def _post_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-area", type=float, default=12.0, help="smallest pickable colony [px^2]")
     p.add_argument("--max-area", type=float, default=None, help="largest pickable colony [px^2]")
     p.add_argument("--min-circularity", type=float, default=0.55)
-    p.add_argument("--min-pick-score", type=float, default=0.75,
+    p.add_argument("--min-pick-score", type=float, default=0.8,
                    help="colonies scoring below this are found but not pickable")
     p.add_argument("--isolation", type=float, default=6.0,
                    help="edge-to-edge distance to a neighbour below which it is unpickable [px]")

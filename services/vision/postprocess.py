@@ -62,8 +62,9 @@ class PostConfig:
     min_circularity: float = 0.55
     isolation_px: float = 6.0
     # a colony the model is unsure of (mean probability) is reported but not picked: on held-out
-    # renders 0.75 kept 90 % of the correct pickable detections and 43 % of the wrong ones
-    min_pick_score: float = 0.75
+    # renders (seed 13) 0.8 kept 85 % of the correct pickable detections and 38 % of the wrong
+    # ones with the shipped weights (pick precision 0.971 -> 0.987)
+    min_pick_score: float = 0.8
     split_min_radius_px: float = 1.0  # touching colonies are split only above this size
     # two cores are one colony when the mask between them stays this deep (of the shallower)
     split_ridge: float = 0.85
