@@ -444,6 +444,11 @@ class Latest:
                 return None
             return self._value
 
+    def received_at(self) -> float | None:
+        """`time.monotonic()` when the newest sample arrived; None before the first."""
+        with self._lock:
+            return None if self._value is None else self._stamp
+
     def close(self) -> None:
         """Undeclare the subscriber."""
         try:

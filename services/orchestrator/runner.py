@@ -152,9 +152,10 @@ class Orchestrator:
             self.keys.alive_all, self._on_alive, history=True
         )
         self._arm_state = Latest(session, self.keys.arm_state, ArmState)
-        # the syringe volume the last stroke's reply gave; forgotten when the arm service goes or
-        # is homed (its firmware may have restarted), then arm/state says
+        # the syringe volume the last stroke's reply gave, and when (monotonic); forgotten when
+        # the arm service goes or is homed (its firmware may have restarted)
         self._last_held_ul: float | None = None
+        self._last_held_t = 0.0
         self._query_alive()
 
     # liveliness -----------------------------------------------------------------------------------
@@ -470,7 +471,7 @@ class Orchestrator:
             if exc.code == "device_fault":
                 raise DeviceFault(f"arm/syringe: {exc.error.message}") from exc
             raise ColonyFailed(exc.code, f"arm/syringe: {exc.error.message}") from exc
-        self._last_held_ul = rep.held_ul
+        self._last_held_ul, self._last_held_t = rep.held_ul, time.monotonic()
         self._event(f"arm.{action}.completed", held_ul=rep.held_ul)
         return rep
 
@@ -523,12 +524,15 @@ class Orchestrator:
     def _held_ul(self) -> float | None:
         """The syringe volume now [uL], None when it is not known.
 
-        As the last stroke's reply left it, else as arm/state reports it. The reply first:
-        arm/state may still show the volume from before that stroke.
+        As arm/state reports it, unless the last stroke's reply is newer than that report
+        (arm/state may still show the volume from before the stroke); a report that came later
+        wins, so a syringe moved by some other client since is seen.
         """
-        if self._last_held_ul is not None:
-            return self._last_held_ul
         latest = self._arm_state.get(max_age_s=2.0)
+        at = self._arm_state.received_at()
+        if self._last_held_ul is not None and (latest is None or at is None
+                                               or at <= self._last_held_t + 0.2):
+            return self._last_held_ul
         return None if latest is None else float(latest[0].held_ul)
 
     def _stroke_done(self, action: str, before_ul: float | None, volume_ul: float) -> bool | None:

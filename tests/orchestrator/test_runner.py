@@ -279,6 +279,22 @@ def test_a_lost_aspirate_reply_is_not_answered_by_aspirating_again(harness) -> N
     assert any(e.event == "arm.aspirate.recovered" for e in h.events)
 
 
+def test_the_syringe_volume_follows_the_newest_of_reply_and_arm_state(harness) -> None:
+    # the volume before a stroke decides whether a lost stroke happened: after a run it is the
+    # last reply's, and once some other client moves the syringe, arm/state's newer report
+    world = World(colonies=list(COLONIES), move_s=0.02)
+    h = harness(world)
+    h.run(max_colonies=2)
+    h.wait_state("DONE")
+    with world.lock:
+        after_run = world.held_ul
+    assert h.orch._held_ul() == pytest.approx(after_run)
+    with world.lock:
+        world.held_ul = after_run + 123.0  # e.g. `colonypick query arm/syringe` by hand
+    time.sleep(0.6)  # a few arm/state reports
+    assert h.orch._held_ul() == pytest.approx(after_run + 123.0)
+
+
 def test_an_aspirate_that_never_reached_the_syringe_is_redone_after_a_crash(harness) -> None:
     # the journal says `aspirate` but the syringe holds what it held before: sample again
     world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2, lose_held_aspirate=True)
