@@ -98,6 +98,7 @@ def quantize(weights: Path, out: Path | None = None, images: Sequence[np.ndarray
 
     weights = Path(weights)
     out = Path(out) if out is not None else int8_path(weights)
+    sha = file_sha256(weights)  # of the bytes about to be quantized
     model, meta = load_checkpoint(weights)
     input_size: tuple[int, int] = tuple(meta.get("input_size", DEFAULT_INPUT_SIZE))
     frames = calibration_images(n_synth, seed) + list(images)
@@ -122,9 +123,9 @@ def quantize(weights: Path, out: Path | None = None, images: Sequence[np.ndarray
                         weight_type=QuantType.QInt8)
         m = onnx.load(str(q))
     calib = f"{n_synth} synthetic renders (seed {seed}) + {len(images)} images"
-    onnx.helper.set_model_props(m, {SOURCE_KEY: file_sha256(weights), CALIBRATION_KEY: calib})
+    onnx.helper.set_model_props(m, {SOURCE_KEY: sha, CALIBRATION_KEY: calib})
     out.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(m, str(out))
     logger.info("int8 copy of %s written to %s (%s)", weights, out, calib)
     return {"out": str(out), "bytes": out.stat().st_size, "source": str(weights),
-            "source_sha256": file_sha256(weights), "calibration": calib}
+            "source_sha256": sha, "calibration": calib}
