@@ -109,43 +109,55 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     if circles is None:
         return None
     edges = cv2.dilate(cv2.Canny(gray, 25, 50), np.ones((3, 3), np.uint8))
-    theta = np.linspace(0, 2 * np.pi, 360, endpoint=False)
     blobs = None
     if prob is not None:
         # colony blobs, one vote each (a large false blob, a glove or a label, outside the dish
-        # must not outvote the colonies inside it), as centres in the small image's pixels
-        _, _, stats, cents = cv2.connectedComponentsWithStats(
-            (prob > 0.5).astype(np.uint8), connectivity=8)
-        ps = np.array([sw / prob.shape[1], sh / prob.shape[0]])
-        blobs = (cents[1:][stats[1:, cv2.CC_STAT_AREA] >= 4] + 0.5) * ps - 0.5
-    best: tuple[float, float, float, float] | None = None
-    for cx, cy, r in circles[0][:40]:
-        xs = cx + r * np.cos(theta)
-        ys = cy + r * np.sin(theta)
-        inside = (xs >= 0) & (xs < sw - 0.5) & (ys >= 0) & (ys < sh - 0.5)
-        visible = float(inside.mean())
-        if visible < 0.4:
-            continue
-        support = float(edges[np.round(ys[inside]).astype(int),
-                              np.round(xs[inside]).astype(int)].mean() / 255.0)
-        if support < 0.3:
-            continue
-        key = support * visible**0.5
-        if blobs is not None and len(blobs):
-            held = float(np.mean((blobs[:, 0] - cx) ** 2 + (blobs[:, 1] - cy) ** 2 <= r * r))
-            if held < min_held:
-                continue  # a ring inside the dish (a close-up whose rim leaves the frame)
-            key *= held**2
-        if best is None or key > best[3]:
-            best = (float(cx), float(cy), float(r), key)
-    if best is None:
+        # must not outvote the colonies inside it), as centres in the small image's pixels;
+        # labelled in the bounding box of the mask, which is all the labelling needs
+        m = (prob > 0.5).astype(np.uint8)
+        bx, by, bw, bh = cv2.boundingRect(m)
+        blobs = np.zeros((0, 2))
+        if bw:
+            _, _, stats, cents = cv2.connectedComponentsWithStats(m[by:by + bh, bx:bx + bw],
+                                                                  connectivity=8)
+            ps = np.array([sw / prob.shape[1], sh / prob.shape[0]])
+            blobs = (cents[1:][stats[1:, cv2.CC_STAT_AREA] >= 4] + (bx, by) + 0.5) * ps - 0.5
+    # all candidates at once: (K, 360) points of each circle
+    cx, cy, r = (circles[0][:40, j][:, None] for j in range(3))
+    theta = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    xs = cx + r * np.cos(theta)
+    ys = cy + r * np.sin(theta)
+    inside = (xs >= 0) & (xs < sw - 0.5) & (ys >= 0) & (ys < sh - 0.5)
+    n_in = inside.sum(1)
+    visible = n_in / inside.shape[1]
+    on_edge = edges[np.where(inside, np.round(ys), 0).astype(int),
+                    np.where(inside, np.round(xs), 0).astype(int)]
+    support = np.where(inside, on_edge, 0).sum(1) / np.maximum(n_in, 1) / 255.0
+    ok = (visible >= 0.4) & (support >= 0.3)
+    key = support * visible**0.5
+    if blobs is not None and len(blobs):
+        held = ((blobs[None, :, 0] - cx) ** 2 + (blobs[None, :, 1] - cy) ** 2 <= r * r).mean(1)
+        ok &= held >= min_held  # below: a ring inside the dish (a close-up, rim out of frame)
+        key = key * held**2
+    if not ok.any():
         return None
-    cx, cy, r, _ = best
-    return DishRegion(u=cx / s, v=cy / s, radius_px=0.98 * r / s)
+    k = int(np.argmax(np.where(ok, key, -np.inf)))
+    return DishRegion(u=float(cx[k, 0]) / s, v=float(cy[k, 0]) / s,
+                      radius_px=0.98 * float(r[k, 0]) / s)
+
+
+@dataclass
+class _Blobs:
+    """The connected blobs of a mask and their split into colonies (see :func:`_split_touching`)."""
+
+    labels: np.ndarray  # (H, W) int32 colony labels, 0 background
+    dist: np.ndarray  # (H, W) float32 distance transform of the mask
+    comp: np.ndarray  # (H, W) int32 connected components of the mask (8-connectivity)
+    split: list[tuple[int, tuple[int, int, int, int]]]  # (component, bbox) cut into colonies
 
 
 def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float = 0.0,
-                    ridge: float = 0.7) -> np.ndarray:
+                    ridge: float = 0.7) -> _Blobs:
     """Instance labels (H, W) int32 from a binary mask (H, W) uint8 {0,1}, touching discs split.
 
     Markers are the local maxima of the distance transform (colony cores at least
@@ -153,29 +165,73 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     one colony when the straight line between them stays deep (>= `ridge` of the shallower core):
     that is a lobe, not a neck. Each pixel of a blob with several colonies goes to the core
     with the smallest distance / core depth, which for touching discs cuts through the point
-    where they touch. Blobs smaller than `min_area_px` are dropped (specks).
+    where they touch. Blobs smaller than `min_area_px` are dropped (specks). Labels are numbered
+    in the order of the blobs' components, the colonies of one blob in the order of their cores.
+
+    Only blobs with two or more separate marker candidates get the per-blob work: the candidates
+    of the whole frame come from one pass (see :func:`_multi_core_candidates`), which leaves the
+    lone colonies, nearly all blobs of a crowded plate, to one table look-up.
     """
     n, cc, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    labels = np.zeros(mask.shape, np.int32)
-    if n <= 1:
-        return labels
     dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
-    next_label = 1
-    for i in range(1, n):
-        x, y, w, h, area = (int(v) for v in stats[i])
-        if area < min_area_px:
-            continue
+    if n <= 1:
+        return _Blobs(np.zeros(mask.shape, np.int32), dist, cc, [])
+    area = stats[:, cv2.CC_STAT_AREA]
+    keep = area >= min_area_px
+    keep[0] = False
+    count = keep.astype(np.int64)  # labels each blob takes
+    cut: dict[int, tuple[np.ndarray, list[tuple[float, float, float]]]] = {}
+    for i in np.flatnonzero(_multi_core_candidates(dist, cc, area, min_radius_px) & keep):
+        x, y, w, h = (int(v) for v in stats[i, :4])
         blob = cc[y:y + h, x:x + w] == i
-        sub = labels[y:y + h, x:x + w]
-        cores = _cores(dist[y:y + h, x:x + w] * blob, blob, int(area), min_radius_px, ridge)
-        if len(cores) <= 1:
-            sub[blob] = next_label
-            next_label += 1
-            continue
+        cores = _cores(dist[y:y + h, x:x + w] * blob, blob, int(area[i]), min_radius_px, ridge)
+        if len(cores) > 1:
+            cut[int(i)] = (blob, cores)
+            count[i] = len(cores)
+    start = np.ones(n, np.int64)
+    start[1:] += np.cumsum(count)[:-1]
+    lut = np.where(count == 1, start, 0).astype(np.int32)  # a blob cut in pieces: written below
+    labels = np.take(lut, np.asarray(cc, np.int32))
+    split: list[tuple[int, tuple[int, int, int, int]]] = []
+    for j, (blob, cores) in cut.items():
+        x, y, w, h = (int(v) for v in stats[j, :4])
         owner = _assign(blob, cores)
-        sub[blob] = next_label + owner[blob]
-        next_label += len(cores)
-    return labels
+        sub = labels[y:y + h, x:x + w]
+        sub[blob] = int(start[j]) + owner[blob]
+        split.append((j, (x, y, w, h)))
+    return _Blobs(labels, dist, np.asarray(cc, np.int32), split)
+
+
+def _multi_core_candidates(dist: np.ndarray, cc: np.ndarray, area: np.ndarray,
+                           min_radius_px: float) -> np.ndarray:
+    """Which blobs (n,) bool may hold more than one core, by the test of :func:`_cores`.
+
+    A blob qualifies when it is deep and large enough for :func:`_cores` and its marker
+    candidates (pixels at least as deep as their 3x3 neighbours, at least `min_radius_px` and
+    0.3 of the blob's depth) form two or more 8-connected groups. One 3x3 maximum filter over
+    the whole frame finds them as :func:`_cores` does blob by blob: two blobs are never
+    8-adjacent, so the filter at a blob pixel sees only that blob and background (depth 0).
+    With a wider filter (min_radius_px >= 2) or a non-positive radius every blob large enough
+    is a candidate.
+    """
+    n = len(area)
+    big = area >= 4.8 * min_radius_px**2
+    if min_radius_px <= 0 or max(3, 2 * int(min_radius_px) + 1) != 3:
+        return big
+    local = (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8))) & (dist >= min_radius_px)
+    idx = np.flatnonzero(local)
+    lab = cc.ravel()[idx]
+    depth = dist.ravel()[idx].astype(np.float64)
+    dmax = np.zeros(n, np.float64)
+    np.maximum.at(dmax, lab, depth)
+    strong = depth >= np.maximum(min_radius_px, 0.3 * dmax[lab])
+    peaks = np.zeros(dist.shape, np.uint8)
+    peaks.ravel()[idx[strong]] = 1
+    m, groups = cv2.connectedComponents(peaks, connectivity=8)
+    blob_of_group = np.zeros(m, np.int64)
+    blob_of_group[groups.ravel()[idx[strong]]] = lab[strong]
+    n_groups = np.bincount(blob_of_group[1:], minlength=n)
+    return big & (dmax >= 2 * min_radius_px) & (n_groups >= 2)
 
 
 def _assign(blob: np.ndarray, cores: list[tuple[float, float, float]]) -> np.ndarray:
@@ -252,11 +308,27 @@ def _cores(d: np.ndarray, blob: np.ndarray, area: int, min_radius_px: float, rid
     return list(groups.values())
 
 
-def _contact_free_depth(labels: np.ndarray) -> np.ndarray:
-    """Distance [px] (H, W) float32 from each colony pixel to the edge of its own colony.
+def _contact_free_depth(labels: np.ndarray, blobs: _Blobs) -> np.ndarray:
+    """Distance [px] (H, W) float32 from each colony pixel to the edge of its own colony, + 1.
 
     Pixels where a colony touches another colony count as edge, as the background does.
+    `blobs` is the split that made `labels` (pieces dropped since are allowed): only the blobs cut
+    into several colonies are measured here, elsewhere a colony's nearest edge pixel is
+    background, whose distance the mask's distance transform already holds.
     """
+    depth = np.where(labels > 0, blobs.dist + np.float32(1), np.float32(0)).astype(np.float32)
+    h, w = labels.shape
+    for i, (x, y, bw, bh) in blobs.split:
+        x0, y0, x1, y1 = max(0, x - 1), max(0, y - 1), min(w, x + bw + 1), min(h, y + bh + 1)
+        own = blobs.comp[y0:y1, x0:x1] == i
+        sub = _contact_depth_full(np.where(own, labels[y0:y1, x0:x1], 0))
+        win = depth[y0:y1, x0:x1]
+        win[own] = sub[own]
+    return depth
+
+
+def _contact_depth_full(labels: np.ndarray) -> np.ndarray:
+    """:func:`_contact_free_depth` measured on every pixel of `labels` (H, W) int32."""
     lf = labels.astype(np.float32)
     k = np.ones((3, 3), np.uint8)
     big = np.float32(labels.max() + 1)
@@ -275,22 +347,51 @@ def postprocess(prob: np.ndarray, image_rgb: np.ndarray, cfg: PostConfig,
     `edge_margin_px` of its edge are flagged unpickable ("edge").
     Returns labels (H, W) int32 (0 background, 1..N colonies, numbered as in `colonies`).
     """
-    from scipy import ndimage
-
     if cfg.strategy not in ("inscribed", "centroid"):
         raise ValueError(f"unknown pick strategy {cfg.strategy!r}")
     mask = (prob >= cfg.threshold).astype(np.uint8)
     if dish is not None:
         mask &= dish.mask(mask.shape)
-    labels = _split_touching(mask, cfg.split_min_radius_px, cfg.min_detect_area_px,
-                             cfg.split_ridge)
+    h, w = mask.shape
+    full = np.zeros((h, w), np.int32)
+    x, y, bw, bh = cv2.boundingRect(mask)
+    if bw == 0:
+        return PostResult(labels=full, colonies=[])
+    # the work is done in the mask's bounding box, grown by a margin of background so that
+    # distances to the edge come out as in the whole frame, its corner on even coordinates so
+    # that OpenCV's 2x2-block labelling numbers the blobs as in the whole frame
+    x0, y0 = max(0, x - 2) & ~1, max(0, y - 2) & ~1
+    win = (slice(y0, min(h, y + bh + 2)), slice(x0, min(w, x + bw + 2)))
+    labels, colonies = _colonies(np.ascontiguousarray(prob[win]),
+                                 np.ascontiguousarray(image_rgb[win]), mask[win].copy(), cfg)
+    full[win] = labels
+    _neighbours(labels, colonies, cfg.isolation_px)
+    for c in colonies:
+        c.centroid = (c.centroid[0] + x0, c.centroid[1] + y0)
+        c.pick = (c.pick[0] + x0, c.pick[1] + y0)
+        c.bbox = (c.bbox[0] + x0, c.bbox[1] + y0, c.bbox[2], c.bbox[3])
+        c.reject_reason = _reject_reason(c, cfg, dish, (h, w))
+        c.pickable = c.reject_reason is None
+    return PostResult(labels=full, colonies=colonies)
+
+
+def _colonies(prob: np.ndarray, image_rgb: np.ndarray, mask: np.ndarray, cfg: PostConfig
+              ) -> tuple[np.ndarray, list[ColonyProps]]:
+    """Labels (H, W) int32 and the measured colonies of a thresholded `mask` (H, W) uint8."""
+    blobs = _split_touching(mask, cfg.split_min_radius_px, cfg.min_detect_area_px,
+                            cfg.split_ridge)
+    labels = blobs.labels
     n = int(labels.max())
     if n == 0:
-        return PostResult(labels=labels, colonies=[])
-    area = np.bincount(labels.ravel(), minlength=n + 1).astype(np.float64)
+        return labels, []
+    h, w = labels.shape
+    # statistics over the foreground pixels only (a few % of the frame)
+    fg = np.flatnonzero(labels.ravel())
+    lab = labels.ravel()[fg]
+    area = np.bincount(lab, minlength=n + 1).astype(np.float64)
     keep = area >= cfg.min_detect_area_px
     if cfg.min_score > 0:  # blobs the model is unsure of as a whole are not colonies
-        mean_p = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n + 1) / np.maximum(
+        mean_p = np.bincount(lab, weights=prob.ravel()[fg], minlength=n + 1) / np.maximum(
             area, 1.0)
         keep &= mean_p >= cfg.min_score
     keep[0] = False
@@ -298,14 +399,12 @@ def postprocess(prob: np.ndarray, image_rgb: np.ndarray, cfg: PostConfig,
         remap = np.zeros(n + 1, np.int32)
         remap[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
         labels = remap[labels]
-        n = int(labels.max())
+        n = int(keep.sum())
         if n == 0:
-            return PostResult(labels=labels, colonies=[])
-        area = np.bincount(labels.ravel(), minlength=n + 1).astype(np.float64)
-    h, w = labels.shape
-    # statistics over the foreground pixels only (a few % of the frame)
-    fg = np.flatnonzero(labels.ravel())
-    lab = labels.ravel()[fg]
+            return labels, []
+        lab = remap[lab]
+        fg, lab = fg[lab > 0], lab[lab > 0]
+        area = np.bincount(lab, minlength=n + 1).astype(np.float64)
     ys, xs = np.divmod(fg, w)
     safe = np.maximum(area, 1.0)
     cx = np.bincount(lab, weights=xs, minlength=n + 1) / safe
@@ -313,44 +412,39 @@ def postprocess(prob: np.ndarray, image_rgb: np.ndarray, cfg: PostConfig,
     px_rgb = image_rgb.reshape(-1, 3)[fg].astype(np.float64)
     rgb = [np.bincount(lab, weights=px_rgb[:, j], minlength=n + 1) / safe for j in range(3)]
     score = np.bincount(lab, weights=prob.ravel()[fg], minlength=n + 1) / safe
-    depth_map = _contact_free_depth(labels)
-    index = np.arange(1, n + 1)
+    depth_map = _contact_free_depth(labels, blobs)
+    # foreground pixels grouped by label; for "inscribed", deepest first (ties: raster order)
+    order = (np.lexsort((-depth_map.ravel()[fg], lab)) if cfg.strategy == "inscribed"
+             else np.argsort(lab, kind="stable"))
+    starts = np.r_[0, np.flatnonzero(np.diff(lab[order])) + 1]
+    present = lab[order[starts]]  # labels with pixels, ascending
+    x0 = np.minimum.reduceat(xs[order], starts)
+    x1 = np.maximum.reduceat(xs[order], starts) + 1
+    y0 = np.minimum.reduceat(ys[order], starts)
+    y1 = np.maximum.reduceat(ys[order], starts) + 1
     if cfg.strategy == "inscribed":
-        # per label, the deepest pixel (ties: the first in raster order)
-        order = np.lexsort((-depth_map.ravel()[fg], lab))
-        first = order[np.r_[0, np.flatnonzero(np.diff(lab[order])) + 1]]
-        px_of = np.zeros(n + 1, np.int64)
-        px_of[lab[first]] = fg[first]
-        picks = [(float(px_of[i] % w), float(px_of[i] // w)) for i in index]
+        deepest = fg[order[starts]]
+        picks = np.stack([deepest % w, deepest // w], 1).astype(np.float64)
     else:
-        picks = [(float(cx[i]), float(cy[i])) for i in index]
-    objs = ndimage.find_objects(labels, max_label=n)
+        picks = np.stack([cx[present], cy[present]], 1)
+    perim = _label_perimeters(labels, blobs, present, x0, y0, x1, y1)
     colonies: list[ColonyProps] = []
-    for i in index:
-        sl = objs[i - 1]
-        if sl is None:
-            continue
-        px, py = picks[i - 1]
+    for k, i in enumerate(present.tolist()):
+        px, py = float(picks[k, 0]), float(picks[k, 1])
         iy, ix = min(max(round(py), 0), h - 1), min(max(round(px), 0), w - 1)
         depth = float(depth_map[iy, ix]) if labels[iy, ix] == i else 0.0
-        y0, y1, x0, x1 = sl[0].start, sl[0].stop, sl[1].start, sl[1].stop
-        blob = (labels[y0:y1, x0:x1] == i).astype(np.uint8)
         colonies.append(ColonyProps(
             id=int(i),
             centroid=(float(cx[i]), float(cy[i])),
             pick=(px, py),
             area_px=float(area[i]),
-            bbox=(int(x0), int(y0), int(x1 - x0), int(y1 - y0)),
-            circularity=circularity(blob),
+            bbox=(int(x0[k]), int(y0[k]), int(x1[k] - x0[k]), int(y1[k] - y0[k])),
+            circularity=_circularity(float(area[i]), float(perim[k])),
             mean_rgb=(float(rgb[0][i]), float(rgb[1][i]), float(rgb[2][i])),
             score=float(score[i]),
             inscribed_radius_px=depth,
         ))
-    _neighbours(labels, colonies, cfg.isolation_px)
-    for c in colonies:
-        c.reject_reason = _reject_reason(c, cfg, dish, (h, w))
-        c.pickable = c.reject_reason is None
-    return PostResult(labels=labels, colonies=colonies)
+    return labels, colonies
 
 
 def circularity(blob: np.ndarray) -> float:
@@ -360,15 +454,77 @@ def circularity(blob: np.ndarray) -> float:
     staircase overestimates it by ~10 %), plus pi for the half pixel all round.
     """
     cnts, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    perim = 0.0
-    for c in cnts:
-        pts = c[:, 0, :].astype(np.float32)
-        if len(pts) >= 5:
-            ext = np.concatenate([pts[-2:], pts, pts[:2]])
-            pts = np.stack([np.convolve(ext[:, j], np.ones(5) / 5, "valid") for j in (0, 1)], 1)
-        perim += cv2.arcLength(pts.reshape(-1, 1, 2).astype(np.float32), True)
-    area = float(blob.sum())
-    return float(min(1.0, 4 * math.pi * area / max(perim + math.pi, 1e-6) ** 2))
+    return _circularity(float(blob.sum()), float(_perimeters([c[:, 0, :] for c in cnts]).sum()))
+
+
+def _circularity(area: float, perimeter: float) -> float:
+    return float(min(1.0, 4 * math.pi * area / max(perimeter + math.pi, 1e-6) ** 2))
+
+
+def _perimeters(contours: list[np.ndarray]) -> np.ndarray:
+    """Lengths (K,) of closed contours, each (L, 2) points, smoothed as :func:`circularity` says.
+
+    A contour of 5 points or more is smoothed by a cyclic 5-point moving average; all K in one
+    vectorised pass.
+    """
+    if not contours:
+        return np.zeros(0)
+    lengths = np.array([len(c) for c in contours])
+    pts = np.concatenate(contours).astype(np.float64)
+    which = np.repeat(np.arange(len(contours)), lengths)
+    base = np.repeat(np.cumsum(lengths) - lengths, lengths)
+    size = lengths[which]
+    j = np.arange(len(pts)) - base
+    smooth = pts.copy()
+    long = size >= 5
+    if long.any():
+        acc = np.zeros_like(pts)
+        for t in (-2, -1, 0, 1, 2):
+            acc += pts[base + (j + t) % size]
+        smooth[long] = acc[long] / 5
+    step = smooth[base + (j + 1) % size] - smooth
+    return np.bincount(which, weights=np.hypot(step[:, 0], step[:, 1]), minlength=len(contours))
+
+
+def _label_perimeters(labels: np.ndarray, blobs: _Blobs, present: np.ndarray, x0: np.ndarray,
+                      y0: np.ndarray, x1: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    """Smoothed outer perimeter (K,) of each label in `present` (bboxes x0:x1, y0:y1).
+
+    A colony that is a blob of its own has one outer contour in the whole frame's mask (the
+    frame's top-level contours, as blobs are never 8-adjacent); the colonies cut from one blob
+    are traced one by one in their boxes.
+    """
+    pos = np.full(int(labels.max()) + 1, -1, np.int64)
+    pos[present] = np.arange(len(present))
+    cut: set[int] = set()
+    for i, (x, y, bw, bh) in blobs.split:
+        own = blobs.comp[y:y + bh, x:x + bw] == i
+        cut.update(np.unique(labels[y:y + bh, x:x + bw][own]).tolist())
+    cut.discard(0)
+    cnts, hier = cv2.findContours((labels > 0).astype(np.uint8), cv2.RETR_CCOMP,
+                                  cv2.CHAIN_APPROX_NONE)
+    out = np.zeros(len(present))
+    if cnts:
+        tops, ks = [], []
+        for c, parent in zip(cnts, hier[0][:, 3], strict=True):
+            if parent != -1:
+                continue  # the edge of a hole
+            u, v = c[0, 0]
+            i = int(labels[v, u])
+            k = int(pos[i])
+            if i in cut or k < 0:
+                continue
+            tops.append(c[:, 0, :] - np.array([x0[k], y0[k]]))
+            ks.append(k)
+        out[np.array(ks, np.int64)] = _perimeters(tops)
+    for i in cut:
+        k = int(pos[i])
+        if k < 0:
+            continue
+        blob = (labels[y0[k]:y1[k], x0[k]:x1[k]] == i).astype(np.uint8)
+        cs, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        out[k] = _perimeters([c[:, 0, :] for c in cs]).sum()
+    return out
 
 
 def _neighbours(labels: np.ndarray, colonies: list[ColonyProps], radius_px: float) -> None:
