@@ -154,6 +154,7 @@ class _Blobs:
     dist: np.ndarray  # (H, W) float32 distance transform of the mask
     comp: np.ndarray  # (H, W) int32 connected components of the mask (8-connectivity)
     split: list[tuple[int, tuple[int, int, int, int]]]  # (component, bbox) cut into colonies
+    cut: np.ndarray  # (labels.max() + 1,) bool: the label is a piece of a blob cut in several
 
 
 def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float = 0.0,
@@ -175,7 +176,7 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     n, cc, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
     if n <= 1:
-        return _Blobs(np.zeros(mask.shape, np.int32), dist, cc, [])
+        return _Blobs(np.zeros(mask.shape, np.int32), dist, cc, [], np.zeros(1, bool))
     area = stats[:, cv2.CC_STAT_AREA]
     keep = area >= min_area_px
     keep[0] = False
@@ -199,7 +200,10 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
         sub = labels[y:y + h, x:x + w]
         sub[blob] = int(start[j]) + owner[blob]
         split.append((j, (x, y, w, h)))
-    return _Blobs(labels, dist, np.asarray(cc, np.int32), split)
+    cut_label = np.zeros(int(start[-1] + count[-1]), bool)
+    for j in cut:
+        cut_label[start[j]:start[j] + count[j]] = True
+    return _Blobs(labels, dist, np.asarray(cc, np.int32), split, cut_label)
 
 
 def _multi_core_candidates(dist: np.ndarray, cc: np.ndarray, area: np.ndarray,
@@ -292,20 +296,40 @@ def _cores(d: np.ndarray, blob: np.ndarray, area: int, min_radius_px: float, rid
     # only neighbours can be lobes of one colony: cores farther apart than 8 depths of the
     # deeper one are two colonies (and a lawn of a thousand cores needs no million line tests)
     near = apart <= 8 * np.maximum(xyd[:, None, 2], xyd[None, :, 2])
-    for a, b in zip(*np.nonzero(np.triu(near, 1)), strict=True):
-        (xa, ya, da), (xb, yb, db) = cores[int(a)], cores[int(b)]
-        steps = max(2, int(math.hypot(xb - xa, yb - ya)) + 1)
-        t = np.linspace(0, 1, steps)
-        ry = np.round(ya + t * (yb - ya)).astype(int)
-        rx = np.round(xa + t * (xb - xa)).astype(int)
-        if float(d[ry, rx].min()) >= ridge * min(da, db):
-            parent[root(int(a))] = root(int(b))
+    pa, pb = np.nonzero(np.triu(near, 1))
+    joined = _deep_lines(d, xyd, pa, pb, ridge)
+    for a, b in zip(pa[joined].tolist(), pb[joined].tolist(), strict=True):
+        parent[root(a)] = root(b)
     groups: dict[int, tuple[float, float, float]] = {}
     for a, c in enumerate(cores):
         r = root(a)
         if r not in groups or c[2] > groups[r][2]:
             groups[r] = c  # a merged group keeps its deepest core
     return list(groups.values())
+
+
+def _deep_lines(d: np.ndarray, xyd: np.ndarray, pa: np.ndarray, pb: np.ndarray, ridge: float
+                ) -> np.ndarray:
+    """Whether the line from core pa[i] to core pb[i] stays >= `ridge` of the shallower's depth.
+
+    d: depth map (H, W); xyd: cores (N, 3) as (x, y, depth). Each line is sampled at one point
+    per pixel of its length (at least its two ends), rounded to the nearest pixel: the samples
+    of ``np.linspace(0, 1, steps)`` along it, for all lines at once. Returns (P,) bool.
+    """
+    if len(pa) == 0:
+        return np.zeros(0, bool)
+    xa, ya, da = xyd[pa].T
+    xb, yb, db = xyd[pb].T
+    steps = np.maximum(2, np.hypot(xb - xa, yb - ya).astype(np.int64) + 1)
+    first = np.cumsum(steps) - steps
+    which = np.repeat(np.arange(len(pa)), steps)
+    k = np.arange(int(steps.sum())) - first[which]
+    t = k * (1.0 / (steps - 1))[which]
+    t[first + steps - 1] = 1.0  # as linspace: the end exactly
+    ry = np.round(ya[which] + t * (yb - ya)[which]).astype(int)
+    rx = np.round(xa[which] + t * (xb - xa)[which]).astype(int)
+    lowest = np.minimum.reduceat(d[ry, rx], first)
+    return np.asarray(lowest >= ridge * np.minimum(da, db))
 
 
 def _contact_free_depth(labels: np.ndarray, blobs: _Blobs) -> np.ndarray:
@@ -404,6 +428,7 @@ def _colonies(prob: np.ndarray, image_rgb: np.ndarray, mask: np.ndarray, cfg: Po
             return labels, []
         lab = remap[lab]
         fg, lab = fg[lab > 0], lab[lab > 0]
+        blobs.cut = np.r_[False, blobs.cut[keep]]
         area = np.bincount(lab, minlength=n + 1).astype(np.float64)
     ys, xs = np.divmod(fg, w)
     safe = np.maximum(area, 1.0)
@@ -461,17 +486,20 @@ def _circularity(area: float, perimeter: float) -> float:
     return float(min(1.0, 4 * math.pi * area / max(perimeter + math.pi, 1e-6) ** 2))
 
 
-def _perimeters(contours: list[np.ndarray]) -> np.ndarray:
+def _perimeters(contours: list[np.ndarray], origins: np.ndarray | None = None) -> np.ndarray:
     """Lengths (K,) of closed contours, each (L, 2) points, smoothed as :func:`circularity` says.
 
     A contour of 5 points or more is smoothed by a cyclic 5-point moving average; all K in one
-    vectorised pass.
+    vectorised pass. `origins` (K, 2): each contour's points are taken relative to its origin
+    (the same lengths up to rounding; with them, to the last bit as in the origin's frame).
     """
     if not contours:
         return np.zeros(0)
     lengths = np.array([len(c) for c in contours])
     pts = np.concatenate(contours).astype(np.float64)
     which = np.repeat(np.arange(len(contours)), lengths)
+    if origins is not None:
+        pts -= origins[which]
     base = np.repeat(np.cumsum(lengths) - lengths, lengths)
     size = lengths[which]
     j = np.arange(len(pts)) - base
@@ -492,39 +520,33 @@ def _label_perimeters(labels: np.ndarray, blobs: _Blobs, present: np.ndarray, x0
 
     A colony that is a blob of its own has one outer contour in the whole frame's mask (the
     frame's top-level contours, as blobs are never 8-adjacent); the colonies cut from one blob
-    are traced one by one in their boxes.
+    are traced one by one in their boxes. Each contour is taken relative to its colony's box, as
+    :func:`circularity` of the box would.
     """
-    pos = np.full(int(labels.max()) + 1, -1, np.int64)
+    pos = np.full(len(blobs.cut), -1, np.int64)
     pos[present] = np.arange(len(present))
-    cut: set[int] = set()
-    for i, (x, y, bw, bh) in blobs.split:
-        own = blobs.comp[y:y + bh, x:x + bw] == i
-        cut.update(np.unique(labels[y:y + bh, x:x + bw][own]).tolist())
-    cut.discard(0)
+    contours: list[np.ndarray] = []
+    owner: list[int] = []
     cnts, hier = cv2.findContours((labels > 0).astype(np.uint8), cv2.RETR_CCOMP,
                                   cv2.CHAIN_APPROX_NONE)
-    out = np.zeros(len(present))
     if cnts:
-        tops, ks = [], []
-        for c, parent in zip(cnts, hier[0][:, 3], strict=True):
-            if parent != -1:
-                continue  # the edge of a hole
-            u, v = c[0, 0]
-            i = int(labels[v, u])
-            k = int(pos[i])
-            if i in cut or k < 0:
-                continue
-            tops.append(c[:, 0, :] - np.array([x0[k], y0[k]]))
-            ks.append(k)
-        out[np.array(ks, np.int64)] = _perimeters(tops)
-    for i in cut:
-        k = int(pos[i])
-        if k < 0:
-            continue
-        blob = (labels[y0[k]:y1[k], x0[k]:x1[k]] == i).astype(np.uint8)
-        cs, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        out[k] = _perimeters([c[:, 0, :] for c in cs]).sum()
-    return out
+        firsts = np.array([c[0, 0] for c in cnts])
+        of = labels[firsts[:, 1], firsts[:, 0]]
+        take = (hier[0][:, 3] == -1) & ~blobs.cut[of] & (pos[of] >= 0)  # not a hole's edge
+        for j in np.flatnonzero(take).tolist():
+            contours.append(cnts[j][:, 0, :])
+            owner.append(int(pos[of[j]]))
+    for i in np.flatnonzero(blobs.cut[present]):
+        k = int(i)
+        blob = (labels[y0[k]:y1[k], x0[k]:x1[k]] == present[k]).astype(np.uint8)
+        cs, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE,
+                                 offset=(int(x0[k]), int(y0[k])))
+        contours += [c[:, 0, :] for c in cs]
+        owner += [k] * len(cs)
+    own = np.array(owner, np.int64)
+    origin = np.stack([x0, y0], 1)[own] if len(own) else np.zeros((0, 2))
+    per = _perimeters(contours, origin)
+    return np.bincount(own, weights=per, minlength=len(present))
 
 
 def _neighbours(labels: np.ndarray, colonies: list[ColonyProps], radius_px: float) -> None:
