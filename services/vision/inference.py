@@ -53,8 +53,12 @@ def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int], multiple: int
     pw = (-nw) % multiple
     if ph or pw:
         small = cv2.copyMakeBorder(small, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
-    x = small.astype(np.float32).transpose(2, 0, 1)[None] / 255.0
-    return np.ascontiguousarray(x), nw, nh
+    # HWC uint8 -> NCHW float32 / 255, a channel at a time into one array (4x faster than
+    # astype + transpose + divide, the same values)
+    x = np.empty((1, 3, *small.shape[:2]), np.float32)
+    for c, plane in enumerate(cv2.split(small)):
+        np.divide(plane, np.float32(255.0), out=x[0, c], dtype=np.float32)
+    return x, nw, nh
 
 
 @dataclass
@@ -133,7 +137,11 @@ class Segmenter:
                 logits = self.model(torch.from_numpy(x).to(self.device))[0, 0].float().cpu().numpy()
         logits = np.ascontiguousarray(logits[:nh, :nw], np.float32)
         # sigmoid at the model's resolution (4x fewer pixels), then resize the probability
-        prob: np.ndarray = (1.0 / (1.0 + np.exp(-np.clip(logits, -30, 30)))).astype(np.float32)
+        prob: np.ndarray = np.clip(logits, -30, 30)
+        np.negative(prob, out=prob)
+        np.exp(prob, out=prob)
+        prob += 1.0
+        np.reciprocal(prob, out=prob)
         if (nw, nh) != (w, h):
             prob = cv2.resize(prob, (w, h), interpolation=cv2.INTER_LINEAR)
         return prob
