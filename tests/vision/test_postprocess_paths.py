@@ -21,6 +21,7 @@ from services.vision.postprocess import (
     _contact_depth_full,
     _contact_free_depth,
     _cores,
+    _deep_lines,
     _label_perimeters,
     _split_touching,
     circularity,
@@ -81,6 +82,31 @@ def test_split_should_label_as_the_blob_by_blob_definition(seed: int, radius: fl
     want = _split_blob_by_blob(mask, radius, 4.0, 0.85)
     assert want.max() > 40 and len(blobs.split) >= 3  # the mask holds groups to split
     np.testing.assert_array_equal(blobs.labels, want)
+
+
+def test_ridge_lines_should_sample_as_linspace_does_pair_by_pair() -> None:
+    rng = np.random.default_rng(2)
+    d = cv2.distanceTransform(_clutter(2), cv2.DIST_L2, 5)
+    ys, xs = np.nonzero(d >= 1.5)
+    pick = rng.choice(len(xs), 400, replace=False)
+    xyd = np.stack([xs[pick] + rng.uniform(-0.5, 0.5, 400),
+                    ys[pick] + rng.uniform(-0.5, 0.5, 400), d[ys[pick], xs[pick]]], 1)
+    xyd[:, :2] = np.clip(xyd[:, :2], 0, [d.shape[1] - 1, d.shape[0] - 1])
+    xyd[5, :2] = xyd[4, :2]  # a pair at one point: two samples, both ends
+    pa, pb = np.triu_indices(400, 1)
+    near = np.hypot(*(xyd[pa, :2] - xyd[pb, :2]).T) < 25  # pairs across necks and gaps
+    pa, pb = pa[near], pb[near]
+    got = _deep_lines(d, xyd, pa, pb, 0.6)
+    want = []
+    for a, b in zip(pa, pb, strict=True):
+        (xa, ya, da), (xb, yb, db) = xyd[a], xyd[b]
+        t = np.linspace(0, 1, max(2, int(np.hypot(xb - xa, yb - ya)) + 1))
+        ry = np.round(ya + t * (yb - ya)).astype(int)
+        rx = np.round(xa + t * (xb - xa)).astype(int)
+        want.append(float(d[ry, rx].min()) >= 0.6 * min(da, db))
+    assert 20 <= sum(want) < len(want)  # both outcomes occur
+    np.testing.assert_array_equal(got, want)
+    assert _deep_lines(d, xyd, pa[:0], pb[:0], 0.6).shape == (0,)
 
 
 @pytest.mark.parametrize("seed", range(6))
