@@ -45,6 +45,8 @@ def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int], multiple: int
 
     H' and W' are padded up to multiples of `multiple` (the model's ``cfg.pad_multiple``).
     """
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"need an RGB image (H, W, 3), got shape {image_rgb.shape}")
     h, w = image_rgb.shape[:2]
     nw, nh, s = fit_size(w, h, max_wh)
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
@@ -54,7 +56,7 @@ def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int], multiple: int
     if ph or pw:
         small = cv2.copyMakeBorder(small, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
     # HWC uint8 -> NCHW float32 / 255, a channel at a time into one array (4x faster than
-    # astype + transpose + divide, the same values)
+    # astype + transpose + divide, bit for bit the same values)
     x = np.empty((1, 3, *small.shape[:2]), np.float32)
     for c, plane in enumerate(cv2.split(small)):
         np.divide(plane, np.float32(255.0), out=x[0, c], dtype=np.float32)

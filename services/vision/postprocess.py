@@ -225,10 +225,11 @@ def _multi_core_candidates(dist: np.ndarray, cc: np.ndarray, area: np.ndarray,
     local = (dist >= cv2.dilate(dist, np.ones((3, 3), np.uint8))) & (dist >= min_radius_px)
     idx = np.flatnonzero(local)
     lab = cc.ravel()[idx]
-    depth = dist.ravel()[idx].astype(np.float64)
+    depth = dist.ravel()[idx]
     dmax = np.zeros(n, np.float64)
     np.maximum.at(dmax, lab, depth)
-    strong = depth >= np.maximum(min_radius_px, 0.3 * dmax[lab])
+    # the threshold rounded to float32 before the comparison, as `d >= max(...)` in _cores does
+    strong = depth >= np.maximum(min_radius_px, 0.3 * dmax[lab]).astype(np.float32)
     peaks = np.zeros(dist.shape, np.uint8)
     peaks.ravel()[idx[strong]] = 1
     m, groups = cv2.connectedComponents(peaks, connectivity=8)
@@ -329,7 +330,7 @@ def _deep_lines(d: np.ndarray, xyd: np.ndarray, pa: np.ndarray, pb: np.ndarray, 
     ry = np.round(ya[which] + t * (yb - ya)[which]).astype(int)
     rx = np.round(xa[which] + t * (xb - xa)[which]).astype(int)
     lowest = np.minimum.reduceat(d[ry, rx], first)
-    return np.asarray(lowest >= ridge * np.minimum(da, db))
+    return lowest >= ridge * np.minimum(da, db)
 
 
 def _contact_free_depth(labels: np.ndarray, blobs: _Blobs) -> np.ndarray:
@@ -373,6 +374,9 @@ def postprocess(prob: np.ndarray, image_rgb: np.ndarray, cfg: PostConfig,
     """
     if cfg.strategy not in ("inscribed", "centroid"):
         raise ValueError(f"unknown pick strategy {cfg.strategy!r}")
+    if image_rgb.shape != (*prob.shape[:2], 3) or prob.ndim != 2:
+        raise ValueError(f"need an (H, W, 3) image for an (H, W) probability map, got "
+                         f"{image_rgb.shape} and {prob.shape}")
     mask = (prob >= cfg.threshold).astype(np.uint8)
     if dish is not None:
         mask &= dish.mask(mask.shape)
@@ -387,28 +391,32 @@ def postprocess(prob: np.ndarray, image_rgb: np.ndarray, cfg: PostConfig,
     x0, y0 = max(0, x - 2) & ~1, max(0, y - 2) & ~1
     win = (slice(y0, min(h, y + bh + 2)), slice(x0, min(w, x + bw + 2)))
     labels, colonies = _colonies(np.ascontiguousarray(prob[win]),
-                                 np.ascontiguousarray(image_rgb[win]), mask[win].copy(), cfg)
+                                 np.ascontiguousarray(image_rgb[win]), mask[win].copy(), cfg,
+                                 (x0, y0))
     full[win] = labels
-    _neighbours(labels, colonies, cfg.isolation_px)
+    _neighbours(full, colonies, cfg.isolation_px)
     for c in colonies:
-        c.centroid = (c.centroid[0] + x0, c.centroid[1] + y0)
-        c.pick = (c.pick[0] + x0, c.pick[1] + y0)
-        c.bbox = (c.bbox[0] + x0, c.bbox[1] + y0, c.bbox[2], c.bbox[3])
         c.reject_reason = _reject_reason(c, cfg, dish, (h, w))
         c.pickable = c.reject_reason is None
     return PostResult(labels=full, colonies=colonies)
 
 
-def _colonies(prob: np.ndarray, image_rgb: np.ndarray, mask: np.ndarray, cfg: PostConfig
-              ) -> tuple[np.ndarray, list[ColonyProps]]:
-    """Labels (H, W) int32 and the measured colonies of a thresholded `mask` (H, W) uint8."""
+def _colonies(prob: np.ndarray, image_rgb: np.ndarray, mask: np.ndarray, cfg: PostConfig,
+              origin: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, list[ColonyProps]]:
+    """Labels (H, W) int32 and the measured colonies of a thresholded `mask` (H, W) uint8.
+
+    The arrays are a window of the frame whose corner is `origin` (u, v): the colonies'
+    positions (centroid, pick, bbox) are given in the frame's pixels, the labels in the window.
+    """
     blobs = _split_touching(mask, cfg.split_min_radius_px, cfg.min_detect_area_px,
                             cfg.split_ridge)
     labels = blobs.labels
     n = int(labels.max())
     if n == 0:
         return labels, []
+    blobs.cut = blobs.cut[:n + 1]  # a last core that won no pixel left no label
     h, w = labels.shape
+    ou, ov = origin
     # statistics over the foreground pixels only (a few % of the frame)
     fg = np.flatnonzero(labels.ravel())
     lab = labels.ravel()[fg]
@@ -431,9 +439,10 @@ def _colonies(prob: np.ndarray, image_rgb: np.ndarray, mask: np.ndarray, cfg: Po
         blobs.cut = np.r_[False, blobs.cut[keep]]
         area = np.bincount(lab, minlength=n + 1).astype(np.float64)
     ys, xs = np.divmod(fg, w)
+    us, vs = xs + ou, ys + ov  # in the frame
     safe = np.maximum(area, 1.0)
-    cx = np.bincount(lab, weights=xs, minlength=n + 1) / safe
-    cy = np.bincount(lab, weights=ys, minlength=n + 1) / safe
+    cx = np.bincount(lab, weights=us, minlength=n + 1) / safe
+    cy = np.bincount(lab, weights=vs, minlength=n + 1) / safe
     px_rgb = image_rgb.reshape(-1, 3)[fg].astype(np.float64)
     rgb = [np.bincount(lab, weights=px_rgb[:, j], minlength=n + 1) / safe for j in range(3)]
     score = np.bincount(lab, weights=prob.ravel()[fg], minlength=n + 1) / safe
@@ -448,22 +457,23 @@ def _colonies(prob: np.ndarray, image_rgb: np.ndarray, mask: np.ndarray, cfg: Po
     y0 = np.minimum.reduceat(ys[order], starts)
     y1 = np.maximum.reduceat(ys[order], starts) + 1
     if cfg.strategy == "inscribed":
-        deepest = fg[order[starts]]
-        picks = np.stack([deepest % w, deepest // w], 1).astype(np.float64)
+        deepest = order[starts]
+        picks = np.stack([us[deepest], vs[deepest]], 1).astype(np.float64)
     else:
         picks = np.stack([cx[present], cy[present]], 1)
     perim = _label_perimeters(labels, blobs, present, x0, y0, x1, y1)
     colonies: list[ColonyProps] = []
     for k, i in enumerate(present.tolist()):
         px, py = float(picks[k, 0]), float(picks[k, 1])
-        iy, ix = min(max(round(py), 0), h - 1), min(max(round(px), 0), w - 1)
+        iy = min(max(round(py) - ov, 0), h - 1)
+        ix = min(max(round(px) - ou, 0), w - 1)
         depth = float(depth_map[iy, ix]) if labels[iy, ix] == i else 0.0
         colonies.append(ColonyProps(
             id=int(i),
             centroid=(float(cx[i]), float(cy[i])),
             pick=(px, py),
             area_px=float(area[i]),
-            bbox=(int(x0[k]), int(y0[k]), int(x1[k] - x0[k]), int(y1[k] - y0[k])),
+            bbox=(int(x0[k]) + ou, int(y0[k]) + ov, int(x1[k] - x0[k]), int(y1[k] - y0[k])),
             circularity=_circularity(float(area[i]), float(perim[k])),
             mean_rgb=(float(rgb[0][i]), float(rgb[1][i]), float(rgb[2][i])),
             score=float(score[i]),
@@ -490,8 +500,9 @@ def _perimeters(contours: list[np.ndarray], origins: np.ndarray | None = None) -
     """Lengths (K,) of closed contours, each (L, 2) points, smoothed as :func:`circularity` says.
 
     A contour of 5 points or more is smoothed by a cyclic 5-point moving average; all K in one
-    vectorised pass. `origins` (K, 2): each contour's points are taken relative to its origin
-    (the same lengths up to rounding; with them, to the last bit as in the origin's frame).
+    vectorised pass, in float32 steps summed in float64 from the closing step on, as
+    ``cv2.arcLength`` measures. `origins` (K, 2): each contour's points are taken relative to
+    its origin first (float32 steps depend on where the points lie).
     """
     if not contours:
         return np.zeros(0)
@@ -510,8 +521,10 @@ def _perimeters(contours: list[np.ndarray], origins: np.ndarray | None = None) -
         for t in (-2, -1, 0, 1, 2):
             acc += pts[base + (j + t) % size]
         smooth[long] = acc[long] / 5
-    step = smooth[base + (j + 1) % size] - smooth
-    return np.bincount(which, weights=np.hypot(step[:, 0], step[:, 1]), minlength=len(contours))
+    p32 = smooth.astype(np.float32)
+    step = p32 - p32[base + (j - 1) % size]  # from the previous point, the last one for the first
+    seg = np.sqrt(step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1])
+    return np.bincount(which, weights=seg, minlength=len(contours))
 
 
 def _label_perimeters(labels: np.ndarray, blobs: _Blobs, present: np.ndarray, x0: np.ndarray,
@@ -532,7 +545,7 @@ def _label_perimeters(labels: np.ndarray, blobs: _Blobs, present: np.ndarray, x0
     if cnts:
         firsts = np.array([c[0, 0] for c in cnts])
         of = labels[firsts[:, 1], firsts[:, 0]]
-        take = (hier[0][:, 3] == -1) & ~blobs.cut[of] & (pos[of] >= 0)  # not a hole's edge
+        take = (hier[0][:, 3] == -1) & ~blobs.cut[of]  # not a hole's edge, not a cut piece
         for j in np.flatnonzero(take).tolist():
             contours.append(cnts[j][:, 0, :])
             owner.append(int(pos[of[j]]))

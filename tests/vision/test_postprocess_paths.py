@@ -84,6 +84,21 @@ def test_split_should_label_as_the_blob_by_blob_definition(seed: int, radius: fl
     np.testing.assert_array_equal(blobs.labels, want)
 
 
+def test_a_core_just_over_the_floor_should_still_split_its_blob() -> None:
+    # a square of depth 14 and a diamond of depth 4.2 (float32 4.1999998) joined by a neck: the
+    # diamond's core is a core because 0.3 x 14 rounds to that same float32 (a review caught a
+    # float64 comparison that left this blob whole)
+    m = np.zeros((40, 60), np.uint8)
+    m[5:32, 5:32] = 1
+    yy, xx = np.mgrid[:40, :60]
+    m[abs(yy - 18) + abs(xx - 45) <= 5] = 1
+    m[18, 32:40] = 1
+    blobs = _split_touching(m, 1.0, 4.0, 0.85)
+    np.testing.assert_array_equal(blobs.labels, _split_blob_by_blob(m, 1.0, 4.0, 0.85))
+    cols = postprocess(m.astype(np.float32), np.full((40, 60, 3), 128, np.uint8), PostConfig())
+    assert sorted(c.area_px for c in cols.colonies) == [62.0, 736.0]
+
+
 def test_ridge_lines_should_sample_as_linspace_does_pair_by_pair() -> None:
     rng = np.random.default_rng(2)
     d = cv2.distanceTransform(_clutter(2), cv2.DIST_L2, 5)
@@ -118,6 +133,19 @@ def test_depth_should_match_the_whole_frame_measure(seed: int) -> None:
     np.testing.assert_array_equal(_contact_free_depth(labels, blobs), _contact_depth_full(labels))
 
 
+def _circularity_by_arclength(blob: np.ndarray) -> float:
+    """The definition of :func:`circularity`: OpenCV's arcLength of the smoothed contour."""
+    cnts, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    perim = 0.0
+    for c in cnts:
+        pts = c[:, 0, :].astype(np.float32)
+        if len(pts) >= 5:
+            ext = np.concatenate([pts[-2:], pts, pts[:2]])
+            pts = np.stack([np.convolve(ext[:, j], np.ones(5) / 5, "valid") for j in (0, 1)], 1)
+        perim += cv2.arcLength(pts.reshape(-1, 1, 2).astype(np.float32), True)
+    return float(min(1.0, 4 * np.pi * float(blob.sum()) / max(perim + np.pi, 1e-6) ** 2))
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_perimeters_should_match_the_circularity_of_each_blob(seed: int) -> None:
     mask = _clutter(seed)
@@ -130,8 +158,8 @@ def test_perimeters_should_match_the_circularity_of_each_blob(seed: int) -> None
     for k, i in enumerate(present):
         blob = (labels[y0[k]:y0[k] + bh[k], x0[k]:x0[k] + bw[k]] == i).astype(np.uint8)
         area = float(blob.sum())
-        got = min(1.0, 4 * np.pi * area / (perim[k] + np.pi) ** 2)
-        assert got == pytest.approx(circularity(blob), abs=1e-9), i
+        got = float(min(1.0, 4 * np.pi * area / max(perim[k] + np.pi, 1e-6) ** 2))
+        assert got == _circularity_by_arclength(blob) == circularity(blob), i
 
 
 @pytest.mark.parametrize("offset", [(0, 0), (3, 5), (1, 0), (0, 7)])
@@ -205,3 +233,17 @@ def test_the_mask_window_should_measure_as_the_whole_frame() -> None:
         assert b.pick == a.pick and b.inscribed_radius_px == a.inscribed_radius_px
         assert b.circularity == pytest.approx(a.circularity, abs=1e-9)
         assert b.centroid == pytest.approx(a.centroid)
+
+
+def test_images_without_three_channels_should_be_refused() -> None:
+    from services.vision.inference import to_model_input
+
+    for bad in (np.zeros((50, 60), np.uint8), np.zeros((50, 60, 1), np.uint8),
+                np.zeros((50, 60, 4), np.uint8)):
+        with pytest.raises(ValueError, match="RGB image"):
+            to_model_input(bad, (32, 24))
+    prob = np.zeros((50, 60), np.float32)
+    with pytest.raises(ValueError, match="image"):
+        postprocess(prob, np.zeros((50, 60, 4), np.uint8), PostConfig())
+    with pytest.raises(ValueError, match="image"):
+        postprocess(prob, np.zeros((60, 50, 3), np.uint8), PostConfig())
