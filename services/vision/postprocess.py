@@ -154,7 +154,7 @@ class _Blobs:
     dist: np.ndarray  # (H, W) float32 distance transform of the mask
     comp: np.ndarray  # (H, W) int32 connected components of the mask (8-connectivity)
     split: list[tuple[int, tuple[int, int, int, int]]]  # (component, bbox) cut into colonies
-    cut: np.ndarray  # (labels.max() + 1,) bool: the label is a piece of a blob cut in several
+    cut: np.ndarray  # (labels made + 1,) bool: the label is a piece of a blob cut in several
 
 
 def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float = 0.0,
