@@ -72,27 +72,3 @@ def test_cli_quantize_writes_the_copy_beside_the_weights(tmp_path: Path) -> None
     assert out["out"] == str(int8_path(w)) and out["source_sha256"] == file_sha256(w)
     assert int8_source(int8_path(w)) == file_sha256(w)
 
-
-def test_the_shipped_recipe_parses_and_chains_its_files() -> None:
-    # default.json's `reproduce` is what the README sends a user to: every step must be a valid
-    # `colonypick` command, and each checkpoint a step reads must be one an earlier step wrote
-    import shlex
-
-    from services.common.cli import build_parser
-
-    meta = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
-    parser = build_parser()
-    written = {"data/synthA", "data/synthB"}
-    for line in meta["reproduce"][2:]:
-        argv = shlex.split(line.split("  (")[0])
-        assert argv[0] == "colonypick", line
-        args = parser.parse_args(argv[1:])
-        reads = [p for p in [getattr(args, "init", None), getattr(args, "weights", None),
-                             *getattr(args, "checkpoints", [])] if p]
-        assert all(p in written for p in reads), (line, reads, written)
-        assert all(d in written for d in getattr(args, "data", None) or []), line
-        out = getattr(args, "out", None)
-        if out:
-            written.add(out)
-    assert "runs/vision/default.pt" in written
-    assert meta["reproduce"][0].startswith("colonypick vision synth --out data/synthA")

@@ -1,4 +1,5 @@
-"""A short training run, the checkpoint it writes, inference at any size, and evaluation."""
+"""A short training run, the checkpoint it writes, the shipped weights' recipe, inference at any
+size, and evaluation."""
 
 from __future__ import annotations
 
@@ -11,7 +12,13 @@ import numpy as np
 import pytest
 
 from services.vision.evaluate import KEYS, evaluate, match_boxes, match_instances, read_counts
-from services.vision.inference import Segmenter, decode_image, fit_size, to_model_input
+from services.vision.inference import (
+    DEFAULT_WEIGHTS,
+    Segmenter,
+    decode_image,
+    fit_size,
+    to_model_input,
+)
 from services.vision.postprocess import ColonyProps, PostConfig
 from services.vision.train import mask_scores
 from tests.conftest import run_cli
@@ -276,3 +283,28 @@ def test_average_is_the_weighted_mean_and_refuses_other_architectures(
         average_checkpoints([tiny_ckpt, tmp_path / "o.pt"])
     with pytest.raises(ValueError, match="summing to 1"):
         average_checkpoints([tiny_ckpt, tmp_path / "b.pt"], [0.5, 0.6])
+
+
+def test_the_shipped_recipe_parses_and_chains_its_files() -> None:
+    # default.json's `reproduce` is what the README sends a user to: every step must be a valid
+    # `colonypick` command, and each checkpoint a step reads must be one an earlier step wrote
+    import shlex
+
+    from services.common.cli import build_parser
+
+    meta = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    parser = build_parser()
+    written = {"data/synthA", "data/synthB"}
+    for line in meta["reproduce"][2:]:
+        argv = shlex.split(line.split("  (")[0])
+        assert argv[0] == "colonypick", line
+        args = parser.parse_args(argv[1:])
+        reads = [p for p in [getattr(args, "init", None), getattr(args, "weights", None),
+                             *getattr(args, "checkpoints", [])] if p]
+        assert all(p in written for p in reads), (line, reads, written)
+        assert all(d in written for d in getattr(args, "data", None) or []), line
+        out = getattr(args, "out", None)
+        if out:
+            written.add(out)
+    assert "runs/vision/default.pt" in written
+    assert meta["reproduce"][0].startswith("colonypick vision synth --out data/synthA")
