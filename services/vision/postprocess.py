@@ -173,7 +173,8 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     of the whole frame come from one pass (see :func:`_multi_core_candidates`), which leaves the
     lone colonies, nearly all blobs of a crowded plate, to one table look-up.
     """
-    n, cc, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    n, cc_mat, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    cc = np.asarray(cc_mat, np.int32)
     dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
     if n <= 1:
         return _Blobs(np.zeros(mask.shape, np.int32), dist, cc, [], np.zeros(1, bool))
@@ -192,7 +193,7 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     start = np.ones(n, np.int64)
     start[1:] += np.cumsum(count)[:-1]
     lut = np.where(count == 1, start, 0).astype(np.int32)  # a blob cut in pieces: written below
-    labels = np.take(lut, np.asarray(cc, np.int32))
+    labels = np.take(lut, cc)
     split: list[tuple[int, tuple[int, int, int, int]]] = []
     for j, (blob, cores) in cut.items():
         x, y, w, h = (int(v) for v in stats[j, :4])
@@ -203,7 +204,7 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     cut_label = np.zeros(int(start[-1] + count[-1]), bool)
     for j in cut:
         cut_label[start[j]:start[j] + count[j]] = True
-    return _Blobs(labels, dist, np.asarray(cc, np.int32), split, cut_label)
+    return _Blobs(labels, dist, cc, split, cut_label)
 
 
 def _multi_core_candidates(dist: np.ndarray, cc: np.ndarray, area: np.ndarray,
