@@ -96,3 +96,17 @@ def wait_for(predicate: Callable[[], Any], timeout: float = 10.0, interval: floa
             return True
         time.sleep(interval)
     return bool(predicate())
+
+
+def wait_alive(session: zenoh.Session, alive_key: str, timeout: float = 10.0) -> None:
+    """Block until `session` sees the liveliness token `alive_key` (a service's `alive/<name>`).
+
+    A service declares its endpoints before its token, on one session, so once another session
+    sees the token through the router the router routes queries to those endpoints too. Calling
+    a service that was started a moment ago without this is a race the router may lose.
+    """
+
+    def seen() -> bool:
+        return any(True for _ in session.liveliness().get(alive_key, timeout=0.5))
+
+    assert wait_for(seen, timeout=timeout), f"{alive_key}: no liveliness token in {timeout} s"

@@ -27,9 +27,10 @@ from schemas.keys import Keys
 from services.arm.config import ArmConfig
 from services.arm.firmware import BuildResult, SimArm
 from services.arm.service import ArmController, serve
-from services.common.bus import RemoteError, call, zenoh_config
+from services.common.bus import RemoteError, call, open_session, zenoh_config
 from services.common.service import Service
 from tests.arm.conftest import needs_toolchain
+from tests.conftest import wait_alive
 
 pytestmark = needs_toolchain
 K = Keys("local")
@@ -54,6 +55,8 @@ class Running:
         self.thread = threading.Thread(target=serve, args=(self.cfg, on_ready), daemon=True)
         self.thread.start()
         assert self.ready.wait(20), "the arm service did not start"
+        with open_session(router.client_config()) as probe:
+            wait_alive(probe, Keys("local").alive("arm"))
 
     def restart_sim(self) -> None:
         self.sim = SimArm(self.built.elf, self.built.sim, link=self.link).start()

@@ -21,7 +21,7 @@ from services.camera.service import encode, scale_intrinsics, setup_camera
 from services.common import bus
 from services.common.bus import ServiceError
 from services.common.service import Service
-from tests.conftest import wait_for
+from tests.conftest import wait_alive, wait_for
 
 DATA = Path("/work/shared/data/colony_v1i_yolov8/Original_img")
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,6 +40,8 @@ def start(bus_config, be=None, **cfg_kw):
     svc = Service("camera", sess, bus_config.station)
     cam = setup_camera(svc, cfg, be)
     svc.start()
+    with bus.open_session(bus_config) as probe:
+        wait_alive(probe, svc.keys.alive("camera"))
     return svc, sess, cam
 
 
@@ -206,6 +208,14 @@ def serve_fk(session, keys, kin):
     return bus.serve(session, keys.ik_fk, FKRequest, fk)
 
 
+def fk_routed(session, keys) -> bool:
+    try:
+        bus.call(session, keys.ik_fk, FKRequest(joints=dict(HOVER), links=[]), FKReply, 2.0)
+    except bus.NoReply:
+        return False
+    return True
+
+
 def publish_state(session, keys, joints, stop_evt):
     pub = session.declare_publisher(keys.arm_state)
 
@@ -260,6 +270,8 @@ def test_sim_renders_the_scene_from_the_camera_link_pose(bus_config, client, kin
     joints = dict(HOVER)
     t = publish_state(client, svc.keys, joints, evt)
     try:
+        # the camera's own session must route ik/fk to the client's queryable before it renders
+        assert wait_for(lambda: fk_routed(sess, svc.keys), timeout=10)
         time.sleep(0.3)
         hdr, img = capture(client, svc.keys, timeout_s=10)
         assert hdr.source == "sim" and hdr.joints == joints and hdr.intrinsics is not None
@@ -376,10 +388,7 @@ def test_serve_camera_process_answers_captures_and_stops_on_sigterm(router, clie
     try:
         keys = Service("test", client, "local").keys
 
-        def alive() -> bool:
-            return any(True for _ in client.liveliness().get(keys.alive("camera"), timeout=0.5))
-
-        assert wait_for(alive, timeout=30)
+        wait_alive(client, keys.alive("camera"), timeout=30)
         hdr, img = capture(client, keys)
         assert hdr.source == "replay" and img.shape == (120, 160, 3) and int(img.mean()) == 77
     finally:

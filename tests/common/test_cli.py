@@ -13,8 +13,10 @@ from pathlib import Path
 import jsonschema
 import pytest
 
+from schemas.keys import Keys
 from schemas.registry import all_models
-from tests.conftest import ROOT, colonypick_cmd, free_port, run_cli, wait_for
+from services.common.bus import BusConfig, open_session
+from tests.conftest import ROOT, colonypick_cmd, free_port, run_cli, wait_alive, wait_for
 
 ECHO = Path(__file__).with_name("echo_service.py")
 
@@ -53,6 +55,8 @@ def echo_service(cli_router):
     )
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == "READY"
+    with open_session(BusConfig(connect=[cli_router])) as probe:
+        wait_alive(probe, Keys("local").alive("ik"))
     yield proc
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)

@@ -14,9 +14,9 @@ import zenoh
 from schemas.common import Empty, Point3, ServiceInfo
 from schemas.ik import Approach, FKReply, FKRequest, IKInfo, SolveReply, SolveRequest
 from schemas.keys import Keys
-from services.common.bus import RemoteError, call
+from services.common.bus import RemoteError, call, open_session
 from services.ik import service as ik_service
-from tests.conftest import Router, wait_for
+from tests.conftest import Router, wait_alive, wait_for
 
 KEYS = Keys("local")
 
@@ -69,6 +69,8 @@ def ik_running(router: Router, tiny_models: dict[str, Path], monkeypatch: pytest
     thread.start()
     assert wait_for(lambda: bool(services) or bool(rc), timeout=30), "ik did not start"
     assert not rc, f"ik exited with {rc}"
+    with open_session(router.client_config()) as probe:
+        wait_alive(probe, Keys("local").alive("ik"))
     try:
         yield
     finally:

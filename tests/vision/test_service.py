@@ -16,10 +16,10 @@ import zenoh
 from schemas.common import Empty, ErrorReply, ServiceInfo
 from schemas.keys import Keys
 from schemas.vision import SegmentReply, SegmentRequest
-from services.common.bus import RemoteError, call, call_blob
+from services.common.bus import RemoteError, call, call_blob, open_session
 from services.vision import service as vision_service
 from services.vision.inference import DEFAULT_WEIGHTS
-from tests.conftest import Router, run_cli, wait_for
+from tests.conftest import Router, run_cli, wait_alive, wait_for
 from tests.vision.drawn import draw_plate
 
 KEYS = Keys("local")
@@ -49,6 +49,8 @@ def _start(router: Router, monkeypatch: pytest.MonkeyPatch, weights: Path) -> It
     thread.start()
     assert wait_for(lambda: bool(started) or bool(rc), timeout=60), "vision did not start"
     assert not rc, f"vision exited with {rc}"
+    with open_session(router.client_config()) as probe:
+        wait_alive(probe, Keys("local").alive("vision"))
     try:
         yield
     finally:
