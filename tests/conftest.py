@@ -14,7 +14,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from services.common.bus import BusConfig, zenoh_config
+from schemas.common import Empty, ServiceInfo
+from schemas.keys import Keys
+from services.common.bus import BusConfig, CallTimeout, NoReply, call, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,15 +100,22 @@ def wait_for(predicate: Callable[[], Any], timeout: float = 10.0, interval: floa
     return bool(predicate())
 
 
-def wait_alive(session: zenoh.Session, alive_key: str, timeout: float = 10.0) -> None:
-    """Block until `session` sees the liveliness token `alive_key` (a service's `alive/<name>`).
+def wait_serving(session: zenoh.Session, station: str, name: str, timeout: float = 10.0) -> None:
+    """Block until `session` itself gets an answer from service `name`'s `<name>/info`.
 
-    A service declares its endpoints before its token, on one session, so once another session
-    sees the token through the router the router routes queries to those endpoints too. Calling
-    a service that was started a moment ago without this is a race the router may lose.
+    The router learns of a service's queryables asynchronously, and a client session may
+    answer a query with no replies when it knows of no matching queryable yet (zenoh#2767),
+    so calling a service started a moment ago is a race. A service declares its endpoints
+    before `<name>/info` on one session, so once the calling session reaches `info` it
+    reaches the endpoints too.
     """
+    key = Keys(station).info(name)
 
-    def seen() -> bool:
-        return any(True for _ in session.liveliness().get(alive_key, timeout=0.5))
+    def answered() -> bool:
+        try:
+            call(session, key, Empty(), ServiceInfo, timeout_s=1.0)
+        except (NoReply, CallTimeout):
+            return False
+        return True
 
-    assert wait_for(seen, timeout=timeout), f"{alive_key}: no liveliness token in {timeout} s"
+    assert wait_for(answered, timeout=timeout), f"{key}: no answer within {timeout} s"

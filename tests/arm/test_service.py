@@ -27,10 +27,10 @@ from schemas.keys import Keys
 from services.arm.config import ArmConfig
 from services.arm.firmware import BuildResult, SimArm
 from services.arm.service import ArmController, serve
-from services.common.bus import RemoteError, call, open_session, zenoh_config
+from services.common.bus import RemoteError, call, zenoh_config
 from services.common.service import Service
 from tests.arm.conftest import needs_toolchain
-from tests.conftest import wait_alive
+from tests.conftest import wait_serving
 
 pytestmark = needs_toolchain
 K = Keys("local")
@@ -39,7 +39,7 @@ K = Keys("local")
 class Running:
     """The arm service in a thread, on the test's router, on a sim behind a stable symlink."""
 
-    def __init__(self, router, built: BuildResult, tmp: Path) -> None:
+    def __init__(self, router, session: zenoh.Session, built: BuildResult, tmp: Path) -> None:
         self.built = built
         self.link = tmp / "arm.pty"
         self.sim = SimArm(built.elf, built.sim, link=self.link).start()
@@ -55,8 +55,7 @@ class Running:
         self.thread = threading.Thread(target=serve, args=(self.cfg, on_ready), daemon=True)
         self.thread.start()
         assert self.ready.wait(20), "the arm service did not start"
-        with open_session(router.client_config()) as probe:
-            wait_alive(probe, Keys("local").alive("arm"))
+        wait_serving(session, "local", "arm")
 
     def restart_sim(self) -> None:
         self.sim = SimArm(self.built.elf, self.built.sim, link=self.link).start()
@@ -69,8 +68,8 @@ class Running:
 
 
 @pytest.fixture
-def arm(router, built, tmp_path) -> Iterator[Running]:
-    r = Running(router, built, tmp_path)
+def arm(router, session, built, tmp_path) -> Iterator[Running]:
+    r = Running(router, session, built, tmp_path)
     try:
         yield r
     finally:
@@ -244,6 +243,7 @@ def test_the_service_starts_its_own_sim_with_port_sim(router, built, tmp_path):
         assert isinstance(ctl, ArmController) and ctl.sim is not None
         assert (tmp_path / "sim.pty").is_symlink()
         with zenoh.open(zenoh_config(router.client_config())) as s:
+            wait_serving(s, "local", "arm")
             rep = call(s, K.arm_move, MoveRequest(joints={"wrist_pitch": -0.2}), MoveReply, 20)
             assert rep.reached is not None
             assert rep.reached["wrist_pitch"] == pytest.approx(-0.2, abs=1e-3)

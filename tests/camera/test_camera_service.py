@@ -21,7 +21,7 @@ from services.camera.service import encode, scale_intrinsics, setup_camera
 from services.common import bus
 from services.common.bus import ServiceError
 from services.common.service import Service
-from tests.conftest import wait_alive, wait_for
+from tests.conftest import wait_for, wait_serving
 
 DATA = Path("/work/shared/data/colony_v1i_yolov8/Original_img")
 ROOT = Path(__file__).resolve().parents[2]
@@ -34,14 +34,13 @@ def client(bus_config):
         yield s
 
 
-def start(bus_config, be=None, **cfg_kw):
+def start(bus_config, client, be=None, **cfg_kw):
     cfg = CameraConfig(bus=bus_config, preview_hz=0, **cfg_kw)
     sess = bus.open_session(bus_config)
     svc = Service("camera", sess, bus_config.station)
     cam = setup_camera(svc, cfg, be)
     svc.start()
-    with bus.open_session(bus_config) as probe:
-        wait_alive(probe, svc.keys.alive("camera"))
+    wait_serving(client, bus_config.station, "camera")
     return svc, sess, cam
 
 
@@ -72,7 +71,7 @@ def test_device_backend_serves_frames_from_the_videocapture(bus_config, client):
     bgr = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
     cap = fake_capture(bgr)
     be = DeviceBackend(2, 640, 480, warmup_frames=1, capture_factory=lambda dev: cap)
-    svc, sess, _ = start(bus_config, be)
+    svc, sess, _ = start(bus_config, client, be)
     try:
         hdr, img = capture(client, svc.keys)
         assert hdr.source == "device" and (hdr.width, hdr.height) == (640, 480)
@@ -89,7 +88,7 @@ def test_device_backend_serves_frames_from_the_videocapture(bus_config, client):
 def test_missing_device_is_a_device_fault_and_the_service_keeps_serving(bus_config, client):
     caps = [fake_capture(opened=False), fake_capture(np.zeros((480, 640, 3), np.uint8))]
     be = DeviceBackend(0, capture_factory=lambda dev: caps.pop(0))
-    svc, sess, _ = start(bus_config, be)
+    svc, sess, _ = start(bus_config, client, be)
     try:
         with pytest.raises(bus.RemoteError) as err:
             capture(client, svc.keys)
@@ -104,7 +103,7 @@ def test_missing_device_is_a_device_fault_and_the_service_keeps_serving(bus_conf
 def test_a_device_that_stops_delivering_frames_is_a_device_fault(bus_config, client):
     cap = fake_capture(None)
     be = DeviceBackend(0, capture_factory=lambda dev: cap)
-    svc, sess, _ = start(bus_config, be)
+    svc, sess, _ = start(bus_config, client, be)
     try:
         with pytest.raises(bus.RemoteError) as err:
             capture(client, svc.keys)
@@ -119,7 +118,7 @@ def test_replay_cycles_the_folder_and_skips_undecodable_files(bus_config, client
     for n in names:
         (tmp_path / n).write_bytes((DATA / n).read_bytes())
     (tmp_path / "00_broken.jpg").write_bytes(b"not a jpeg at all")
-    svc, sess, _ = start(bus_config, backend="replay", replay_dir=str(tmp_path))
+    svc, sess, _ = start(bus_config, client, backend="replay", replay_dir=str(tmp_path))
     try:
         seen = []
         for _ in range(3):
@@ -134,7 +133,7 @@ def test_replay_cycles_the_folder_and_skips_undecodable_files(bus_config, client
 
 
 def test_empty_replay_folder_is_a_device_fault(bus_config, client, tmp_path):
-    svc, sess, _ = start(bus_config, backend="replay", replay_dir=str(tmp_path))
+    svc, sess, _ = start(bus_config, client, backend="replay", replay_dir=str(tmp_path))
     try:
         with pytest.raises(bus.RemoteError) as err:
             capture(client, svc.keys)
@@ -152,7 +151,7 @@ def test_headers_carry_calibrated_intrinsics_scaled_to_the_frame(bus_config, cli
     img_dir.mkdir()
     cv2.imwrite(str(img_dir / "a.png"), np.zeros((480, 640, 3), np.uint8))
     svc, sess, _ = start(
-        bus_config, backend="replay", replay_dir=str(img_dir), intrinsics_file=str(f)
+        bus_config, client, backend="replay", replay_dir=str(img_dir), intrinsics_file=str(f)
     )
     try:
         hdr, _ = capture(client, svc.keys)
@@ -234,7 +233,7 @@ def publish_state(session, keys, joints, stop_evt):
 
 
 def test_sim_without_arm_state_is_not_ready(bus_config, client):
-    svc, sess, _ = start(bus_config, backend="sim", arm_state_max_age_s=0.5)
+    svc, sess, _ = start(bus_config, client, backend="sim", arm_state_max_age_s=0.5)
     try:
         with pytest.raises(bus.RemoteError) as err:
             capture(client, svc.keys)
@@ -244,7 +243,7 @@ def test_sim_without_arm_state_is_not_ready(bus_config, client):
 
 
 def test_sim_without_ik_is_not_ready(bus_config, client):
-    svc, sess, _ = start(bus_config, backend="sim", fk_timeout_s=0.5)
+    svc, sess, _ = start(bus_config, client, backend="sim", fk_timeout_s=0.5)
     evt = threading.Event()
     t = publish_state(client, svc.keys, dict(HOVER), evt)
     try:
@@ -264,7 +263,7 @@ def test_sim_renders_the_scene_from_the_camera_link_pose(bus_config, client, kin
     from services.sim.scene import load_scene
 
     scene = load_scene()
-    svc, sess, cam = start(bus_config, backend="sim")
+    svc, sess, cam = start(bus_config, client, backend="sim")
     fk_served = serve_fk(client, svc.keys, kinematics)
     evt = threading.Event()
     joints = dict(HOVER)
@@ -388,7 +387,7 @@ def test_serve_camera_process_answers_captures_and_stops_on_sigterm(router, clie
     try:
         keys = Service("test", client, "local").keys
 
-        wait_alive(client, keys.alive("camera"), timeout=30)
+        wait_serving(client, "local", "camera", timeout=30)
         hdr, img = capture(client, keys)
         assert hdr.source == "replay" and img.shape == (120, 160, 3) and int(img.mean()) == 77
     finally:

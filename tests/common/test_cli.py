@@ -13,10 +13,9 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from schemas.keys import Keys
 from schemas.registry import all_models
 from services.common.bus import BusConfig, open_session
-from tests.conftest import ROOT, colonypick_cmd, free_port, run_cli, wait_alive, wait_for
+from tests.conftest import ROOT, colonypick_cmd, free_port, run_cli, wait_for, wait_serving
 
 ECHO = Path(__file__).with_name("echo_service.py")
 
@@ -56,7 +55,7 @@ def echo_service(cli_router):
     assert proc.stdout is not None
     assert proc.stdout.readline().strip() == "READY"
     with open_session(BusConfig(connect=[cli_router])) as probe:
-        wait_alive(probe, Keys("local").alive("ik"))
+        wait_serving(probe, "local", "ik")
     yield proc
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)

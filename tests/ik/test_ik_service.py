@@ -14,9 +14,9 @@ import zenoh
 from schemas.common import Empty, Point3, ServiceInfo
 from schemas.ik import Approach, FKReply, FKRequest, IKInfo, SolveReply, SolveRequest
 from schemas.keys import Keys
-from services.common.bus import RemoteError, call, open_session
+from services.common.bus import RemoteError, call
 from services.ik import service as ik_service
-from tests.conftest import Router, wait_alive, wait_for
+from tests.conftest import Router, wait_for, wait_serving
 
 KEYS = Keys("local")
 
@@ -47,8 +47,8 @@ HOVER = {"base_yaw": 0.0, "shoulder_pitch": 0.1950, "elbow_pitch": 0.0382, "wris
 
 
 @pytest.fixture
-def ik_running(router: Router, tiny_models: dict[str, Path], monkeypatch: pytest.MonkeyPatch
-               ) -> Iterator[None]:
+def ik_running(router: Router, session: zenoh.Session, tiny_models: dict[str, Path],
+               monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """`serve ik` (its `main`) in a thread, with the tiny reference model."""
     monkeypatch.setenv("COLONYPICK_IK__MODEL", str(tiny_models["reference"]))
     args = argparse.Namespace(
@@ -69,8 +69,7 @@ def ik_running(router: Router, tiny_models: dict[str, Path], monkeypatch: pytest
     thread.start()
     assert wait_for(lambda: bool(services) or bool(rc), timeout=30), "ik did not start"
     assert not rc, f"ik exited with {rc}"
-    with open_session(router.client_config()) as probe:
-        wait_alive(probe, Keys("local").alive("ik"))
+    wait_serving(session, "local", "ik")
     try:
         yield
     finally:

@@ -17,7 +17,7 @@ from services.common.service import Service
 from services.orchestrator.config import OrchestratorConfig
 from services.orchestrator.journal import Journal
 from services.orchestrator.service import setup_orchestrator
-from tests.conftest import wait_alive
+from tests.conftest import wait_serving
 from tests.orchestrator.doubles import Station, World, orchestrator_yaml
 
 COLONIES = [(0.010, 0.012, 0.0012), (-0.015, 0.004, 0.0010), (0.004, -0.018, 0.0015),
@@ -47,7 +47,7 @@ class Harness:
         self.svc = Service("orchestrator", self.orch_session, "local")
         self.orch = setup_orchestrator(self.svc, self.cfg)
         self.svc.start()
-        wait_alive(self.session, self.svc.keys.alive("orchestrator"))
+        wait_serving(self.session, "local", "orchestrator")
 
     def stop_orchestrator(self) -> None:
         assert self.svc is not None

@@ -16,10 +16,10 @@ import zenoh
 from schemas.common import Empty, ErrorReply, ServiceInfo
 from schemas.keys import Keys
 from schemas.vision import SegmentReply, SegmentRequest
-from services.common.bus import RemoteError, call, call_blob, open_session
+from services.common.bus import RemoteError, call, call_blob
 from services.vision import service as vision_service
 from services.vision.inference import DEFAULT_WEIGHTS
-from tests.conftest import Router, run_cli, wait_alive, wait_for
+from tests.conftest import Router, run_cli, wait_for, wait_serving
 from tests.vision.drawn import draw_plate
 
 KEYS = Keys("local")
@@ -30,7 +30,8 @@ def _png(img_rgb: np.ndarray) -> bytes:
     return cv2.imencode(".png", cv2.cvtColor(img_rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
 
 
-def _start(router: Router, monkeypatch: pytest.MonkeyPatch, weights: Path) -> Iterator[None]:
+def _start(router: Router, session: zenoh.Session, monkeypatch: pytest.MonkeyPatch,
+           weights: Path) -> Iterator[None]:
     monkeypatch.setenv("COLONYPICK_VISION__WEIGHTS", str(weights))
     monkeypatch.setenv("COLONYPICK_VISION__THREADS", "1")
     args = argparse.Namespace(config=None, connect=[router.endpoint], listen=None,
@@ -49,8 +50,7 @@ def _start(router: Router, monkeypatch: pytest.MonkeyPatch, weights: Path) -> It
     thread.start()
     assert wait_for(lambda: bool(started) or bool(rc), timeout=60), "vision did not start"
     assert not rc, f"vision exited with {rc}"
-    with open_session(router.client_config()) as probe:
-        wait_alive(probe, Keys("local").alive("vision"))
+    wait_serving(session, "local", "vision")
     try:
         yield
     finally:
@@ -60,16 +60,17 @@ def _start(router: Router, monkeypatch: pytest.MonkeyPatch, weights: Path) -> It
 
 
 @pytest.fixture
-def tiny_vision(router: Router, monkeypatch: pytest.MonkeyPatch, tiny_ckpt: Path
-                ) -> Iterator[None]:
+def tiny_vision(router: Router, session: zenoh.Session, monkeypatch: pytest.MonkeyPatch,
+                tiny_ckpt: Path) -> Iterator[None]:
     """`serve vision` with the tiny checkpoint trained by the tests."""
-    yield from _start(router, monkeypatch, tiny_ckpt)
+    yield from _start(router, session, monkeypatch, tiny_ckpt)
 
 
 @pytest.fixture
-def default_vision(router: Router, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+def default_vision(router: Router, session: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+                   ) -> Iterator[None]:
     """`serve vision` with the shipped default weights."""
-    yield from _start(router, monkeypatch, DEFAULT_WEIGHTS)
+    yield from _start(router, session, monkeypatch, DEFAULT_WEIGHTS)
 
 
 def _segment(session: zenoh.Session, blob: bytes, **req: Any
