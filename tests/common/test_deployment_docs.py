@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import re
 import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,7 +19,7 @@ import pytest
 import zenoh
 
 from services.common.bus import BusConfig, BusError, open_session
-from tests.conftest import ROOT, colonypick_cmd, free_port
+from tests.conftest import ROOT, colonypick_cmd, free_port, wait_for
 
 DOCS = ROOT / "docs" / "deployment.md"
 ARM_KEYS = ("colonypick/local/arm/move", "colonypick/local/arm/stop")
@@ -100,10 +99,10 @@ def test_only_the_orchestrator_may_move_the_arm_and_anyone_may_stop_it(
     with _client(d, endpoint, "arm") as arm, _client(d, endpoint, "orchestrator") as orch, \
             _client(d, endpoint, "vision") as vision:
         qs = [arm.declare_queryable(k, lambda q: q.reply(q.key_expr, "ok")) for k in ARM_KEYS]
-        time.sleep(0.5)  # the declarations reach the router
-        assert _replies(orch, ARM_KEYS[0]) == ["ok"]
+        # the declarations reach the router and the clients asynchronously: poll the answers
+        assert wait_for(lambda: _replies(orch, ARM_KEYS[0]) == ["ok"], timeout=10)
+        assert wait_for(lambda: _replies(vision, ARM_KEYS[1]) == ["ok"], timeout=10)  # arm/stop
         assert _replies(vision, ARM_KEYS[0]) == []  # dropped by the router's ACL
-        assert _replies(vision, ARM_KEYS[1]) == ["ok"]  # arm/stop stays open to everyone
         for q in qs:
             q.undeclare()
 

@@ -17,7 +17,7 @@ from services.common.service import Service
 from services.orchestrator.config import OrchestratorConfig
 from services.orchestrator.journal import Journal
 from services.orchestrator.service import setup_orchestrator
-from tests.conftest import wait_serving
+from tests.conftest import wait_for, wait_serving
 from tests.orchestrator.doubles import Station, World, orchestrator_yaml
 
 COLONIES = [(0.010, 0.012, 0.0012), (-0.015, 0.004, 0.0010), (0.004, -0.018, 0.0015),
@@ -293,8 +293,8 @@ def test_the_syringe_volume_follows_the_newest_of_reply_and_arm_state(harness) -
     assert h.orch._held_ul() == pytest.approx(after_run)
     with world.lock:
         world.held_ul = after_run + 123.0  # e.g. `colonypick query arm/syringe` by hand
-    time.sleep(0.6)  # a few arm/state reports
-    assert h.orch._held_ul() == pytest.approx(after_run + 123.0)
+    # the next arm/state reports carry it
+    assert wait_for(lambda: h.orch._held_ul() == pytest.approx(after_run + 123.0), timeout=5)
 
 
 def test_an_aspirate_that_never_reached_the_syringe_is_redone_after_a_crash(harness) -> None:
