@@ -68,6 +68,14 @@ class PostConfig:
     split_min_radius_px: float = 1.0  # touching colonies are split only above this size
     # two cores are one colony when the mask between them stays this deep (of the shallower)
     split_ridge: float = 0.85
+    # the model's own cores: a blob holding two or more separate patches this sure (of at least
+    # split_core_min_area_px each) is cut along the probability valleys between them; above 1:
+    # off. On the selection sets (the 28 real tiles of the training split's validation part, 60
+    # renders of seed 13) with the weights of 3a3a67d, 0.98 split most of the real clusters the
+    # mask's shape leaves whole: tiles R 0.810 -> 0.878, P 0.896 -> 0.898; renders F1 0.811 ->
+    # 0.829, IoU unchanged (0.95: tiles R 0.847; 0.99: P 0.870)
+    split_core_prob: float = 0.98
+    split_core_min_area_px: float = 4.0
     edge_margin_px: float = 2.0
 
 
@@ -158,7 +166,8 @@ class _Blobs:
 
 
 def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float = 0.0,
-                    ridge: float = 0.7) -> _Blobs:
+                    ridge: float = 0.7, prob: np.ndarray | None = None, core_prob: float = 2.0,
+                    core_min_area: float = 4.0) -> _Blobs:
     """Instance labels (H, W) int32 from a binary mask (H, W) uint8 {0,1}, touching discs split.
 
     Markers are the local maxima of the distance transform (colony cores at least
@@ -168,6 +177,14 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     with the smallest distance / core depth, which for touching discs cuts through the point
     where they touch. Blobs smaller than `min_area_px` are dropped (specks). Labels are numbered
     in the order of the blobs' components, the colonies of one blob in the order of their cores.
+
+    With `prob` (H, W) float32, the colony probability the mask was thresholded from, the
+    model's own cores count too: the 8-connected patches of `prob >= core_prob` of at least
+    `core_min_area` pixels. A blob holding two or more of them, and no fewer than it has
+    distance cores, is cut along the probability valleys between them instead (a seeded
+    watershed, see :func:`_seeded`): touching colonies whose union is nearly round have no neck
+    in the mask but still a dimmer seam in the probability, and a curved colony, one sure patch,
+    is not cut into lobes.
 
     Only blobs with two or more separate marker candidates get the per-blob work: the candidates
     of the whole frame come from one pass (see :func:`_multi_core_candidates`), which leaves the
@@ -182,22 +199,28 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     keep = area >= min_area_px
     keep[0] = False
     count = keep.astype(np.int64)  # labels each blob takes
-    cut: dict[int, tuple[np.ndarray, list[tuple[float, float, float]]]] = {}
-    for i in np.flatnonzero(_multi_core_candidates(dist, cc, area, min_radius_px) & keep):
+    cut: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # blob -> (its pixels, owner index)
+    dist_cand = _multi_core_candidates(dist, cc, area, min_radius_px)
+    sure, sure_n = _sure_cores(prob, mask, cc, n, core_prob, core_min_area)
+    for i in np.flatnonzero((dist_cand | (sure_n >= 2)) & keep):
         x, y, w, h = (int(v) for v in stats[i, :4])
         blob = cc[y:y + h, x:x + w] == i
-        cores = _cores(dist[y:y + h, x:x + w] * blob, blob, int(area[i]), min_radius_px, ridge)
-        if len(cores) > 1:
-            cut[int(i)] = (blob, cores)
+        cores = _cores(dist[y:y + h, x:x + w] * blob, blob, int(area[i]), min_radius_px,
+                       ridge) if dist_cand[i] else []
+        if sure_n[i] >= 2 and sure_n[i] >= len(cores):
+            assert prob is not None and sure is not None
+            cut[int(i)] = (blob, _seeded(blob, prob[y:y + h, x:x + w], sure[y:y + h, x:x + w]))
+            count[i] = sure_n[i]
+        elif len(cores) > 1:
+            cut[int(i)] = (blob, _assign(blob, cores))
             count[i] = len(cores)
     start = np.ones(n, np.int64)
     start[1:] += np.cumsum(count)[:-1]
     lut = np.where(count == 1, start, 0).astype(np.int32)  # a blob cut in pieces: written below
     labels = np.take(lut, cc)
     split: list[tuple[int, tuple[int, int, int, int]]] = []
-    for j, (blob, cores) in cut.items():
+    for j, (blob, owner) in cut.items():
         x, y, w, h = (int(v) for v in stats[j, :4])
-        owner = _assign(blob, cores)
         sub = labels[y:y + h, x:x + w]
         sub[blob] = int(start[j]) + owner[blob]
         split.append((j, (x, y, w, h)))
@@ -205,6 +228,58 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     for j in cut:
         cut_label[start[j]:start[j] + count[j]] = True
     return _Blobs(labels, dist, cc, split, cut_label)
+
+
+def _sure_cores(prob: np.ndarray | None, mask: np.ndarray, cc: np.ndarray, n: int,
+                core_prob: float, core_min_area: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """The model's sure cores: (H, W) int32 patch ids (0 none) and the count (n,) per blob.
+
+    A patch is an 8-connected region of mask pixels with `prob >= core_prob` of at least
+    `core_min_area` pixels; `cc` (H, W) numbers the mask's `n - 1` blobs, each patch lies in one.
+    """
+    per_blob = np.zeros(n, np.int64)
+    if prob is None or core_prob > 1.0:
+        return None, per_blob
+    hi = ((prob >= core_prob) & (mask > 0)).astype(np.uint8)
+    m, patches_mat, st, _ = cv2.connectedComponentsWithStats(hi, connectivity=8)
+    big = st[:, cv2.CC_STAT_AREA] >= core_min_area
+    big[0] = False
+    if not big.any():
+        return None, per_blob
+    patches = np.asarray(patches_mat, np.int32)
+    idx = np.flatnonzero(hi)
+    blob_of = np.zeros(m, np.int64)
+    blob_of[patches.ravel()[idx]] = cc.ravel()[idx]  # every pixel of a patch: the same blob
+    per_blob += np.bincount(blob_of[big], minlength=n)
+    if not big[1:].all():  # the small patches seed nothing
+        patches = np.where(big[patches], patches, 0).astype(np.int32)
+    return patches, per_blob
+
+
+def _seeded(blob: np.ndarray, prob: np.ndarray, patches: np.ndarray) -> np.ndarray:
+    """Owner index (H, W) int32 of each pixel of `blob`: the sure patch it floods from.
+
+    A watershed of 1 - `prob` seeded with the patches of `blob` (ids in `patches`, numbered by
+    first appearance in raster order from 0): each piece is connected and grows to the
+    probability valleys; the one-pixel lines between pieces go to a neighbouring piece, so no
+    pixel of the blob is lost.
+    """
+    ids = patches[blob & (patches > 0)]
+    _, first = np.unique(ids, return_index=True)
+    order = ids[np.sort(first)]  # patch ids in raster order of their first pixel
+    seeds = np.zeros(int(patches.max()) + 1, np.int32)
+    seeds[order] = np.arange(1, len(order) + 1, dtype=np.int32)
+    markers = np.pad(np.where(blob, seeds[patches], 0), 1)  # a border: watershed marks its own
+    relief = np.pad(np.where(blob, (255.0 * (1.0 - prob)).round(), 255.0), 1, constant_values=255)
+    img = np.repeat(relief.astype(np.uint8)[:, :, None], 3, axis=2)
+    ws = cv2.watershed(img, markers)[1:-1, 1:-1]
+    line = blob & (ws <= 0)
+    if line.any():  # the lines between pieces: the piece of the nearest pixel that has one
+        has = ws > 0
+        _, near = cv2.distanceTransformWithLabels((~has).astype(np.uint8), cv2.DIST_L2, 5,
+                                                  labelType=cv2.DIST_LABEL_PIXEL)
+        ws = np.where(line, ws[has][np.maximum(near, 1) - 1], ws)  # labels: raster order
+    return np.where(blob, ws - 1, -1).astype(np.int32)
 
 
 def _multi_core_candidates(dist: np.ndarray, cc: np.ndarray, area: np.ndarray,
@@ -410,7 +485,8 @@ def _colonies(prob: np.ndarray, image_rgb: np.ndarray, mask: np.ndarray, cfg: Po
     positions (centroid, pick, bbox) are given in the frame's pixels, the labels in the window.
     """
     blobs = _split_touching(mask, cfg.split_min_radius_px, cfg.min_detect_area_px,
-                            cfg.split_ridge)
+                            cfg.split_ridge, prob, cfg.split_core_prob,
+                            cfg.split_core_min_area_px)
     labels = blobs.labels
     n = int(labels.max())
     if n == 0:

@@ -92,6 +92,62 @@ def test_a_higher_split_ridge_should_split_overlapping_discs() -> None:
     assert sorted(round(c.centroid[0]) for c in cols) == pytest.approx([28, 45], abs=2)
 
 
+def _touching_pair(seam: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two discs of radius 10 whose union is nearly round (no neck for the mask's shape to
+    show), the probability `seam` on the line where they meet and 0.99 inside each."""
+    m = np.zeros((60, 80), np.uint8)
+    cv2.circle(m, (33, 30), 10, 1, -1)
+    cv2.circle(m, (43, 30), 10, 1, -1)
+    prob = np.where(m > 0, np.float32(0.99), np.float32(0.0)).astype(np.float32)
+    yy, xx = np.mgrid[:60, :80]
+    prob[(m > 0) & (np.abs(xx - 38 - 0.3 * (yy - 30)) < 1.5)] = seam  # a slanted seam
+    return m, prob
+
+
+def test_the_models_sure_cores_should_split_colonies_the_mask_shape_joins() -> None:
+    m, prob = _touching_pair(seam=0.7)
+    img = np.full((60, 80, 3), 120, np.uint8)
+    assert len(postprocess(prob, img, PostConfig(split_core_prob=2.0)).colonies) == 1
+    res = postprocess(prob, img, PostConfig())
+    assert len(res.colonies) == 2
+    # every mask pixel kept (the seam line goes to a piece), each piece one connected region
+    np.testing.assert_array_equal(res.labels > 0, m > 0)
+    for c in res.colonies:
+        piece = (res.labels == c.id).astype(np.uint8)
+        assert cv2.connectedComponents(piece, connectivity=8)[0] == 2
+        assert res.labels[round(c.pick[1]), round(c.pick[0])] == c.id
+    assert sorted(round(c.centroid[0]) for c in res.colonies) == pytest.approx([31, 45], abs=2)
+    assert abs(res.colonies[0].area_px - res.colonies[1].area_px) < 60
+
+
+def test_sure_cores_should_not_split_what_the_model_is_sure_of_throughout() -> None:
+    m, prob = _touching_pair(seam=0.99)  # no seam: one colony as far as the model knows
+    img = np.full((60, 80, 3), 120, np.uint8)
+    assert len(postprocess(prob, img, PostConfig()).colonies) == 1
+    m, prob = _touching_pair(seam=0.7)
+    # one of the two sure patches below the size floor: it seeds nothing
+    yy, xx = np.mgrid[:60, :80]
+    prob[(m > 0) & (xx - 38 - 0.3 * (yy - 30) >= 1.5)] = 0.9  # right of the seam
+    prob[29:31, 46] = 0.99
+    assert len(postprocess(prob, img, PostConfig(split_core_min_area_px=4)).colonies) == 1
+    assert len(postprocess(prob, img, PostConfig(split_core_min_area_px=2)).colonies) == 2
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sure_core_splits_of_random_probability_fields_lose_and_leak_no_pixel(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    noise = cv2.GaussianBlur(rng.random((150, 200)).astype(np.float32), (0, 0), 4)
+    prob = np.clip((noise - noise.mean()) * 12 + 0.5, 0, 1).astype(np.float32)
+    img = np.full((150, 200, 3), 120, np.uint8)
+    res = postprocess(prob, img, PostConfig(min_detect_area_px=0, split_core_min_area_px=2))
+    mask = (prob >= 0.5).astype(np.uint8)
+    np.testing.assert_array_equal(res.labels > 0, mask > 0)
+    _, blob = cv2.connectedComponents(mask, connectivity=8)
+    pairs = np.unique(np.stack([res.labels[mask > 0], blob[mask > 0]], 1), axis=0)
+    assert len(np.unique(pairs[:, 0])) == len(pairs)  # each colony inside one blob
+    assert len(pairs) > len(np.unique(pairs[:, 1]))  # and some blobs were split
+
+
 def test_inscribed_pick_should_stay_inside_a_non_convex_colony() -> None:
     m = np.zeros((80, 80), np.uint8)
     cv2.circle(m, (40, 40), 25, 1, -1)
