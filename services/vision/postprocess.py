@@ -71,10 +71,11 @@ class PostConfig:
     # the model's own cores: a blob holding two or more separate patches this sure (of at least
     # split_core_min_area_px each) is cut along the probability valleys between them; above 1:
     # off. On the selection sets (the 28 real tiles of the training split's validation part, 60
-    # renders of seed 13) with the weights of 3a3a67d, 0.98 split most of the real clusters the
-    # mask's shape leaves whole: tiles R 0.810 -> 0.878, P 0.896 -> 0.898; renders F1 0.811 ->
-    # 0.829, IoU unchanged (0.95: tiles R 0.847; 0.99: P 0.870)
-    split_core_prob: float = 0.98
+    # renders of seed 13) with the shipped weights, 0.97 split most of the real clusters the
+    # mask's shape leaves whole: tiles R 0.815 -> 0.898, P 0.911 -> 0.903; renders F1 0.825 ->
+    # 0.842, IoU unchanged (0.98: tiles R 0.892, P 0.895; 0.99: 0.881, 0.883). The best level
+    # follows the model's calibration: with the weights before these, 0.98 was best
+    split_core_prob: float = 0.97
     split_core_min_area_px: float = 4.0
     edge_margin_px: float = 2.0
 
