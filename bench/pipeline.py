@@ -21,6 +21,7 @@ from services.orchestrator.demo import DemoError, run_demo
 
 TARGETS = {
     "inside_rate": (">=", 0.95),
+    "touching_picked": ("<=", 0),
     "pick_error_mm_mean": ("<=", 1.0),
     "compute_ms_per_pick_median": ("<=", 150.0),
     "cycle_s_per_colony_median": ("<=", 15.0),

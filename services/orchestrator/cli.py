@@ -225,7 +225,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(
         f"demo: picked {figures['picked']} of {figures['pickable']} pickable colonies "
         f"({figures['colonies_in_scene']} in the scene), inside rate {figures['inside_rate']}, "
-        f"mean error {figures['pick_error_mm_mean']} mm; report {figures['report']}",
+        f"mean error {figures['pick_error_mm_mean']} mm, touching colonies picked "
+        f"{figures['touching_picked']} of {figures['touching_in_scene']}; "
+        f"report {figures['report']}",
         file=sys.stderr,
     )
     if args.json:

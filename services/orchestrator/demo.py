@@ -11,6 +11,8 @@ Figures (the JSON keys of `colonypick demo --json`):
 - `colonies_in_scene`: colonies in the scene file;
 - `pickable`: colonies vision found pickable and the run planned; `picked`, `failed`: outcomes;
 - `inside_rate`: share of picked colonies whose tip landed inside the colony;
+- `touching_in_scene`: scene colonies that touch or merge with another (their outlines meet);
+  a picker must refuse them: `touching_picked`, the picks that landed inside one, should be 0;
 - `pick_error_mm_mean`, `pick_error_mm_max`: distance from the tip to the colony, 0 inside [mm];
 - `compute_ms_per_pick_median`: capture to command with motion excluded: the capture, segment and
   plan time shared over the picks plus the pick's own IK time [ms];
@@ -124,6 +126,7 @@ def figures_of(
     picked_ids = {p.colony_id for p in picked}
     sc = [s for s in scores if s.colony_id in picked_ids]
     errs = [s.error_m * 1000 for s in sc]
+    touching = {i for i, gap in scene.gaps_m().items() if gap <= 0}
     shared = sum(run.phase_times.get(k, 0.0) for k in ("capture", "segment", "plan"))
     n = max(1, len(picks))
     compute = [shared / n + (p.compute_s or 0.0) for p in picked]
@@ -138,6 +141,8 @@ def figures_of(
         "picked": counts["picked"],
         "failed": counts["failed"],
         "inside_rate": r(sum(s.inside for s in sc) / len(sc), 4) if sc else None,
+        "touching_in_scene": len(touching),
+        "touching_picked": sum(1 for s in sc if s.inside and s.scene_colony in touching),
         "pick_error_mm_mean": r(statistics.fmean(errs), 4) if errs else None,
         "pick_error_mm_max": r(max(errs), 4) if errs else None,
         "compute_ms_per_pick_median": r(statistics.median(compute) * 1000, 2) if compute else None,

@@ -428,13 +428,14 @@ def test_demo_figures_score_the_run_against_the_scene(harness) -> None:
     assert {s.scene_colony for s in scores} == {1, 2, 3, 4}
     figs = figures_of(j, rep.run_id, scene, scores, 12.5, "r.md")
     assert set(figs) == {
-        "colonies_in_scene", "pickable", "picked", "failed", "inside_rate", "pick_error_mm_mean",
-        "pick_error_mm_max", "compute_ms_per_pick_median", "cycle_s_per_colony_median", "wall_s",
-        "report",
+        "colonies_in_scene", "pickable", "picked", "failed", "inside_rate", "touching_in_scene",
+        "touching_picked", "pick_error_mm_mean", "pick_error_mm_max", "compute_ms_per_pick_median",
+        "cycle_s_per_colony_median", "wall_s", "report",
     }  # fmt: skip
     assert figs["colonies_in_scene"] == 5 and figs["pickable"] == 5
     assert figs["picked"] == 4 and figs["failed"] == 1
     assert figs["inside_rate"] == 1.0 and figs["pick_error_mm_max"] == 0.0
+    assert figs["touching_in_scene"] == 0 and figs["touching_picked"] == 0
     assert 0 < figs["compute_ms_per_pick_median"] < 1000
     assert 0 < figs["cycle_s_per_colony_median"] < 5
     # a scene shifted by 4 mm makes every pick miss by a few mm
@@ -443,6 +444,12 @@ def test_demo_figures_score_the_run_against_the_scene(harness) -> None:
     )
     miss = figures_of(j, rep.run_id, moved, score_run(j, rep.run_id, moved), 1.0, "r.md")
     assert miss["inside_rate"] == 0.0 and miss["pick_error_mm_mean"] > 2.0
+    # a colony the scene says touches colony 1, which was picked: a pick of a touching colony
+    x1, y1, r1 = COLONIES[0]
+    pair = scene.model_copy(update={"colonies": [*scene.colonies, ColonyModel(
+        id=6, x_m=x1 + r1 + 0.0007, y_m=y1, radius_m=0.0008)]})
+    both = figures_of(j, rep.run_id, pair, score_run(j, rep.run_id, pair), 1.0, "r.md")
+    assert both["touching_in_scene"] == 2 and both["touching_picked"] == 1
 
 
 def test_a_device_fault_while_hovering_waits_then_the_run_starts_over(harness) -> None:

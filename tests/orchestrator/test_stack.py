@@ -69,6 +69,7 @@ def test_the_demo_picks_a_small_plate_inside_every_colony(tmp_path: Path) -> Non
     assert figs["pickable"] >= 2
     assert figs["picked"] == figs["pickable"] and figs["failed"] == 0
     assert figs["inside_rate"] >= 0.95
+    assert figs["touching_picked"] == 0
     assert figs["pick_error_mm_mean"] <= 1.0
     report = Path(figs["report"])
     text = report.read_text()
