@@ -210,7 +210,7 @@ def serve_fk(session, keys, kin):
 def fk_routed(session, keys) -> bool:
     try:
         bus.call(session, keys.ik_fk, FKRequest(joints=dict(HOVER), links=[]), FKReply, 2.0)
-    except bus.NoReply:
+    except (bus.NoReply, bus.CallTimeout):
         return False
     return True
 
