@@ -177,7 +177,8 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     that is a lobe, not a neck. Each pixel of a blob with several colonies goes to the core
     with the smallest distance / core depth, which for touching discs cuts through the point
     where they touch. Blobs smaller than `min_area_px` are dropped (specks). Labels are numbered
-    in the order of the blobs' components, the colonies of one blob in the order of their cores.
+    in the order of the blobs' components, the colonies of one blob in the order of their cores
+    (of their sure patches' first pixels in raster order, for a blob cut by those).
 
     With `prob` (H, W) float32, the colony probability the mask was thresholded from, the
     model's own cores count too: the 8-connected patches of `prob >= core_prob` of at least
