@@ -69,7 +69,7 @@ class PostConfig:
     # two cores are one colony when the mask between them stays this deep (of the shallower)
     split_ridge: float = 0.85
     # the model's own cores: a blob holding two or more separate patches this sure (of at least
-    # split_core_min_area_px each) is cut along the probability valleys between them; above 1:
+    # split_core_min_area_px each) is cut midway between them (each pixel to its nearest); above 1:
     # off. On the selection sets (the 28 real tiles of the training split's validation part, 60
     # renders of seed 13) with the shipped weights, 0.97 split most of the real clusters the
     # mask's shape leaves whole: tiles R 0.815 -> 0.898, P 0.911 -> 0.903; renders F1 0.825 ->
@@ -183,10 +183,9 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
     With `prob` (H, W) float32, the colony probability the mask was thresholded from, the
     model's own cores count too: the 8-connected patches of `prob >= core_prob` of at least
     `core_min_area` pixels. A blob holding two or more of them, and no fewer than it has
-    distance cores, is cut along the probability valleys between them instead (a seeded
-    watershed, see :func:`_seeded`): touching colonies whose union is nearly round have no neck
-    in the mask but still a dimmer seam in the probability, and a curved colony, one sure patch,
-    is not cut into lobes.
+    distance cores, is cut midway between them instead (see :func:`_seeded`): touching colonies
+    whose union is nearly round have no neck in the mask, but the model is less sure along the
+    seam between them, and a curved colony, one sure patch, is not cut into lobes.
 
     Only blobs with two or more separate marker candidates get the per-blob work: the candidates
     of the whole frame come from one pass (see :func:`_multi_core_candidates`), which leaves the
@@ -210,8 +209,8 @@ def _split_touching(mask: np.ndarray, min_radius_px: float, min_area_px: float =
         cores = _cores(dist[y:y + h, x:x + w] * blob, blob, int(area[i]), min_radius_px,
                        ridge) if dist_cand[i] else []
         if sure_n[i] >= 2 and sure_n[i] >= len(cores):
-            assert prob is not None and sure is not None
-            cut[int(i)] = (blob, _seeded(blob, prob[y:y + h, x:x + w], sure[y:y + h, x:x + w]))
+            assert sure is not None
+            cut[int(i)] = (blob, _seeded(blob, sure[y:y + h, x:x + w]))
             count[i] = sure_n[i]
         elif len(cores) > 1:
             cut[int(i)] = (blob, _assign(blob, cores))
@@ -258,30 +257,25 @@ def _sure_cores(prob: np.ndarray | None, mask: np.ndarray, cc: np.ndarray, n: in
     return patches, per_blob
 
 
-def _seeded(blob: np.ndarray, prob: np.ndarray, patches: np.ndarray) -> np.ndarray:
-    """Owner index (H, W) int32 of each pixel of `blob`: the sure patch it floods from.
+def _seeded(blob: np.ndarray, patches: np.ndarray) -> np.ndarray:
+    """Owner index (H, W) int32 of each pixel of `blob`: the nearest of its sure patches.
 
-    A watershed of 1 - `prob` seeded with the patches of `blob` (ids in `patches`, numbered by
-    first appearance in raster order from 0): each piece is connected and grows to the
-    probability valleys; the one-pixel lines between pieces go to a neighbouring piece, so no
-    pixel of the blob is lost.
+    The patches of `blob` (ids in `patches`) are numbered by first appearance in raster order
+    from 0; each pixel goes to the patch nearest to it (Euclidean, to the patch's edge), so the
+    cut runs midway between the patches. Where the model's certainty falls off over the same
+    width inside every colony's edge, that is where two colonies of any sizes touch; it does not
+    wander with the noise of a flat or shallow seam, as a flood of the probability did.
     """
-    ids = patches[blob & (patches > 0)]
+    src = blob & (patches > 0)
+    ids = patches[src]  # raster order
     _, first = np.unique(ids, return_index=True)
-    order = ids[np.sort(first)]  # patch ids in raster order of their first pixel
+    order = ids[np.sort(first)]
     seeds = np.zeros(int(patches.max()) + 1, np.int32)
-    seeds[order] = np.arange(1, len(order) + 1, dtype=np.int32)
-    markers = np.pad(np.where(blob, seeds[patches], 0), 1)  # a border: watershed marks its own
-    relief = np.pad(np.where(blob, (255.0 * (1.0 - prob)).round(), 255.0), 1, constant_values=255)
-    img = np.repeat(relief.astype(np.uint8)[:, :, None], 3, axis=2)
-    ws = cv2.watershed(img, markers)[1:-1, 1:-1]
-    line = blob & (ws <= 0)
-    if line.any():  # the lines between pieces: the piece of the nearest pixel that has one
-        has = ws > 0
-        _, near = cv2.distanceTransformWithLabels((~has).astype(np.uint8), cv2.DIST_L2, 5,
-                                                  labelType=cv2.DIST_LABEL_PIXEL)
-        ws = np.where(line, ws[has][np.maximum(near, 1) - 1], ws)  # labels: raster order
-    return np.where(blob, ws - 1, -1).astype(np.int32)
+    seeds[order] = np.arange(len(order), dtype=np.int32)
+    _, near = cv2.distanceTransformWithLabels((~src).astype(np.uint8), cv2.DIST_L2, 5,
+                                              labelType=cv2.DIST_LABEL_PIXEL)
+    owner = seeds[ids][near - 1]  # DIST_LABEL_PIXEL numbers the source pixels in raster order
+    return np.where(blob, owner, -1).astype(np.int32)
 
 
 def _multi_core_candidates(dist: np.ndarray, cc: np.ndarray, area: np.ndarray,

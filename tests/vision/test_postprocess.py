@@ -133,6 +133,27 @@ def test_sure_cores_should_not_split_what_the_model_is_sure_of_throughout() -> N
     assert len(postprocess(prob, img, PostConfig(split_core_min_area_px=2)).colonies) == 2
 
 
+@pytest.mark.parametrize("seam_px", [3, 7, 11])
+def test_a_sure_core_cut_should_halve_two_equal_colonies_whatever_the_seam(seam_px: int) -> None:
+    # a flat seam of any width, or a shallow valley under noise, must not move the cut: a review
+    # found a watershed of the probability giving one piece the whole seam (359 / 148 px)
+    m = np.zeros((60, 80), np.uint8)
+    cv2.circle(m, (33, 30), 10, 1, -1)
+    cv2.circle(m, (43, 30), 10, 1, -1)
+    xx = np.mgrid[:60, :80][1]
+    img = np.full((60, 80, 3), 120, np.uint8)
+    flat = np.where(m > 0, np.float32(0.99), np.float32(0.0)).astype(np.float32)
+    flat[(m > 0) & (np.abs(xx - 38) <= seam_px // 2)] = 0.7
+    rng = np.random.default_rng(seam_px)
+    valley = np.clip(0.75 + 0.024 * np.abs(xx - 38) + rng.normal(0, 0.01, m.shape), 0.5, 0.99)
+    valley = np.where(m > 0, valley, 0).astype(np.float32)
+    for prob in (flat, valley):
+        cols = postprocess(prob, img, PostConfig()).colonies
+        assert len(cols) == 2
+        a, b = sorted(c.area_px for c in cols)
+        assert b - a <= 25 and a + b == m.sum()
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_sure_core_splits_of_random_probability_fields_lose_and_leak_no_pixel(seed: int) -> None:
     rng = np.random.default_rng(seed)
