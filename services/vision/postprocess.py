@@ -73,8 +73,8 @@ class PostConfig:
     # off. On the selection sets (the 28 real tiles of the training split's validation part, 60
     # renders of seed 13) with the shipped weights, 0.97 split most of the real clusters the
     # mask's shape leaves whole: tiles R 0.815 -> 0.898, P 0.911 -> 0.903; renders F1 0.825 ->
-    # 0.843, IoU unchanged (0.98: tiles R 0.895, P 0.897; 0.99: 0.881, 0.883). The best level
-    # follows the model's calibration: with the weights before these, 0.98 was best
+    # 0.843, IoU unchanged (0.98: tiles R 0.895, P 0.897). The best level follows the model's
+    # calibration: with the weights before these, 0.98 was best
     split_core_prob: float = 0.97
     split_core_min_area_px: float = 4.0
     edge_margin_px: float = 2.0
