@@ -34,6 +34,10 @@ def _post_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None, help="checkpoint .pt (default: shipped weights)")
     p.add_argument("--backend", choices=["auto", "int8", "onnx", "torch"], default="auto")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for the network")
+    p.add_argument("--headroom", type=float, default=None,
+                   help="a frame larger than the model's input is shrunk only to fit this "
+                        "multiple of it (default 4/3: 640x480 frames at their own size; 1: "
+                        "to the input size)")
     p.add_argument("--strategy", choices=["inscribed", "centroid"], default="inscribed",
                    help="pick point strategy")
     p.add_argument("--dish", choices=["required", "auto", "off"], default="auto",
@@ -58,10 +62,12 @@ def _post_config(args: argparse.Namespace) -> Any:
 
 
 def _segmenter(args: argparse.Namespace) -> Any:
+    from services.vision.config import INPUT_HEADROOM
     from services.vision.inference import Segmenter
 
     return Segmenter(Path(args.weights) if args.weights else None, backend=args.backend,
-                     threads=args.threads)
+                     threads=args.threads,
+                     headroom=INPUT_HEADROOM if args.headroom is None else args.headroom)
 
 
 def cmd_synth(args: argparse.Namespace) -> int:

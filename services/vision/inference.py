@@ -1,11 +1,15 @@
 """Run a trained U-Net on images of any size: scaling, backends (ONNX Runtime or torch), timing.
 
-How images are scaled: every image is resized (area interpolation down, bilinear up, aspect
-ratio kept) so that it fits inside the model input size recorded in the checkpoint (480x360 for
-the default weights: a 640x480 frame is scaled by 0.75, a 500x500 photo becomes 360x360, a
-100x100 tile is enlarged to 360x360), padded by edge replication to a multiple of 16, run
-through the network; the probability map is cropped and resized back to the original size, so
-every output (mask, centroid, pick point, area) is in the original image's pixels.
+How images are scaled: an image smaller than the model input size recorded in the checkpoint
+(480x360 for the default weights) is enlarged to fit inside it, aspect ratio kept (a 100x100 tile
+becomes 360x360, the scale the real tiles were trained at); a larger one is shrunk only as far
+as it must to fit inside `headroom` times that size (4/3 by default, the largest zoom of the
+training augmentation, which scales crops by 0.75-1.33), and never enlarged by it: a 640x480
+camera frame runs at its own resolution, where the smallest colonies keep their pixels, and a
+1280x960 frame is shrunk to 640x480. Area interpolation down, bilinear up; padded by edge
+replication to a multiple of the model's `pad_multiple`; the probability map is cropped and
+resized back to the original size, so every output (mask, centroid, pick point, area) is in the
+original image's pixels.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from services.vision.config import INPUT_HEADROOM
 from services.vision.model import PAD_MULTIPLE, UNet, load_checkpoint
 from services.vision.postprocess import DishRegion, PostConfig, PostResult, find_dish, postprocess
 
@@ -33,22 +38,32 @@ class NoDishError(ValueError):
     """The image shows no Petri dish (and the request needs one)."""
 
 
-def fit_size(w: int, h: int, max_wh: tuple[int, int]) -> tuple[int, int, float]:
-    """Size (w', h') of an image (w, h) scaled to fit inside `max_wh`, and the scale factor."""
+def fit_size(w: int, h: int, max_wh: tuple[int, int], headroom: float = 1.0
+             ) -> tuple[int, int, float]:
+    """Size (w', h') of an image (w, h) for a model of input size `max_wh`, and the scale.
+
+    An image that fits inside `max_wh` is enlarged to fit it; a larger one is shrunk to fit
+    inside `headroom` x `max_wh`, but never enlarged by the headroom (scale at most 1).
+    """
+    if headroom < 1.0:
+        raise ValueError(f"headroom must be >= 1, got {headroom}")
     s = min(max_wh[0] / w, max_wh[1] / h)
+    if s < 1.0:
+        s = min(1.0, s * headroom)
     return max(1, round(w * s)), max(1, round(h * s)), s
 
 
-def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int], multiple: int = PAD_MULTIPLE
-                   ) -> tuple[np.ndarray, int, int]:
+def to_model_input(image_rgb: np.ndarray, max_wh: tuple[int, int], multiple: int = PAD_MULTIPLE,
+                   headroom: float = 1.0) -> tuple[np.ndarray, int, int]:
     """(H, W, 3) uint8 RGB -> (1, 3, H', W') float32 in [0, 1], plus the unpadded (w', h').
 
-    H' and W' are padded up to multiples of `multiple` (the model's ``cfg.pad_multiple``).
+    The image is scaled by :func:`fit_size` (`max_wh`, `headroom`); H' and W' are padded up to
+    multiples of `multiple` (the model's ``cfg.pad_multiple``).
     """
     if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
         raise ValueError(f"need an RGB image (H, W, 3), got shape {image_rgb.shape}")
     h, w = image_rgb.shape[:2]
-    nw, nh, s = fit_size(w, h, max_wh)
+    nw, nh, s = fit_size(w, h, max_wh, headroom)
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
     small = cv2.resize(image_rgb, (nw, nh), interpolation=interp)
     ph = (-nh) % multiple
@@ -78,8 +93,11 @@ class Segmenter:
     """A loaded model plus its pre/post-processing. Thread-unsafe: one call at a time."""
 
     def __init__(self, weights: Path | None = None, backend: str = "auto", threads: int = 2,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", headroom: float = INPUT_HEADROOM) -> None:
         """Load `weights` (default: the shipped ones) for `backend` "auto"|"int8"|"onnx"|"torch".
+
+        headroom: how far a frame larger than the model's input size is spared shrinking (see
+        :func:`fit_size`, :data:`INPUT_HEADROOM`); 1.0 shrinks it to the input size.
 
         "int8": ONNX Runtime on the int8 copy beside the weights (see
         :mod:`services.vision.quantize`), "onnx": ONNX Runtime in float32, "torch": PyTorch.
@@ -105,6 +123,9 @@ class Segmenter:
         self.input_size: tuple[int, int] = tuple(self.meta.get("input_size", DEFAULT_INPUT_SIZE))
         self.name = str(self.meta.get("model_name", self.weights.stem))
         self.threads = threads
+        if headroom < 1.0:
+            raise ValueError(f"headroom must be >= 1, got {headroom}")
+        self.headroom = float(headroom)
         self._ort: Any = None
         int8 = _int8_copy(self.weights) if device == "cpu" and backend in ("auto", "int8") \
             else None
@@ -129,7 +150,8 @@ class Segmenter:
     def probability(self, image_rgb: np.ndarray) -> np.ndarray:
         """Colony probability (H, W) float32 in [0, 1] for an RGB uint8 image (H, W, 3)."""
         h, w = image_rgb.shape[:2]
-        x, nw, nh = to_model_input(image_rgb, self.input_size, self.model.cfg.pad_multiple)
+        x, nw, nh = to_model_input(image_rgb, self.input_size, self.model.cfg.pad_multiple,
+                                   self.headroom)
         if self._ort is not None:
             logits = self._ort.run(None, {"image": x})[0][0, 0]
         else:
@@ -138,7 +160,8 @@ class Segmenter:
             with torch.inference_mode():
                 logits = self.model(torch.from_numpy(x).to(self.device))[0, 0].float().cpu().numpy()
         logits = np.ascontiguousarray(logits[:nh, :nw], np.float32)
-        # sigmoid at the model's resolution (4x fewer pixels), then resize the probability
+        # sigmoid at the model's resolution (fewer pixels when the image was shrunk), then
+        # resize the probability
         prob: np.ndarray = np.clip(logits, -30, 30)
         np.negative(prob, out=prob)
         np.exp(prob, out=prob)

@@ -93,7 +93,7 @@ def quantize(weights: Path, out: Path | None = None, images: Sequence[np.ndarray
     )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from services.vision.inference import DEFAULT_INPUT_SIZE, to_model_input
+    from services.vision.inference import DEFAULT_INPUT_SIZE, INPUT_HEADROOM, to_model_input
     from services.vision.model import load_checkpoint
 
     weights = Path(weights)
@@ -104,7 +104,9 @@ def quantize(weights: Path, out: Path | None = None, images: Sequence[np.ndarray
     frames = calibration_images(n_synth, seed) + list(images)
     if not frames:
         raise ValueError("no calibration images")
-    tensors = [to_model_input(img, input_size, model.cfg.pad_multiple)[0] for img in frames]
+    # calibrated at the scale the service runs them (a 640x480 render at its own size)
+    tensors = [to_model_input(img, input_size, model.cfg.pad_multiple, INPUT_HEADROOM)[0]
+               for img in frames]
 
     class _Reader(CalibrationDataReader):
         def __init__(self) -> None:

@@ -70,7 +70,8 @@ class VisionHandler:
 
         self.cfg = cfg
         self.segmenter = Segmenter(Path(cfg.weights) if cfg.weights else None,
-                                   backend=cfg.backend, threads=cfg.threads, device=cfg.device)
+                                   backend=cfg.backend, threads=cfg.threads, device=cfg.device,
+                                   headroom=cfg.headroom)
         self._lock = threading.Lock()  # one network call at a time
         self.n_served = 0
         self._warm_up()
@@ -92,6 +93,7 @@ class VisionHandler:
             "model": self.segmenter.name,
             "weights": str(self.segmenter.weights),
             "input_size": list(self.segmenter.input_size),
+            "headroom": self.segmenter.headroom,
             "parameters": meta.get("parameters"),
             "training_metrics": {k: best.get(k) for k in ("val_iou", "val_dice", "epoch")},
             "evaluation": meta.get("evaluation"),

@@ -131,6 +131,7 @@ def test_info_names_the_model(tiny_vision: None, session: zenoh.Session, tiny_ck
     assert info.service == "vision"
     assert info.extra["weights"] == str(tiny_ckpt)
     assert info.extra["input_size"] == [160, 120]
+    assert info.extra["headroom"] == pytest.approx(4 / 3)  # 640x480 frames at 213x160
     assert info.extra["backend"] == "onnx"  # no int8 copy beside these weights: float32
     assert "val_iou" in info.extra["training_metrics"]
 
@@ -163,3 +164,14 @@ def test_colonypick_query_with_a_real_photo_returns_pick_points(
     reply = SegmentReply.model_validate_json(r.stdout)
     assert reply.n_pickable > 0
     assert all(c.pick.u >= 0 and c.pick.v >= 0 for c in reply.colonies)
+
+
+def test_the_config_headroom_reaches_the_network(tiny_ckpt: Path) -> None:
+    from pydantic import ValidationError
+
+    from services.vision.config import VisionConfig
+
+    h = vision_service.VisionHandler(VisionConfig(weights=str(tiny_ckpt), headroom=1.0))
+    assert h.segmenter.headroom == 1.0 and h.info()["headroom"] == 1.0
+    with pytest.raises(ValidationError, match="headroom"):
+        VisionConfig(headroom=0.5)

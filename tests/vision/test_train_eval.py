@@ -61,6 +61,40 @@ def test_scaling_rule_fits_inside_the_input_and_pads_to_16() -> None:
     assert x.shape[2] % 16 == 0 and x.shape[3] % 16 == 0 and nw == 320
 
 
+def test_headroom_spares_a_frame_shrinking_but_never_enlarges_it() -> None:
+    # a 640x480 frame through a 480x360 model: at its own size with 4/3, shrunk with 1
+    assert fit_size(640, 480, (480, 360), 4 / 3) == (640, 480, 1.0)
+    assert fit_size(640, 480, (480, 360), 1.0) == (480, 360, 0.75)
+    # larger frames are shrunk to fit 4/3 of the input, never past their own size
+    assert fit_size(1280, 960, (480, 360), 4 / 3) == (640, 480, 0.5)
+    assert fit_size(560, 420, (480, 360), 4 / 3) == (560, 420, 1.0)
+    # a small image is enlarged to fit the input itself, as the tiles were trained
+    assert fit_size(100, 100, (480, 360), 4 / 3) == (360, 360, 3.6)
+    x, nw, nh = to_model_input(np.zeros((480, 640, 3), np.uint8), (480, 360), 32, 4 / 3)
+    assert (nw, nh) == (640, 480) and x.shape == (1, 3, 480, 640)
+    with pytest.raises(ValueError, match="headroom"):
+        fit_size(640, 480, (480, 360), 0.9)
+
+
+def test_segmenter_runs_the_network_at_the_size_its_headroom_gives(tiny_ckpt: Path) -> None:
+    img = np.random.default_rng(2).integers(0, 255, (480, 640, 3)).astype(np.uint8)
+    shapes = []
+    for headroom in (1.0, 2.0):
+        seg = Segmenter(tiny_ckpt, backend="onnx", threads=1, headroom=headroom)
+        run = seg._ort.run
+
+        def spy(out: object, feeds: dict[str, np.ndarray], run: object = run) -> object:
+            shapes.append(feeds["image"].shape[2:])
+            return run(out, feeds)  # type: ignore[operator]
+
+        seg._ort.run = spy
+        assert seg.probability(img).shape == (480, 640)
+    # the tiny model's input is 160x120: 640x480 is shrunk to it, or only to 320x240
+    assert shapes == [(120, 160), (240, 320)]
+    with pytest.raises(ValueError, match="headroom"):
+        Segmenter(tiny_ckpt, backend="onnx", threads=1, headroom=0.5)
+
+
 @pytest.mark.parametrize(
     ("data", "match"),
     [(b"", "empty"), (b"not an image", "decoded"), (None, "3 channels"), (b"16bit", "8-bit")],
