@@ -11,8 +11,9 @@ from services.common.config import ServiceConfig
 #: A frame larger than the model's input size is shrunk only to fit this multiple of it: the
 #: training augmentation scales crops by up to 1.33, so the network knows colonies this much
 #: larger than at its input size, and a 640x480 frame keeps its smallest colonies' pixels
-#: (on the seed-13 renders with the weights of 2026-12-14: colony F1 0.843 -> 0.868, IoU
-#: 0.708 -> 0.718, at ~1.8x the network's time)
+#: (on the seed-13 renders, with the stage-4 weights trained at 480x360: colony F1 0.843 ->
+#: 0.868, IoU 0.708 -> 0.718, at ~1.8x the network's time; the shipped weights were then
+#: fine-tuned at 640x480, so a 640x480 frame runs at its own size through them with any headroom)
 INPUT_HEADROOM = 4 / 3
 
 
@@ -32,9 +33,9 @@ class VisionConfig(ServiceConfig):
     headroom: float = Field(
         default=INPUT_HEADROOM, ge=1.0, le=8.0,
         description="A frame larger than the model's input size is shrunk only to fit this "
-        "multiple of it, never enlarged (4/3: a 640x480 frame runs at its own resolution "
-        "through the shipped 480x360 model); 1.0 shrinks it to the input size, faster but "
-        "missing more of the smallest colonies.",
+        "multiple of it, never enlarged (4/3, the largest zoom of the training augmentation: "
+        "a 1280x960 frame runs at 853x640 through the shipped 640x480 model); 1.0 shrinks it "
+        "to the input size, faster but missing more of the smallest colonies.",
     )
     serve_all_stations: bool = Field(
         default=False,

@@ -63,7 +63,7 @@ class PostConfig:
     isolation_px: float = 6.0
     # a colony the model is unsure of (mean probability) is reported but not picked: on held-out
     # renders (seed 13) 0.8 kept 85 % of the correct pickable detections and 38 % of the wrong
-    # ones with the shipped weights (pick precision 0.971 -> 0.987)
+    # ones with the weights then shipped (pick precision 0.971 -> 0.987)
     min_pick_score: float = 0.8
     split_min_radius_px: float = 1.0  # touching colonies are split only above this size
     # two cores are one colony when the mask between them stays this deep (of the shallower)
@@ -71,7 +71,7 @@ class PostConfig:
     # the model's own cores: a blob holding two or more separate patches this sure (of at least
     # split_core_min_area_px each) is cut midway between them (each pixel to its nearest); above 1:
     # off. On the selection sets (the 28 real tiles of the training split's validation part, 60
-    # renders of seed 13) with the shipped weights, 0.97 split most of the real clusters the
+    # renders of seed 13) with the stage-4 weights, 0.97 split most of the real clusters the
     # mask's shape leaves whole: tiles R 0.815 -> 0.898, P 0.911 -> 0.903; renders F1 0.825 ->
     # 0.843, IoU unchanged (0.98: tiles R 0.895, P 0.897). The best level follows the model's
     # calibration: with the weights before these, 0.98 was best
