@@ -36,8 +36,8 @@ def _post_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="CPU threads for the network")
     p.add_argument("--headroom", type=float, default=None,
                    help="a frame larger than the model's input is shrunk only to fit this "
-                        "multiple of it (default 4/3: 640x480 frames at their own size; 1: "
-                        "to the input size)")
+                        "multiple of it (default 4/3, the largest zoom of the training "
+                        "augmentation; 1: to the input size)")
     p.add_argument("--strategy", choices=["inscribed", "centroid"], default="inscribed",
                    help="pick point strategy")
     p.add_argument("--dish", choices=["required", "auto", "off"], default="auto",
