@@ -30,11 +30,22 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _headroom(text: str) -> float:
+    """Parse a headroom: a number >= 1 (how far a large frame is spared shrinking)."""
+    try:
+        v = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {text!r}") from exc
+    if not v >= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"headroom must be >= 1, got {text}")
+    return v
+
+
 def _post_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None, help="checkpoint .pt (default: shipped weights)")
     p.add_argument("--backend", choices=["auto", "int8", "onnx", "torch"], default="auto")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for the network")
-    p.add_argument("--headroom", type=float, default=None,
+    p.add_argument("--headroom", type=_headroom, default=None,
                    help="a frame larger than the model's input is shrunk only to fit this "
                         "multiple of it (default 4/3, the largest zoom of the training "
                         "augmentation; 1: to the input size)")

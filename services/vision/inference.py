@@ -46,7 +46,7 @@ def fit_size(w: int, h: int, max_wh: tuple[int, int], headroom: float = 1.0
     An image that fits inside `max_wh` is enlarged to fit it; a larger one is shrunk to fit
     inside `headroom` x `max_wh`, but never enlarged by the headroom (scale at most 1).
     """
-    if headroom < 1.0:
+    if not headroom >= 1.0:  # nan too
         raise ValueError(f"headroom must be >= 1, got {headroom}")
     s = min(max_wh[0] / w, max_wh[1] / h)
     if s < 1.0:
@@ -124,7 +124,7 @@ class Segmenter:
         self.input_size: tuple[int, int] = tuple(self.meta.get("input_size", DEFAULT_INPUT_SIZE))
         self.name = str(self.meta.get("model_name", self.weights.stem))
         self.threads = threads
-        if headroom < 1.0:
+        if not headroom >= 1.0:  # nan too
             raise ValueError(f"headroom must be >= 1, got {headroom}")
         self.headroom = float(headroom)
         self._ort: Any = None

@@ -72,8 +72,17 @@ def test_headroom_spares_a_frame_shrinking_but_never_enlarges_it() -> None:
     assert fit_size(100, 100, (480, 360), 4 / 3) == (360, 360, 3.6)
     x, nw, nh = to_model_input(np.zeros((480, 640, 3), np.uint8), (480, 360), 32, 4 / 3)
     assert (nw, nh) == (640, 480) and x.shape == (1, 3, 480, 640)
-    with pytest.raises(ValueError, match="headroom"):
-        fit_size(640, 480, (480, 360), 0.9)
+    for bad in (0.9, float("nan")):
+        with pytest.raises(ValueError, match="headroom"):
+            fit_size(640, 480, (480, 360), bad)
+
+
+def test_the_cli_refuses_a_headroom_below_one_with_a_usage_error(tmp_path: Path) -> None:
+    img = tmp_path / "f.png"
+    cv2.imwrite(str(img), np.zeros((48, 64, 3), np.uint8))
+    for bad in ("0.5", "nan", "x"):
+        r = run_cli("vision", "segment", str(img), "--headroom", bad, timeout=120)
+        assert r.returncode == 2 and "headroom" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_segmenter_runs_the_network_at_the_size_its_headroom_gives(tiny_ckpt: Path) -> None:
