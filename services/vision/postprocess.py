@@ -89,7 +89,8 @@ class PostResult:
 
 
 def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
-              min_radius_frac: float = 0.15, min_held: float = 0.5) -> DishRegion | None:
+              min_radius_frac: float = 0.15, min_held: float = 0.5, near: float = 1.5,
+              min_near_held: float = 0.9) -> DishRegion | None:
     """Find the Petri dish as a large circle of edges; None when there is none.
 
     image_rgb: (H, W, 3) uint8. prob: optional colony probability (H', W') of the same image
@@ -98,7 +99,12 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     outvote the colonies inside) wins, so an inner reflection or a wall ring does not cut
     colonies off; a circle holding less than `min_held` of the blobs is no dish (in a close-up
     the rim may be out of the frame, and the best circle left is some ring across the agar:
-    better no dish than half the colonies).
+    better no dish than half the colonies). Nor is one holding less than `min_near_held` of the
+    blobs within `near` radii of its centre: colonies just past a ring show that the agar goes
+    on there, while clutter far out on the bench does not count against the rim. On the held-out
+    renders (seed 2) the second test lifted IoU 0.7205 -> 0.7271 (seed 13: 0.7290 -> 0.7315),
+    and of the 34 real `Original_img` plates it changed one, a close-up (24.Rhodobacter) whose
+    inner ring had cut off 52 of its 218 colonies.
 
     Candidates are Hough circles on a blurred copy scaled to 128 px on the long side (the blur
     removes colony edges, the rim stays). A candidate needs at least 40 % of its circumference
@@ -145,8 +151,11 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     ok = (visible >= 0.4) & (support >= 0.3)
     key = support * visible**0.5
     if blobs is not None and len(blobs):
-        held = ((blobs[None, :, 0] - cx) ** 2 + (blobs[None, :, 1] - cy) ** 2 <= r * r).mean(1)
+        d2 = (blobs[None, :, 0] - cx) ** 2 + (blobs[None, :, 1] - cy) ** 2
+        held = (d2 <= r * r).mean(1)
         ok &= held >= min_held  # below: a ring inside the dish (a close-up, rim out of frame)
+        near_n = (d2 <= (near * r) ** 2).sum(1)
+        ok &= (d2 <= r * r).sum(1) >= min_near_held * near_n
         key = key * held**2
     if not ok.any():
         return None

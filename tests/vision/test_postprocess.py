@@ -296,6 +296,26 @@ def test_a_ring_across_a_close_up_should_not_be_taken_for_the_dish() -> None:
     assert ring is not None and ring.radius_px == pytest.approx(150, rel=0.1)
 
 
+def test_colonies_just_outside_a_ring_should_show_it_is_not_the_dish() -> None:
+    # the same close-up, but the ring holds most colonies (20 of 28): the 8 just outside it
+    # (within 1.5 radii) show that the agar goes on past it, so it is not the dish's rim
+    img = np.full((480, 640, 3), (150, 130, 75), np.uint8)
+    cv2.circle(img, (330, 230), 150, (200, 180, 120), -1)
+    cv2.circle(img, (330, 230), 150, (225, 225, 230), 4)
+    angles = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    inside = [(330 + rad * math.cos(a + k), 230 + rad * math.sin(a + k))
+              for k, rad in ((0.0, 50), (0.4, 100), (0.2, 125)) for a in angles][:20]
+    just_out = [(330 + 175 * math.cos(a), 230 + 175 * math.sin(a)) for a in angles]
+    prob = np.zeros((480, 640), np.float32)
+    for x, y in inside + just_out:
+        cv2.circle(img, (round(x), round(y)), 5, (250, 250, 245), -1)
+        cv2.circle(prob, (round(x), round(y)), 5, 1.0, -1)
+    assert find_dish(img, prob, min_near_held=0.0) is not None  # most colonies are inside
+    assert find_dish(img, prob) is None
+    res = postprocess(prob, img, PostConfig(), find_dish(img, prob))
+    assert len(res.colonies) == 28
+
+
 def test_a_large_false_blob_outside_should_not_outvote_the_colonies_in_the_dish() -> None:
     # a glove or a label beside the dish, taken for colony by the model, with more pixels
     # than the five colonies inside: the dish still holds most colonies and must be found
