@@ -47,8 +47,8 @@ def _post_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="CPU threads for the network")
     p.add_argument("--headroom", type=_headroom, default=None,
                    help="a frame larger than the model's input is shrunk only to fit this "
-                        "multiple of it (default 4/3, the largest zoom of the training "
-                        "augmentation; 1: to the input size)")
+                        "multiple of it (default 2: a 1280x960 frame runs whole through the "
+                        "640x480 model; 1: to the input size, faster)")
     p.add_argument("--strategy", choices=["inscribed", "centroid"], default="inscribed",
                    help="pick point strategy")
     p.add_argument("--dish", choices=["required", "auto", "off"], default="auto",

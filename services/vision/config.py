@@ -8,13 +8,14 @@ from pydantic import Field
 
 from services.common.config import ServiceConfig
 
-#: A frame larger than the model's input size is shrunk only to fit this multiple of it: the
-#: training augmentation scales crops by up to 1.33, so the network knows colonies this much
-#: larger than at its input size, and a 640x480 frame keeps its smallest colonies' pixels
-#: (on the seed-13 renders, with the stage-4 weights trained at 480x360: colony F1 0.843 ->
-#: 0.868, IoU 0.708 -> 0.718, at ~1.8x the network's time; the shipped weights were then
-#: fine-tuned at 640x480, so a 640x480 frame runs at its own size through them with any headroom)
-INPUT_HEADROOM = 4 / 3
+#: A frame larger than the model's input size is shrunk only to fit this multiple of it, so
+#: its smallest colonies keep their pixels: the network knows colonies larger than at its input
+#: size (the training augmentation zooms by up to 3). With the shipped 640x480 weights, on 40
+#: renders of seed 2 drawn at 1280x960, pixel IoU was 0.733 / 0.776 / 0.810 with headroom 1 /
+#: 4/3 / 2 (the frame run at 640x480 / 853x640 / whole) at 1 / 1.4 / 2.0x the time; a 640x480
+#: frame runs at its own size with any headroom. Segmenting is a small part of a pick cycle
+#: (seconds of arm motion), so the default spends the time on the colonies.
+INPUT_HEADROOM = 2.0
 
 
 class VisionConfig(ServiceConfig):
@@ -33,9 +34,9 @@ class VisionConfig(ServiceConfig):
     headroom: float = Field(
         default=INPUT_HEADROOM, ge=1.0, le=8.0,
         description="A frame larger than the model's input size is shrunk only to fit this "
-        "multiple of it, never enlarged (4/3, the largest zoom of the training augmentation: "
-        "a 1280x960 frame runs at 853x640 through the shipped 640x480 model); 1.0 shrinks it "
-        "to the input size, faster but missing more of the smallest colonies.",
+        "multiple of it, never enlarged (2: a 1280x960 frame runs whole through the shipped "
+        "640x480 model); 1.0 shrinks it to the input size, faster but missing more of the "
+        "smallest colonies.",
     )
     serve_all_stations: bool = Field(
         default=False,

@@ -3,10 +3,9 @@
 How images are scaled: an image smaller than the model input size recorded in the checkpoint
 (640x480 for the default weights) is enlarged to fit inside it, aspect ratio kept (a 100x100 tile
 becomes 480x480, the scale the real tiles were trained at); a larger one is shrunk only as far
-as it must to fit inside `headroom` times that size (4/3 by default, the largest zoom of the
-training augmentation, which scales crops by 0.75-1.33), and never enlarged by it: through a
-model trained at 480x360 a 640x480 camera frame runs at its own resolution, where the smallest
-colonies keep their pixels; through the default weights a 1280x960 frame runs at 853x640.
+as it must to fit inside `headroom` times that size (2 by default, see :data:`INPUT_HEADROOM`),
+and never enlarged by it: the smallest colonies keep their pixels, and through the default
+weights a 1280x960 frame runs whole, a 1920x1080 one at 1280x720.
 Area interpolation down, bilinear up; padded by edge
 replication to a multiple of the model's `pad_multiple`; the probability map is cropped and
 resized back to the original size, so every output (mask, centroid, pick point, area) is in the

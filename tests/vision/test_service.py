@@ -131,7 +131,7 @@ def test_info_names_the_model(tiny_vision: None, session: zenoh.Session, tiny_ck
     assert info.service == "vision"
     assert info.extra["weights"] == str(tiny_ckpt)
     assert info.extra["input_size"] == [160, 120]
-    assert info.extra["headroom"] == pytest.approx(4 / 3)  # 640x480 frames at 213x160
+    assert info.extra["headroom"] == 2.0  # 640x480 frames at 320x240
     assert info.extra["backend"] == "onnx"  # no int8 copy beside these weights: float32
     assert "val_iou" in info.extra["training_metrics"]
 
