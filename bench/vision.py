@@ -12,9 +12,12 @@
    weights have an int8 copy).
 3. Real tiles (colony_v1i_yolov8 valid and test, 100x100, YOLO boxes): detection recall and
    precision (pick point inside the box grown by 1 px, one-to-one), dish search off.
+4. Frames larger than the model input: `--n-large` plates of seed 2 drawn at 1280x960 (the same
+   scenes as the first ones of 2, at twice the resolution), pixel IoU, colony F1 and latency
+   median (decode, network, post-processing; 1 thread) for each headroom of `--headrooms`.
 
     .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--encoding jpeg|png]
-                                     [--skip-accuracy] [--json]
+                                     [--n-large 40] [--skip-accuracy] [--json]
 """
 
 from __future__ import annotations
@@ -88,6 +91,8 @@ def main() -> int:
     ap.add_argument("--backends", nargs="+", default=["int8", "onnx", "torch"])
     ap.add_argument("--encoding", choices=["jpeg", "png"], default="jpeg",
                     help="how the latency frames are encoded (the camera's default: jpeg)")
+    ap.add_argument("--n-large", type=int, default=40, help="1280x960 plates (0: none)")
+    ap.add_argument("--headrooms", type=float, nargs="+", default=[1.0, 4 / 3, 2.0])
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -141,6 +146,23 @@ def main() -> int:
             print(f"real tiles {split} ({t['n_images']}): recall {t['recall']:.4f} precision "
                   f"{t['precision']:.4f} F1 {t['f1']:.4f} (tp {t['tp']} fp {t['fp']} fn "
                   f"{t['fn']})", flush=True)
+        if args.n_large:
+            from services.vision.synth import generate
+
+            big = Path(tmp.name) / "large"
+            generate(big, args.n_large, 2, size=(1280, 960))
+            rows: list[dict[str, Any]] = []
+            out["large_1280x960"] = rows
+            for hr in args.headrooms:
+                sh = Segmenter(weights, threads=1, headroom=hr)
+                b = evaluate(sh, big / "images", cfg, masks=big / "masks",
+                             instances=big / "instances", dish_mode="auto")
+                rows.append({"headroom": hr, **{k: b[k] for k in ("iou", "f1", "precision",
+                                                                 "recall",
+                                                                 "latency_ms_median")}})
+                print(f"1280x960 frames ({b['n_images']}), headroom {hr:.2f}: IoU {b['iou']:.4f} "
+                      f"F1 {b['f1']:.4f} (P {b['precision']:.4f} R {b['recall']:.4f}), latency "
+                      f"median {b['latency_ms_median']:.1f} ms", flush=True)
     tmp.cleanup()
     if args.json:
         print(json.dumps(out))
