@@ -12,9 +12,9 @@
    weights have an int8 copy).
 3. Real tiles (colony_v1i_yolov8 valid and test, 100x100, YOLO boxes): detection recall and
    precision (pick point inside the box grown by 1 px, one-to-one), dish search off.
-4. Frames larger than the model input: `--n-large` plates of seed 2 drawn at 1280x960 (the same
-   scenes as the first ones of 2, at twice the resolution), pixel IoU, colony F1 and latency
-   median (decode, network, post-processing; 1 thread) for each headroom of `--headrooms`.
+4. Frames larger than the model input: `--n-large` plates of seed 2 drawn at 1280x960 (the
+   scenes of the first `--n-large` plates of 2, at twice the resolution): pixel IoU, colony F1
+   and latency median (decode, network, post-processing; 1 thread) for each of `--headrooms`.
 
     .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--encoding jpeg|png]
                                      [--n-large 40] [--skip-accuracy] [--json]
