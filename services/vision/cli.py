@@ -32,13 +32,12 @@ def _size(text: str) -> tuple[int, int]:
 
 def _headroom(text: str) -> float:
     """Parse a headroom: a number >= 1 (how far a large frame is spared shrinking)."""
+    from services.vision.inference import check_headroom
+
     try:
-        v = float(text)
+        return check_headroom(float(text))
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {text!r}") from exc
-    if not v >= 1.0:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"headroom must be >= 1, got {text}")
-    return v
+        raise argparse.ArgumentTypeError(f"headroom must be a number >= 1, got {text!r}") from exc
 
 
 def _post_flags(p: argparse.ArgumentParser) -> None:
@@ -73,7 +72,7 @@ def _post_config(args: argparse.Namespace) -> Any:
 
 
 def _segmenter(args: argparse.Namespace) -> Any:
-    from services.vision.config import INPUT_HEADROOM
+    from services.vision.config import INPUT_HEADROOM  # not at parser build: --help stays light
     from services.vision.inference import Segmenter
 
     return Segmenter(Path(args.weights) if args.weights else None, backend=args.backend,

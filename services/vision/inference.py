@@ -38,6 +38,13 @@ class NoDishError(ValueError):
     """The image shows no Petri dish (and the request needs one)."""
 
 
+def check_headroom(headroom: float) -> float:
+    """`headroom` as a float when it is >= 1 (NaN is not); ValueError otherwise."""
+    if not headroom >= 1.0:  # nan too
+        raise ValueError(f"headroom must be >= 1, got {headroom}")
+    return float(headroom)
+
+
 def fit_size(w: int, h: int, max_wh: tuple[int, int], headroom: float = 1.0
              ) -> tuple[int, int, float]:
     """Size (w', h') of an image (w, h) for a model of input size `max_wh`, and the scale.
@@ -45,11 +52,9 @@ def fit_size(w: int, h: int, max_wh: tuple[int, int], headroom: float = 1.0
     An image that fits inside `max_wh` is enlarged to fit it; a larger one is shrunk to fit
     inside `headroom` x `max_wh`, but never enlarged by the headroom (scale at most 1).
     """
-    if not headroom >= 1.0:  # nan too
-        raise ValueError(f"headroom must be >= 1, got {headroom}")
     s = min(max_wh[0] / w, max_wh[1] / h)
     if s < 1.0:
-        s = min(1.0, s * headroom)
+        s = min(1.0, s * check_headroom(headroom))
     return max(1, round(w * s)), max(1, round(h * s)), s
 
 
@@ -123,9 +128,7 @@ class Segmenter:
         self.input_size: tuple[int, int] = tuple(self.meta.get("input_size", DEFAULT_INPUT_SIZE))
         self.name = str(self.meta.get("model_name", self.weights.stem))
         self.threads = threads
-        if not headroom >= 1.0:  # nan too
-            raise ValueError(f"headroom must be >= 1, got {headroom}")
-        self.headroom = float(headroom)
+        self.headroom = check_headroom(headroom)  # a bad one fails at load, not at a frame
         self._ort: Any = None
         int8 = _int8_copy(self.weights) if device == "cpu" and backend in ("auto", "int8") \
             else None

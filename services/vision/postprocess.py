@@ -152,10 +152,10 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     key = support * visible**0.5
     if blobs is not None and len(blobs):
         d2 = (blobs[None, :, 0] - cx) ** 2 + (blobs[None, :, 1] - cy) ** 2
-        held = (d2 <= r * r).mean(1)
+        within = d2 <= r * r
+        held = within.mean(1)
         ok &= held >= min_held  # below: a ring inside the dish (a close-up, rim out of frame)
-        near_n = (d2 <= (near * r) ** 2).sum(1)
-        ok &= (d2 <= r * r).sum(1) >= min_near_held * near_n
+        ok &= within.sum(1) >= min_near_held * (d2 <= (near * r) ** 2).sum(1)
         key = key * held**2
     if not ok.any():
         return None

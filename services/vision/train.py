@@ -47,8 +47,8 @@ class TrainConfig:
     # of a validation tile is trained on
     tile_repeat: int = 1
     # the architecture of the shipped weights: 2x2 space-to-depth, 16 channels at the top,
-    # capped at 64 below; 480x360 input, as their stages 1-4 were trained (stage 5 ran with
-    # --input-size 640x480, which the checkpoint records and inference follows)
+    # capped at 64 below; 480x360 input, as their stages 1-4 were trained (stages 5 and 6 ran
+    # with --input-size 640x480, which the checkpoint records and inference follows)
     input_size: tuple[int, int] = (480, 360)
     crop: tuple[int, int] | None = (160, 160)
     base: int = 16
