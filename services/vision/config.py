@@ -10,11 +10,12 @@ from services.common.config import ServiceConfig
 
 #: A frame larger than the model's input size is shrunk only to fit this multiple of it, so
 #: its smallest colonies keep their pixels: the network knows colonies larger than at its input
-#: size (the training augmentation zooms by up to 3). With the shipped 640x480 weights, on 40
-#: renders of seed 2 drawn at 1280x960, pixel IoU was 0.733 / 0.776 / 0.810 with headroom 1 /
-#: 4/3 / 2 (the frame run at 640x480 / 853x640 / whole) at 1 / 1.4 / 2.0x the time; a 640x480
-#: frame runs at its own size with any headroom. Segmenting is a small part of a pick cycle
-#: (seconds of arm motion), so the default spends the time on the colonies.
+#: size (the training augmentation zooms by up to 3). With the stage-6 640x480 weights, on 40
+#: renders of seed 2 drawn at 1280x960 (bench/vision.py, section 4), pixel IoU was 0.735 /
+#: 0.778 / 0.810 with headroom 1 / 4/3 / 2 (the frame run at 640x480 / 853x640 / whole) at
+#: 87 / 117 / 199 ms (1 thread); a 640x480 frame runs at its own size with any headroom.
+#: Segmenting is a small part of a pick cycle (seconds of arm motion), so the default spends
+#: the time on the colonies.
 INPUT_HEADROOM = 2.0
 
 
