@@ -137,13 +137,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(
             train_pairs=pairs, val_pairs=val, out=Path(args.out), epochs=args.epochs,
             batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
-            dice_weight=args.dice_weight, augment_factor=args.augment, input_size=args.input_size,
+            dice_weight=args.dice_weight, dice_per_image=args.dice_per_image,
+            augment_factor=args.augment, input_size=args.input_size,
             crop=None if args.crop == 0 else (args.crop, args.crop), base=args.base,
             depth=args.depth, s2d=args.s2d, max_channels=args.max_channels, focus=args.focus,
             val_fraction=args.val_fraction, seed=args.seed,
             device=args.device, threads=args.threads, max_minutes=args.max_minutes,
             zoom=args.zoom, ink=args.ink, gap=args.gap, pos_weight=args.pos_weight,
-            tile_repeat=args.tile_repeat,
+            tile_repeat=args.tile_repeat, hard=args.hard, hard_repeat=args.hard_repeat,
             loader_workers=args.loader_workers,
             init=Path(args.init) if args.init else None,
             extra_meta={"command": "colonypick vision " + " ".join(sys.argv[2:])
@@ -286,6 +287,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=1e-2)
     p.add_argument("--dice-weight", type=float, default=1.0, help="0 = BCE only (the paper)")
+    p.add_argument("--hard", type=float, default=0.0,
+                   help="with --init: this share of the training renders, those the initial "
+                   "model segments worst, appear --hard-repeat times")
+    p.add_argument("--hard-repeat", type=int, default=2)
+    p.add_argument("--dice-per-image", action="store_true",
+                   help="Dice of each image averaged over the batch (as eval averages IoU), "
+                   "not one Dice of the batch's pixels")
     p.add_argument("--pos-weight", type=float, default=1.0,
                    help="BCE weight of colony pixels (>1 favours recall)")
     p.add_argument("--init", default=None, help="warm start from this checkpoint")

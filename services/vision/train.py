@@ -13,6 +13,7 @@ import logging
 import math
 import platform
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,10 @@ class TrainConfig:
     lr: float = 5e-4
     weight_decay: float = 1e-2
     dice_weight: float = 1.0  # 0 = BCE only (the paper); BCE + Dice by default
+    # Dice of each image (crop) averaged over the batch, rather than one Dice of the batch's
+    # pixels pooled: the way the evaluation averages IoU, so a crop with a few small colonies,
+    # or none, weighs as much as a crowded one
+    dice_per_image: bool = False
     pos_weight: float = 1.0  # BCE weight of colony pixels (>1 favours recall)
     init: Path | None = None  # warm start from this checkpoint (same architecture)
     augment_factor: int = 16
@@ -46,6 +51,11 @@ class TrainConfig:
     # training split, each time with other augmentations; the split is made first, so no copy
     # of a validation tile is trained on
     tile_repeat: int = 1
+    # hard examples (needs `init`): the `hard` share of the training split's mask-labelled images
+    # that the initial model segments worst (lowest IoU, whole images at `input_size`) appear
+    # `hard_repeat` times in all, each time with other augmentations
+    hard: float = 0.0
+    hard_repeat: int = 2
     # the architecture of the shipped weights: 2x2 space-to-depth, 16 channels at the top,
     # capped at 64 below; 480x360 input, as their stages 1-4 were trained (stages 5 and 6 ran
     # with --input-size 640x480, which the checkpoint records and inference follows)
@@ -69,13 +79,19 @@ class TrainConfig:
     extra_meta: dict[str, Any] = field(default_factory=dict)
 
 
-def soft_dice_loss(logits: Any, target: Any, eps: float = 1.0) -> Any:
-    """1 - soft Dice over the batch; logits and target (B, 1, H, W)."""
+def soft_dice_loss(logits: Any, target: Any, eps: float = 1.0, per_image: bool = False) -> Any:
+    """1 - soft Dice; logits and target (B, 1, H, W).
+
+    Over the batch's pixels pooled, or with `per_image` the mean over the batch of each image's
+    own (an image without colonies then scores 1 - eps / (eps + its summed probability)).
+    """
     import torch
 
     p = torch.sigmoid(logits)
-    inter = (p * target).sum()
-    return 1 - (2 * inter + eps) / (p.sum() + target.sum() + eps)
+    dims = (1, 2, 3) if per_image else (0, 1, 2, 3)
+    inter = (p * target).sum(dims)
+    dice = (2 * inter + eps) / (p.sum(dims) + target.sum(dims) + eps)
+    return 1 - dice.mean()
 
 
 def mask_scores(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float, float]:
@@ -94,6 +110,23 @@ def mask_scores(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float, float]:
 def repeat_tiles(pairs: list[Pair], n: int) -> list[Pair]:
     """`pairs` with each box-labelled tile (kind "yolo") present `n` times in all."""
     return pairs + [p for p in pairs if p.kind == "yolo"] * (max(1, n) - 1)
+
+
+def repeat_hardest(pairs: list[Pair], ious: Sequence[float], fraction: float, n: int
+                   ) -> tuple[list[Pair], float | None]:
+    """`pairs` with the `fraction` of its mask-labelled ones of lowest IoU present `n` times.
+
+    ious: one per pair (those of box-labelled tiles are ignored). Returns the pairs and the
+    highest IoU repeated (None when none is).
+    """
+    if len(ious) != len(pairs):
+        raise ValueError(f"{len(ious)} IoUs for {len(pairs)} pairs")
+    masks = [i for i, p in enumerate(pairs) if p.kind != "yolo"]
+    k = round(fraction * len(masks))
+    if k <= 0 or n <= 1:
+        return list(pairs), None
+    worst = sorted(masks, key=lambda i: (ious[i], i))[:k]
+    return list(pairs) + [pairs[i] for i in worst] * (n - 1), float(ious[worst[-1]])
 
 
 def _collate(batch: list[tuple[Any, Any]]) -> tuple[Any, Any]:
@@ -128,12 +161,31 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         train_pairs, val_pairs = list(cfg.train_pairs), list(cfg.val_pairs)
     if not train_pairs or not val_pairs:
         raise ValueError("need at least one training and one validation image")
-    ds_pairs = repeat_tiles(train_pairs, cfg.tile_repeat)
+    if cfg.hard > 0 and cfg.init is None:
+        raise ValueError("hard examples are those the initial model gets wrong: give init")
     model = create_model(cfg.model_name, base=cfg.base, depth=cfg.depth, s2d=cfg.s2d,
                          max_channels=cfg.max_channels).to(device)
     multiple = model.cfg.pad_multiple
     if cfg.crop is not None and (cfg.crop[0] % multiple or cfg.crop[1] % multiple):
         raise ValueError(f"crop {cfg.crop} must be a multiple of {multiple} for this model")
+    if cfg.init is not None:
+        from services.vision.model import load_checkpoint as _load
+
+        init_model, _ = _load(cfg.init)
+        model.load_state_dict(init_model.state_dict())
+        logger.info("warm start from %s", cfg.init)
+    hard_desc: dict[str, Any] | None = None
+    ds_pairs = train_pairs
+    if cfg.hard > 0:
+        whole = SegDataset(train_pairs, cfg.input_size, 1, None, cfg.seed, gap=cfg.gap,
+                           pad_multiple=multiple)
+        ious = _scores(model, whole, device)["iou"]
+        ds_pairs, below = repeat_hardest(train_pairs, ious, cfg.hard, cfg.hard_repeat)
+        hard_desc = {"fraction": cfg.hard, "repeat": cfg.hard_repeat,
+                     "images": (len(ds_pairs) - len(train_pairs)) // max(1, cfg.hard_repeat - 1),
+                     "iou_at_most": below}
+        logger.info("hard examples: %s", hard_desc)
+    ds_pairs = repeat_tiles(ds_pairs, cfg.tile_repeat)
     ds = SegDataset(ds_pairs, cfg.input_size, cfg.augment_factor, cfg.crop, cfg.seed,
                     zoom_fraction=cfg.zoom, ink_fraction=cfg.ink, gap=cfg.gap,
                     focus=cfg.focus)
@@ -147,12 +199,6 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         batch_size=cfg.batch_size, shuffle=True, generator=gen, collate_fn=_collate,
         drop_last=len(ds) > cfg.batch_size, num_workers=cfg.loader_workers,
     )
-    if cfg.init is not None:
-        from services.vision.model import load_checkpoint as _load
-
-        init_model, _ = _load(cfg.init)
-        model.load_state_dict(init_model.state_dict())
-        logger.info("warm start from %s", cfg.init)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps = max(1, cfg.epochs * len(loader))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=steps,
@@ -166,6 +212,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     recipe["device"] = device
     data_desc = {"train": describe(train_pairs), "val": describe(val_pairs),
                  "augment_factor": cfg.augment_factor}
+    if hard_desc is not None:
+        data_desc["hard"] = hard_desc
     logger.info("training %d params on %s: %d train / %d val images (x%d aug)",
                 count_parameters(model), device, len(train_pairs), len(val_pairs),
                 cfg.augment_factor)
@@ -180,7 +228,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             logits = model(x)
             loss = bce(logits, y)
             if cfg.dice_weight > 0:
-                loss = loss + cfg.dice_weight * soft_dice_loss(logits, y)
+                loss = loss + cfg.dice_weight * soft_dice_loss(logits, y,
+                                                               per_image=cfg.dice_per_image)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -243,25 +292,33 @@ def _meta(cfg: TrainConfig, recipe: dict[str, Any], data_desc: dict[str, Any],
     }
 
 
-def evaluate_masks(model: Any, ds: SegDataset, device: str) -> dict[str, float]:
-    """Mean val loss (BCE), IoU and Dice over the images of `ds` (whole images, batch 1)."""
+def _scores(model: Any, ds: SegDataset, device: str) -> dict[str, list[float]]:
+    """BCE loss, IoU and Dice of each image of `ds` (whole images, batch 1)."""
     import torch
 
+    was_training = model.training
     model.eval()
-    ious, dices, losses = [], [], []
+    out: dict[str, list[float]] = {"loss": [], "iou": [], "dice": []}
     bce = torch.nn.BCEWithLogitsLoss()
     with torch.inference_mode():
         for i in range(len(ds)):
             x, y = ds[i]
             logits = model(x[None].to(device))
-            losses.append(float(bce(logits, y[None].to(device))))
+            out["loss"].append(float(bce(logits, y[None].to(device))))
             pred = (logits[0, 0] > 0).cpu().numpy()
             iou, dice, _ = mask_scores(pred, y[0].numpy() > 0.5)
-            ious.append(iou)
-            dices.append(dice)
+            out["iou"].append(iou)
+            out["dice"].append(dice)
+    model.train(was_training)
+    return out
+
+
+def evaluate_masks(model: Any, ds: SegDataset, device: str) -> dict[str, float]:
+    """Mean val loss (BCE), IoU and Dice over the images of `ds` (whole images, batch 1)."""
+    s = _scores(model, ds, device)
     model.train()
-    return {"val_loss": float(np.mean(losses)), "val_iou": float(np.mean(ious)),
-            "val_dice": float(np.mean(dices))}
+    return {"val_loss": float(np.mean(s["loss"])), "val_iou": float(np.mean(s["iou"])),
+            "val_dice": float(np.mean(s["dice"]))}
 
 
 def plot_curves(history: list[dict[str, float]], path: Path) -> None:

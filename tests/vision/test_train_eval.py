@@ -294,6 +294,64 @@ def test_tile_repeat_repeats_only_box_tiles() -> None:
     assert repeat_tiles(renders, 5) == renders
 
 
+def test_per_image_dice_weighs_an_empty_crop_as_much_as_a_crowded_one() -> None:
+    import torch
+
+    from services.vision.train import soft_dice_loss
+
+    crowded = torch.zeros(1, 1, 20, 20)
+    crowded[..., :10, :] = 1.0  # 200 colony pixels, predicted right
+    empty = torch.zeros(1, 1, 20, 20)  # no colony, 4 pixels of false colony
+    logits = torch.full((2, 1, 20, 20), -20.0)
+    logits[0, 0, :10, :] = 20.0
+    logits[1, 0, :2, :2] = 20.0
+    target = torch.cat([crowded, empty])
+    pooled = float(soft_dice_loss(logits, target))
+    per_image = float(soft_dice_loss(logits, target, per_image=True))
+    # pooled: the 4 false pixels hardly count beside the 200 right ones
+    assert pooled == pytest.approx(1 - 401 / 405, abs=1e-4)
+    # per image: the mean of each image's own loss, the empty one's 1 - 1/5
+    singles = [float(soft_dice_loss(logits[i:i + 1], target[i:i + 1])) for i in range(2)]
+    assert singles[1] == pytest.approx(0.8, abs=1e-4)
+    assert per_image == pytest.approx(sum(singles) / 2, abs=1e-5)
+
+
+def test_hard_examples_repeat_the_worst_renders_and_never_the_tiles() -> None:
+    from services.vision.data import Pair
+    from services.vision.train import repeat_hardest
+
+    renders = [Pair(Path(f"r{i}.png"), Path(f"m{i}.png")) for i in range(4)]
+    tile = Pair(Path("t.jpg"), Path("t.txt"), "yolo")
+    pairs = [*renders[:2], tile, *renders[2:]]
+    out, below = repeat_hardest(pairs, [0.9, 0.2, 0.0, 0.5, 0.7], 0.5, 3)
+    # the tile has the lowest IoU but is not a render; of the 4 renders the worst 2: r1, r2
+    assert below == 0.5
+    assert out[:5] == pairs and sorted(str(p.image) for p in out[5:]) == [
+        "r1.png", "r1.png", "r2.png", "r2.png"]
+    assert repeat_hardest(pairs, [0.0] * 5, 0.5, 1) == (pairs, None)
+    assert repeat_hardest(pairs, [0.0] * 5, 0.1, 3) == (pairs, None)  # rounds to none
+    with pytest.raises(ValueError, match="IoUs"):
+        repeat_hardest(pairs, [0.0], 0.5, 2)
+
+
+def test_hard_example_training_needs_an_initial_model_and_records_the_repeats(
+        tiny_ckpt: Path, drawn_set: Path, tmp_path: Path) -> None:
+    from services.vision.data import mask_folder_pairs
+    from services.vision.train import TrainConfig, train
+
+    pairs = mask_folder_pairs(drawn_set / "images", drawn_set / "masks")
+    kw = dict(train_pairs=pairs, out=tmp_path / "h.pt", epochs=1, batch_size=4,
+              augment_factor=1, input_size=(160, 120), crop=None, base=4, depth=2,
+              hard=0.25, hard_repeat=3)
+    with pytest.raises(ValueError, match="init"):
+        train(TrainConfig(**kw))  # type: ignore[arg-type]
+    meta = train(TrainConfig(**kw, init=tiny_ckpt))  # type: ignore[arg-type]
+    hard = meta["data"]["hard"]
+    # 8 training renders (80/20 of 10): the worst 2 appear 3 times
+    assert hard["images"] == 2 and hard["repeat"] == 3 and 0 <= hard["iou_at_most"] <= 1
+    assert meta["recipe"]["hard"] == 0.25
+
+
 def test_average_is_the_weighted_mean_and_refuses_other_architectures(
         tiny_ckpt: Path, tmp_path: Path) -> None:
     import torch
