@@ -316,7 +316,6 @@ def _scores(model: Any, ds: SegDataset, device: str) -> dict[str, list[float]]:
 def evaluate_masks(model: Any, ds: SegDataset, device: str) -> dict[str, float]:
     """Mean val loss (BCE), IoU and Dice over the images of `ds` (whole images, batch 1)."""
     s = _scores(model, ds, device)
-    model.train()
     return {"val_loss": float(np.mean(s["loss"])), "val_iou": float(np.mean(s["iou"])),
             "val_dice": float(np.mean(s["dice"]))}
 
