@@ -113,20 +113,18 @@ def repeat_tiles(pairs: list[Pair], n: int) -> list[Pair]:
 
 
 def repeat_hardest(pairs: list[Pair], ious: Sequence[float], fraction: float, n: int
-                   ) -> tuple[list[Pair], float | None]:
+                   ) -> tuple[list[Pair], list[int]]:
     """`pairs` with the `fraction` of its mask-labelled ones of lowest IoU present `n` times.
 
     ious: one per pair (those of box-labelled tiles are ignored). Returns the pairs and the
-    highest IoU repeated (None when none is).
+    indices of those repeated, worst first.
     """
     if len(ious) != len(pairs):
         raise ValueError(f"{len(ious)} IoUs for {len(pairs)} pairs")
     masks = [i for i, p in enumerate(pairs) if p.kind != "yolo"]
-    k = round(fraction * len(masks))
-    if k <= 0 or n <= 1:
-        return list(pairs), None
-    worst = sorted(masks, key=lambda i: (ious[i], i))[:k]
-    return list(pairs) + [pairs[i] for i in worst] * (n - 1), float(ious[worst[-1]])
+    k = round(fraction * len(masks)) if n > 1 else 0
+    worst = sorted(masks, key=lambda i: (ious[i], i))[:max(0, k)]
+    return list(pairs) + [pairs[i] for i in worst] * (n - 1), worst
 
 
 def _collate(batch: list[tuple[Any, Any]]) -> tuple[Any, Any]:
@@ -180,10 +178,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         whole = SegDataset(train_pairs, cfg.input_size, 1, None, cfg.seed, gap=cfg.gap,
                            pad_multiple=multiple)
         ious = _scores(model, whole, device)["iou"]
-        ds_pairs, below = repeat_hardest(train_pairs, ious, cfg.hard, cfg.hard_repeat)
-        hard_desc = {"fraction": cfg.hard, "repeat": cfg.hard_repeat,
-                     "images": (len(ds_pairs) - len(train_pairs)) // max(1, cfg.hard_repeat - 1),
-                     "iou_at_most": below}
+        ds_pairs, worst = repeat_hardest(train_pairs, ious, cfg.hard, cfg.hard_repeat)
+        hard_desc = {"fraction": cfg.hard, "repeat": cfg.hard_repeat, "images": len(worst),
+                     "iou_at_most": ious[worst[-1]] if worst else None}
         logger.info("hard examples: %s", hard_desc)
     ds_pairs = repeat_tiles(ds_pairs, cfg.tile_repeat)
     ds = SegDataset(ds_pairs, cfg.input_size, cfg.augment_factor, cfg.crop, cfg.seed,

@@ -323,13 +323,13 @@ def test_hard_examples_repeat_the_worst_renders_and_never_the_tiles() -> None:
     renders = [Pair(Path(f"r{i}.png"), Path(f"m{i}.png")) for i in range(4)]
     tile = Pair(Path("t.jpg"), Path("t.txt"), "yolo")
     pairs = [*renders[:2], tile, *renders[2:]]
-    out, below = repeat_hardest(pairs, [0.9, 0.2, 0.0, 0.5, 0.7], 0.5, 3)
+    out, worst = repeat_hardest(pairs, [0.9, 0.2, 0.0, 0.5, 0.7], 0.5, 3)
     # the tile has the lowest IoU but is not a render; of the 4 renders the worst 2: r1, r2
-    assert below == 0.5
+    assert [pairs[i] for i in worst] == [renders[1], renders[2]]
     assert out[:5] == pairs and sorted(str(p.image) for p in out[5:]) == [
         "r1.png", "r1.png", "r2.png", "r2.png"]
-    assert repeat_hardest(pairs, [0.0] * 5, 0.5, 1) == (pairs, None)
-    assert repeat_hardest(pairs, [0.0] * 5, 0.1, 3) == (pairs, None)  # rounds to none
+    assert repeat_hardest(pairs, [0.0] * 5, 0.5, 1) == (pairs, [])
+    assert repeat_hardest(pairs, [0.0] * 5, 0.1, 3) == (pairs, [])  # rounds to none
     with pytest.raises(ValueError, match="IoUs"):
         repeat_hardest(pairs, [0.0], 0.5, 2)
 
