@@ -287,10 +287,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=1e-2)
     p.add_argument("--dice-weight", type=float, default=1.0, help="0 = BCE only (the paper)")
-    p.add_argument("--hard", type=float, default=0.0,
-                   help="with --init: this share of the training renders, those the initial "
-                   "model segments worst, appear --hard-repeat times")
-    p.add_argument("--hard-repeat", type=int, default=2)
     p.add_argument("--dice-per-image", action="store_true",
                    help="Dice of each image averaged over the batch (as eval averages IoU), "
                    "not one Dice of the batch's pixels")
@@ -308,6 +304,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "borders; needs instance labels or box labels)")
     p.add_argument("--tile-repeat", type=int, default=1,
                    help="box-labelled tiles (real photos) appear N times in the training split")
+    p.add_argument("--hard", type=float, default=0.0,
+                   help="with --init: this share of the training renders, those the initial "
+                   "model segments worst, appear --hard-repeat times")
+    p.add_argument("--hard-repeat", type=int, default=2)
     p.add_argument("--loader-workers", type=int, default=0,
                    help="processes preparing augmented batches (0 = in the training process)")
     p.add_argument("--input-size", type=_size, default=(480, 360), help="model input WxH")

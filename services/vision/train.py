@@ -161,6 +161,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         raise ValueError("need at least one training and one validation image")
     if cfg.hard > 0 and cfg.init is None:
         raise ValueError("hard examples are those the initial model gets wrong: give init")
+    if cfg.hard > 0 and cfg.hard_repeat < 2:
+        raise ValueError(f"hard_repeat must be >= 2 to repeat anything, got {cfg.hard_repeat}")
     model = create_model(cfg.model_name, base=cfg.base, depth=cfg.depth, s2d=cfg.s2d,
                          max_channels=cfg.max_channels).to(device)
     multiple = model.cfg.pad_multiple
@@ -175,9 +177,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     hard_desc: dict[str, Any] | None = None
     ds_pairs = train_pairs
     if cfg.hard > 0:
-        whole = SegDataset(train_pairs, cfg.input_size, 1, None, cfg.seed, gap=cfg.gap,
-                           pad_multiple=multiple)
-        ious = _scores(model, whole, device)["iou"]
+        renders = [p for p in train_pairs if p.kind != "yolo"]  # tiles have their own repeat
+        scored = iter(_scores(model, SegDataset(renders, cfg.input_size, 1, None, cfg.seed,
+                                                gap=cfg.gap, pad_multiple=multiple),
+                              device)["iou"])
+        ious = [next(scored) if p.kind != "yolo" else math.nan for p in train_pairs]
         ds_pairs, worst = repeat_hardest(train_pairs, ious, cfg.hard, cfg.hard_repeat)
         hard_desc = {"fraction": cfg.hard, "repeat": cfg.hard_repeat, "images": len(worst),
                      "iou_at_most": ious[worst[-1]] if worst else None}

@@ -345,6 +345,8 @@ def test_hard_example_training_needs_an_initial_model_and_records_the_repeats(
               hard=0.25, hard_repeat=3)
     with pytest.raises(ValueError, match="init"):
         train(TrainConfig(**kw))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="hard_repeat"):
+        train(TrainConfig(**{**kw, "hard_repeat": 1}, init=tiny_ckpt))  # type: ignore[arg-type]
     meta = train(TrainConfig(**kw, init=tiny_ckpt))  # type: ignore[arg-type]
     hard = meta["data"]["hard"]
     # 8 training renders (80/20 of 10): the worst 2 appear 3 times
