@@ -37,8 +37,8 @@ test: setup
 	$(BIN)/python -m pytest -q
 
 lint: setup
-	$(BIN)/ruff check .
-	$(BIN)/mypy schemas services
+	# ruff, and mypy over the installed layout (tests/common/test_lint.py builds it)
+	$(BIN)/python -m pytest -q tests/common/test_lint.py
 
 bench: setup
 	$(BIN)/python bench/bus.py

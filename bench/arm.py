@@ -21,9 +21,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.arm.driver import ArmDriver
-from services.arm.firmware import FLASH_BYTES, RAM_BYTES, SimArm, build
-from services.arm.jointmap import JointMap
+from colonypick.services.arm.driver import ArmDriver
+from colonypick.services.arm.jointmap import JointMap
+from colonypick.services.arm.simavr import FLASH_BYTES, RAM_BYTES, SimArm, build
 
 
 def main() -> int:

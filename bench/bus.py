@@ -24,8 +24,8 @@ from pydantic import Field
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from schemas.common import Message  # noqa: E402
-from services.common import bus  # noqa: E402
+from colonypick.schemas.common import Message  # noqa: E402
+from colonypick.services.common import bus  # noqa: E402
 
 SIZES = {"64 B": 64, "64 KiB": 64 * 1024, "640x480 JPEG (100 KiB)": 100 * 1024}
 
@@ -66,7 +66,7 @@ def main() -> int:
     endpoint = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     router = subprocess.Popen(
-        [sys.executable, "-m", "services.common.cli", "router", "--listen", endpoint],
+        [sys.executable, "-m", "colonypick.cli", "router", "--listen", endpoint],
         env=env,
         stdout=subprocess.PIPE,
         text=True,

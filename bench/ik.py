@@ -32,12 +32,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.ik.config import DEFAULT_MODEL  # noqa: E402
-from services.ik.evaluate import outside_targets  # noqa: E402
-from services.ik.kinematics import Kinematics  # noqa: E402
-from services.ik.random_arm import random_arm_urdf  # noqa: E402
-from services.ik.solver import IKSolver  # noqa: E402
-from services.ik.train import RECIPES, Recipe, train_mdn  # noqa: E402
+from colonypick.services.ik.config import DEFAULT_MODEL  # noqa: E402
+from colonypick.services.ik.evaluate import outside_targets  # noqa: E402
+from colonypick.services.ik.kinematics import Kinematics  # noqa: E402
+from colonypick.services.ik.random_arm import random_arm_urdf  # noqa: E402
+from colonypick.services.ik.solver import IKSolver  # noqa: E402
+from colonypick.services.ik.train import RECIPES, Recipe, train_mdn  # noqa: E402
 
 ARMS: dict[str, tuple[str, str]] = {
     "reference": ("robots/reference_arm.urdf", "syringe_tip"),

@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from services.orchestrator.demo import DemoError, run_demo
+from colonypick.stack.demo import DemoError, run_demo
 
 TARGETS = {
     "inside_rate": (">=", 0.95),

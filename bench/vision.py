@@ -39,9 +39,9 @@ TILES = Path("/work/shared/data/colony_v1i_yolov8")
 
 def latency(weights: Path | None, backend: str, threads: int, frames: list[bytes], n: int
             ) -> dict[str, Any]:
-    from schemas.vision import SegmentRequest
-    from services.vision.config import VisionConfig
-    from services.vision.service import VisionHandler
+    from colonypick.schemas.vision import SegmentRequest
+    from colonypick.services.vision.config import VisionConfig
+    from colonypick.services.vision.service import VisionHandler
 
     cfg = VisionConfig(weights=str(weights) if weights else None, backend=backend,
                        threads=threads)
@@ -99,16 +99,16 @@ def main() -> int:
 
     import torch
 
-    from services.vision.evaluate import evaluate
-    from services.vision.inference import Segmenter
-    from services.vision.postprocess import PostConfig
+    from colonypick.services.vision.evaluate import evaluate
+    from colonypick.services.vision.inference import Segmenter
+    from colonypick.services.vision.postprocess import PostConfig
 
     torch.set_num_threads(1)
     weights = Path(args.weights) if args.weights else None
     tmp = tempfile.TemporaryDirectory(prefix="colonypick-bench-")
     synth = Path(args.synth) if args.synth else Path(tmp.name) / "synth"
     if not args.synth:
-        from services.vision.synth import generate
+        from colonypick.services.vision.synth import generate
 
         generate(synth, args.n_test, 2)
     frames = [encode_frame(p, args.encoding) for p in sorted((synth / "images").iterdir())[:20]]
@@ -147,7 +147,7 @@ def main() -> int:
                   f"{t['precision']:.4f} F1 {t['f1']:.4f} (tp {t['tp']} fp {t['fp']} fn "
                   f"{t['fn']})", flush=True)
         if args.n_large:
-            from services.vision.synth import generate
+            from colonypick.services.vision.synth import generate
 
             big = Path(tmp.name) / "large"
             generate(big, args.n_large, 2, size=(1280, 960))

@@ -5,6 +5,6 @@ one definition. Units are SI (metres, radians, seconds, microlitres); millimetre
 only in reports.
 """
 
-from schemas.common import SCHEMA_VERSION, ErrorCode, ErrorReply, Message
+from colonypick.schemas.common import SCHEMA_VERSION, ErrorCode, ErrorReply, Message
 
 __all__ = ["SCHEMA_VERSION", "ErrorCode", "ErrorReply", "Message"]

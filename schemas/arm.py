@@ -12,7 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator
 
-from schemas.common import Message
+from colonypick.schemas.common import Message
 
 
 def _finite_joints(v: dict[str, float]) -> dict[str, float]:

@@ -10,7 +10,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from schemas.common import Message
+from colonypick.schemas.common import Message
 
 Encoding = Literal["image/jpeg", "image/png"]
 

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from schemas.common import ErrorReply, Message, Point3, Pose
+from colonypick.schemas.common import ErrorReply, Message, Point3, Pose
 
 
 class Approach(BaseModel):

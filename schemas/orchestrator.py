@@ -6,8 +6,8 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from schemas.common import Message
-from schemas.vision import PickStrategy
+from colonypick.schemas.common import Message
+from colonypick.schemas.vision import PickStrategy
 
 State = Literal[
     "IDLE",

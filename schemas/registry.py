@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pydantic import BaseModel
 
-from schemas import arm, camera, ik, orchestrator, vision
-from schemas.common import Empty, ErrorReply, ServiceInfo
+from colonypick.schemas import arm, camera, ik, orchestrator, vision
+from colonypick.schemas.common import Empty, ErrorReply, ServiceInfo
 
 ENDPOINTS: dict[str, tuple[type[BaseModel] | None, type[BaseModel] | None]] = {
     "camera/capture": (camera.CaptureRequest, camera.FrameHeader),

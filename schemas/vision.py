@@ -11,7 +11,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from schemas.common import Message, PixelPoint
+from colonypick.schemas.common import Message, PixelPoint
 
 PickStrategy = Literal["inscribed", "centroid"]
 DishMode = Literal["required", "auto", "off"]

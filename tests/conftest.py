@@ -14,9 +14,9 @@ from typing import Any
 import pytest
 import zenoh
 
-from schemas.common import Empty, ServiceInfo
-from schemas.keys import Keys
-from services.common.bus import BusConfig, CallTimeout, NoReply, call, zenoh_config
+from colonypick.schemas.common import Empty, ServiceInfo
+from colonypick.schemas.keys import Keys
+from colonypick.services.common.bus import BusConfig, CallTimeout, NoReply, call, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +73,7 @@ def session(bus_config: BusConfig) -> Iterator[zenoh.Session]:
 
 def colonypick_cmd(*args: str) -> list[str]:
     """argv running the colonypick CLI of this checkout with the test interpreter."""
-    return [sys.executable, "-m", "services.common.cli", *args]
+    return [sys.executable, "-m", "colonypick.cli", *args]
 
 
 def run_cli(*args: str, timeout: float = 60, **kw: Any) -> subprocess.CompletedProcess[str]:

@@ -15,8 +15,8 @@ import math
 from collections.abc import Callable
 from typing import TextIO
 
-from services.arm.driver import ArmDriver
-from services.arm.jointmap import JointCalibration, JointMap
+from colonypick.services.arm.driver import ArmDriver
+from colonypick.services.arm.jointmap import JointCalibration, JointMap
 
 log = logging.getLogger(__name__)
 

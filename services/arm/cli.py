@@ -47,7 +47,7 @@ def _port_flags(p: argparse.ArgumentParser) -> None:
 
 def cmd_build(args: argparse.Namespace) -> int:
     """Build the firmware; print flash and RAM use."""
-    from services.arm.firmware import FLASH_BYTES, RAM_BYTES, FirmwareError, build
+    from colonypick.services.arm.simavr import FLASH_BYTES, RAM_BYTES, FirmwareError, build
 
     try:
         res = build(with_sim=not args.no_sim)
@@ -76,7 +76,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     """Run the harness in the foreground (it prints ``pty PATH``); Ctrl-C stops it."""
     import subprocess
 
-    from services.arm.firmware import FirmwareError, build, die_with_parent
+    from colonypick.services.arm.simavr import FirmwareError, build, die_with_parent
 
     try:
         res = build(with_sim=True)
@@ -98,17 +98,17 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _port(args: argparse.Namespace) -> str:
-    from services.arm.service import load
+    from colonypick.services.arm.service import load
 
     return args.port or load(args).port
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Guided calibration; prompts on stderr, answers from stdin, the map saved to ``--out``."""
-    from services.arm.calibrate import CalibrationAborted, calibrate
-    from services.arm.driver import ArmDriver, LinkError
-    from services.arm.firmware import SimArm
-    from services.arm.jointmap import DEFAULT_CALIBRATION, JointMap
+    from colonypick.services.arm.calibrate import CalibrationAborted, calibrate
+    from colonypick.services.arm.driver import ArmDriver, LinkError
+    from colonypick.services.arm.jointmap import DEFAULT_CALIBRATION, JointMap
+    from colonypick.services.arm.simavr import SimArm
 
     jm = JointMap.load(args.calibration)
     out_path = Path(args.out or args.calibration or "arm_calibration.yaml")
@@ -159,8 +159,8 @@ def _busy_hint(exc: Exception) -> str:
 
 def cmd_selftest(args: argparse.Namespace) -> int:
     """Run the self-test; exit 0 when it passed."""
-    from services.arm import selftest
-    from services.arm.jointmap import JointMap
+    from colonypick.services.arm import selftest
+    from colonypick.services.arm.jointmap import JointMap
 
     jm = JointMap.load(args.calibration)
     port = None if args.sim else _port(args)

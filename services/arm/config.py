@@ -7,7 +7,7 @@ from pathlib import Path
 
 from pydantic import Field
 
-from services.common.config import ServiceConfig
+from colonypick.services.common.config import ServiceConfig
 
 
 class ArmConfig(ServiceConfig):

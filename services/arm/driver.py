@@ -23,8 +23,8 @@ from typing import Any
 
 import serial
 
-from services.arm import protocol
-from services.arm.protocol import Banner, ChannelConfig, Frame, Status
+from colonypick.services.arm import protocol
+from colonypick.services.arm.protocol import Banner, ChannelConfig, Frame, Status
 
 log = logging.getLogger(__name__)
 

@@ -14,10 +14,10 @@ import statistics
 import time
 from typing import Any
 
-from services.arm import protocol
-from services.arm.driver import ArmDriver, LinkError, Nack
-from services.arm.firmware import FirmwareError, SimArm, build
-from services.arm.jointmap import JointMap, JointMapError
+from colonypick.services.arm import protocol
+from colonypick.services.arm.driver import ArmDriver, LinkError, Nack
+from colonypick.services.arm.jointmap import JointMap, JointMapError
+from colonypick.services.arm.simavr import FirmwareError, SimArm, build
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from schemas.arm import (
+from colonypick.schemas.arm import (
     ArmInfo,
     ArmState,
     ChannelLimit,
@@ -32,15 +32,22 @@ from schemas.arm import (
     SyringeReply,
     SyringeRequest,
 )
-from services.arm.config import ArmConfig
-from services.arm.driver import ArmDriver, FirmwareReset, LinkDown, LinkError, LinkTimeout, Nack
-from services.arm.firmware import FirmwareError, SimArm, build
-from services.arm.jointmap import JointMap, JointMapError
-from services.arm.protocol import ProtocolError
-from services.common.bus import ServiceError
+from colonypick.services.arm.config import ArmConfig
+from colonypick.services.arm.driver import (
+    ArmDriver,
+    FirmwareReset,
+    LinkDown,
+    LinkError,
+    LinkTimeout,
+    Nack,
+)
+from colonypick.services.arm.jointmap import JointMap, JointMapError
+from colonypick.services.arm.protocol import ProtocolError
+from colonypick.services.arm.simavr import FirmwareError, SimArm, build
+from colonypick.services.common.bus import ServiceError
 
 if TYPE_CHECKING:
-    from services.common.service import Service
+    from colonypick.services.common.service import Service
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +58,8 @@ MAX_DURATION_S = 600.0
 class ArmController:
     """The arm service without the bus: joint map + driver + syringe bookkeeping.
 
-    Handlers take and return the `schemas.arm` models and raise `ServiceError` with a typed code.
+    Handlers take and return the `colonypick.schemas.arm` models and raise `ServiceError` with a
+    typed code.
     """
 
     def __init__(self, cfg: ArmConfig, joint_map: JointMap | None = None) -> None:
@@ -364,8 +372,8 @@ class ArmController:
 
 def load(args: argparse.Namespace) -> ArmConfig:
     """The `ArmConfig` from ``--config``, the environment and the command line."""
-    from services.common.cli import bus_overrides
-    from services.common.config import load_config
+    from colonypick.services.common.args import bus_overrides
+    from colonypick.services.common.config import load_config
 
     overrides: dict[str, Any] = bus_overrides(args)
     if getattr(args, "sim", False):
@@ -388,7 +396,7 @@ def serve(
 
     ``ready(svc, controller)`` is called once everything is served (tests use it).
     """
-    from services.common.service import run_service
+    from colonypick.services.common.service import run_service
 
     ctl = ArmController(cfg)
     publisher_stop = threading.Event()

@@ -21,12 +21,12 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.arm import ArmState
-from schemas.camera import CameraIntrinsics
-from schemas.ik import FKReply, FKRequest
-from schemas.keys import Keys
-from services.common import bus
-from services.common.bus import ServiceError
+from colonypick.schemas.arm import ArmState
+from colonypick.schemas.camera import CameraIntrinsics
+from colonypick.schemas.ik import FKReply, FKRequest
+from colonypick.schemas.keys import Keys
+from colonypick.services.common import bus
+from colonypick.services.common.bus import ServiceError
 
 logger = logging.getLogger(__name__)
 
@@ -208,7 +208,7 @@ class SimBackend:
     Args:
         session: open Zenoh session.
         keys: the station's keys.
-        scene: a `services.sim.scene.Scene`.
+        scene: a `colonypick.sim.scene.Scene`.
         camera_link: URDF link of the camera's optical frame.
         max_age_s: an arm state older than this is unknown [s].
         fk_timeout_s: timeout of the ik/fk call [s].
@@ -225,7 +225,7 @@ class SimBackend:
         max_age_s: float = 2.0,
         fk_timeout_s: float = 2.0,
     ) -> None:
-        from services.sim.scene import SceneRenderer
+        from colonypick.sim.scene import SceneRenderer
 
         self.session = session
         self.keys = keys

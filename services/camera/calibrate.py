@@ -1,7 +1,8 @@
 """Camera calibration from checkerboard photos (`colonypick camera calibrate`).
 
-Writes `schemas.camera.CameraIntrinsics` as JSON (or YAML when the file ends in .yaml/.yml); the
-camera service puts it in every frame header and the orchestrator back-projects with it.
+Writes `colonypick.schemas.camera.CameraIntrinsics` as JSON (or YAML when the file ends in
+.yaml/.yml); the camera service puts it in every frame header and the orchestrator
+back-projects with it.
 """
 
 # Matrix and image-size names (R, T, K, H, W) follow the maths and OpenCV.
@@ -18,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.camera import CameraIntrinsics
-from services.common.geometry import HandEyeCorrection, PinholeCamera
+from colonypick.schemas.camera import CameraIntrinsics
+from colonypick.services.common.geometry import HandEyeCorrection, PinholeCamera
 
 logger = logging.getLogger(__name__)
 

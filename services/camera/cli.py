@@ -14,7 +14,7 @@ logger = logging.getLogger(__name__)
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """`colonypick camera calibrate --images DIR --pattern 9x6 --square-mm 25 --out FILE`."""
-    from services.camera.calibrate import (
+    from colonypick.services.camera.calibrate import (
         CalibrationError,
         calibrate_images,
         parse_pattern,
@@ -61,10 +61,10 @@ def _camera_pose_from_joints(args: argparse.Namespace, joints: dict[str, float])
     """base_T_camera (4, 4) from ik/fk at `joints`, over the bus."""
     import numpy as np
 
-    from schemas.ik import FKReply, FKRequest
-    from schemas.keys import Keys
-    from services.common import bus
-    from services.common.cli import bus_config
+    from colonypick.schemas.ik import FKReply, FKRequest
+    from colonypick.schemas.keys import Keys
+    from colonypick.services.common import bus
+    from colonypick.services.common.args import bus_config
 
     cfg = bus_config(args)
     with bus.open_session(cfg) as session:
@@ -83,14 +83,14 @@ def cmd_handeye(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from services.camera.calibrate import (
+    from colonypick.services.camera.calibrate import (
         CalibrationError,
         hand_eye_from_board,
         load_intrinsics,
         parse_pattern,
     )
-    from services.common import bus
-    from services.common.geometry import PinholeCamera, make_pose, rot_z
+    from colonypick.services.common import bus
+    from colonypick.services.common.geometry import PinholeCamera, make_pose, rot_z
 
     try:
         pattern = parse_pattern(args.pattern)

@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from services.common.config import ServiceConfig
+from colonypick.services.common.config import ServiceConfig
 
 Backend = Literal["device", "replay", "sim"]
 

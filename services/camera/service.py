@@ -1,7 +1,8 @@
 """`colonypick serve camera`: answers camera/capture and publishes camera/preview.
 
 The reply of `camera/capture` is the encoded frame (JPEG or PNG bytes) in the payload with a
-`FrameHeader` as JSON in the attachment (`services.common.bus.call_blob` reads both). Failures are
+`FrameHeader` as JSON in the attachment (`colonypick.services.common.bus.call_blob` reads both).
+Failures are
 typed replies: `device_fault` (no device, no frame, empty replay folder), `not_ready` (sim before
 the arm reports its joints, or without ik), and the service keeps serving.
 """
@@ -19,13 +20,19 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
-from schemas.camera import CameraIntrinsics, CaptureRequest, Encoding, FrameHeader
-from services.camera.backends import Backend, DeviceBackend, Frame, ReplayBackend, SimBackend
-from services.camera.config import CameraConfig
-from services.common import bus
-from services.common.bus import ServiceError
-from services.common.config import ConfigError, load_config
-from services.common.service import Service, run_service
+from colonypick.schemas.camera import CameraIntrinsics, CaptureRequest, Encoding, FrameHeader
+from colonypick.services.camera.backends import (
+    Backend,
+    DeviceBackend,
+    Frame,
+    ReplayBackend,
+    SimBackend,
+)
+from colonypick.services.camera.config import CameraConfig
+from colonypick.services.common import bus
+from colonypick.services.common.bus import ServiceError
+from colonypick.services.common.config import ConfigError, load_config
+from colonypick.services.common.service import Service, run_service
 
 logger = logging.getLogger(__name__)
 
@@ -136,7 +143,7 @@ def make_backend(cfg: CameraConfig, svc: Service | None = None) -> Backend:
         return ReplayBackend(cfg.replay_dir)
     if svc is None:
         raise ConfigError("camera backend `sim` needs a Zenoh session")
-    from services.sim.scene import SceneError, load_scene
+    from colonypick.sim.scene import SceneError, load_scene
 
     try:
         scene = load_scene(cfg.scene)
@@ -160,7 +167,7 @@ def setup_camera(svc: Service, cfg: CameraConfig, backend: Backend | None = None
         cfg: its config.
         backend: use this backend instead of the configured one (tests).
     """
-    from services.camera.calibrate import load_intrinsics
+    from colonypick.services.camera.calibrate import load_intrinsics
 
     intr = load_intrinsics(cfg.intrinsics_file) if cfg.intrinsics_file else None
     be = backend or make_backend(cfg, svc)
@@ -200,7 +207,7 @@ def setup_camera(svc: Service, cfg: CameraConfig, backend: Backend | None = None
 
 def load(args: argparse.Namespace) -> CameraConfig:
     """The camera config from `--config`, the environment, the bus flags and `--sim`."""
-    from services.common.cli import bus_overrides
+    from colonypick.services.common.args import bus_overrides
 
     overrides: dict[str, Any] = dict(bus_overrides(args))
     if getattr(args, "sim", False):

@@ -29,8 +29,8 @@ from typing import Any, Literal, TypeVar
 import zenoh
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
-from schemas.common import ErrorCode, ErrorReply
-from schemas.keys import check_station
+from colonypick.schemas.common import ErrorCode, ErrorReply
+from colonypick.schemas.keys import check_station
 
 log = logging.getLogger(__name__)
 

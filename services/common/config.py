@@ -27,7 +27,7 @@ import yaml
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from services.common.bus import BusConfig
+from colonypick.services.common.bus import BusConfig
 
 log = logging.getLogger(__name__)
 

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
-    from schemas.camera import CameraIntrinsics
+    from colonypick.schemas.camera import CameraIntrinsics
 
 FloatArray = NDArray[np.float64]
 
@@ -220,12 +220,12 @@ class PinholeCamera:
     # construction ---------------------------------------------------------------------------
     @classmethod
     def from_intrinsics(cls, intr: CameraIntrinsics) -> PinholeCamera:
-        """Build from the wire model `schemas.camera.CameraIntrinsics`."""
+        """Build from the wire model `colonypick.schemas.camera.CameraIntrinsics`."""
         return cls(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist))
 
     def to_intrinsics(self, rms_px: float | None = None) -> CameraIntrinsics:
-        """The wire model `schemas.camera.CameraIntrinsics` of this camera."""
-        from schemas.camera import CameraIntrinsics
+        """The wire model `colonypick.schemas.camera.CameraIntrinsics` of this camera."""
+        from colonypick.schemas.camera import CameraIntrinsics
 
         return CameraIntrinsics(
             width=self.width,

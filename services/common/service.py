@@ -21,10 +21,10 @@ from typing import Any, TypeVar
 import zenoh
 from pydantic import BaseModel
 
-from schemas.common import Empty, ServiceInfo
-from schemas.keys import Keys
-from services.common import bus
-from services.common.config import ServiceConfig
+from colonypick.schemas.common import Empty, ServiceInfo
+from colonypick.schemas.keys import Keys
+from colonypick.services.common import bus
+from colonypick.services.common.config import ServiceConfig
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ class Service:
         *,
         workers: int = 1,
     ) -> None:
-        """Serve a JSON endpoint (see `services.common.bus.serve`)."""
+        """Serve a JSON endpoint (see `colonypick.services.common.bus.serve`)."""
         self._served.append(bus.serve(self.session, key, request_type, handler, workers=workers))
 
     def serve_blob(
@@ -73,7 +73,7 @@ class Service:
         *,
         workers: int = 1,
     ) -> None:
-        """Serve an endpoint with raw bytes (see `services.common.bus.serve_blob`)."""
+        """Serve an endpoint with raw bytes (see `colonypick.services.common.bus.serve_blob`)."""
         self._served.append(
             bus.serve_blob(self.session, key, request_type, handler, workers=workers)
         )

@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 
 
 def _default_model() -> str:
-    from services.ik.config import DEFAULT_MODEL
+    from colonypick.services.ik.config import DEFAULT_MODEL
 
     return str(DEFAULT_MODEL)
 
@@ -95,8 +95,8 @@ def _one_thread(device: str) -> None:
 
 def cmd_dataset(args: argparse.Namespace) -> int:
     """Write a dataset file."""
-    from services.ik.dataset import make_dataset
-    from services.ik.kinematics import Kinematics, KinematicsError
+    from colonypick.services.ik.dataset import make_dataset
+    from colonypick.services.ik.kinematics import Kinematics, KinematicsError
 
     try:
         kin = Kinematics.from_file(args.urdf, args.tip)
@@ -113,9 +113,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train and write a model folder."""
     from dataclasses import replace
 
-    from services.ik.dataset import IKDataset
-    from services.ik.kinematics import Kinematics, KinematicsError
-    from services.ik.train import RECIPES, train_mdn
+    from colonypick.services.ik.dataset import IKDataset
+    from colonypick.services.ik.kinematics import Kinematics, KinematicsError
+    from colonypick.services.ik.train import RECIPES, train_mdn
 
     _one_thread(args.device)
     recipe = RECIPES[args.recipe]()
@@ -149,9 +149,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate a model folder."""
     from pathlib import Path
 
-    from services.ik.evaluate import evaluate
-    from services.ik.kinematics import KinematicsError
-    from services.ik.solver import IKSolver, SolveOptions
+    from colonypick.services.ik.evaluate import evaluate
+    from colonypick.services.ik.kinematics import KinematicsError
+    from colonypick.services.ik.solver import IKSolver, SolveOptions
 
     model = args.model or _default_model()
     try:
@@ -186,8 +186,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
     """Solve one target locally (no bus); exit 1 when unreachable."""
     import numpy as np
 
-    from services.ik.kinematics import KinematicsError
-    from services.ik.solver import IKSolver, SolveOptions
+    from colonypick.services.ik.kinematics import KinematicsError
+    from colonypick.services.ik.solver import IKSolver, SolveOptions
 
     try:
         solver = IKSolver.load(args.model or _default_model())

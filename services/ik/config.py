@@ -6,7 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 
-from services.common.config import ServiceConfig
+from colonypick.services.common.config import ServiceConfig
 
 #: The trained model for the reference arm that ships with the package.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "reference_arm"

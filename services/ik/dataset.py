@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.ik.kinematics import Kinematics, KinematicsError
+from colonypick.services.ik.kinematics import Kinematics, KinematicsError
 
 log = logging.getLogger(__name__)
 

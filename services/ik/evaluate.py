@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from services.ik.solver import IKSolver, SolveOptions
+from colonypick.services.ik.solver import IKSolver, SolveOptions
 
 log = logging.getLogger(__name__)
 

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from schemas.common import ErrorReply, Point3, Pose
-from schemas.ik import (
+from colonypick.schemas.common import ErrorReply, Point3, Pose
+from colonypick.schemas.ik import (
     FKReply,
     FKRequest,
     IKInfo,
@@ -27,10 +27,10 @@ from schemas.ik import (
     SolveReply,
     SolveRequest,
 )
-from services.common.bus import ServiceError
-from services.ik.config import IKConfig
-from services.ik.kinematics import Kinematics, KinematicsError
-from services.ik.solver import IKSolver, SolveOptions
+from colonypick.services.common.bus import ServiceError
+from colonypick.services.ik.config import IKConfig
+from colonypick.services.ik.kinematics import Kinematics, KinematicsError
+from colonypick.services.ik.solver import IKSolver, SolveOptions
 
 log = logging.getLogger(__name__)
 
@@ -279,9 +279,9 @@ def _velocities(text: str) -> dict[str, float]:
 
 def main(args: argparse.Namespace) -> int:
     """Entry of ``colonypick serve ik`` (args: config, connect, listen, station, mode)."""
-    from services.common.cli import bus_overrides
-    from services.common.config import load_config
-    from services.common.service import Service, run_service
+    from colonypick.services.common.args import bus_overrides
+    from colonypick.services.common.config import load_config
+    from colonypick.services.common.service import Service, run_service
 
     cfg = load_config(IKConfig, getattr(args, "config", None), "ik", bus_overrides(args))
 

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from services.ik.kinematics import Kinematics, KinematicsError, cross
+from colonypick.services.ik.kinematics import Kinematics, KinematicsError, cross
 
 log = logging.getLogger(__name__)
 
@@ -136,14 +136,14 @@ class IKSolver:
 
     @classmethod
     def load(cls, model_dir: str | Path, urdf: str | Path | None = None) -> IKSolver:
-        """Load a model folder written by :func:`services.ik.train.train_mdn`.
+        """Load a model folder written by :func:`colonypick.services.ik.train.train_mdn`.
 
         ``urdf`` overrides the folder's ``robot.urdf``; its hash must match the model's.
         """
         import torch
 
-        from services.ik.mdn import MDN, Normaliser, NumpyMDN
-        from services.ik.train import CHECKPOINT_FORMAT
+        from colonypick.services.ik.mdn import MDN, Normaliser, NumpyMDN
+        from colonypick.services.ik.train import CHECKPOINT_FORMAT
 
         d = Path(model_dir)
         try:

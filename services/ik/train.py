@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from services.ik.dataset import IKDataset, make_dataset
-from services.ik.kinematics import Kinematics
+from colonypick.services.ik.dataset import IKDataset, make_dataset
+from colonypick.services.ik.kinematics import Kinematics
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +121,7 @@ def train_mdn(
     import torch
     from tqdm import tqdm
 
-    from services.ik.mdn import MDN, Normaliser, NumpyMDN, mdn_nll
+    from colonypick.services.ik.mdn import MDN, Normaliser, NumpyMDN, mdn_nll
 
     recipe = recipe or Recipe()
     out = Path(out_dir)

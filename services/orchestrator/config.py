@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from services.common.config import ServiceConfig
+from colonypick.services.common.config import ServiceConfig
 
 
 class DestinationConfig(BaseModel):
@@ -71,8 +71,8 @@ class OrchestratorConfig(ServiceConfig):
     tip_link: str = Field(default="syringe_tip", description="URDF link of the syringe tip.")
     intrinsics: dict[str, float | int | list[float]] | None = Field(
         default=None,
-        description="Fallback camera intrinsics (schemas.camera.CameraIntrinsics fields) when the "
-        "frame header has none.",
+        description="Fallback camera intrinsics (colonypick.schemas.camera.CameraIntrinsics "
+        "fields) when the frame header has none.",
     )
     hand_eye: dict[str, list[float] | float | None] | None = Field(
         default=None,

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from services.orchestrator.journal import Journal, PickRecord
+from colonypick.services.orchestrator.journal import Journal, PickRecord
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +50,8 @@ def cycle_s(pick: PickRecord) -> float | None:
 
 def _project(camera_info: dict[str, Any], points: Sequence[Sequence[float]]) -> np.ndarray | None:
     """Pixels of base points in the captured image, from the stored intrinsics and camera pose."""
-    from schemas.camera import CameraIntrinsics
-    from services.common.geometry import PinholeCamera
+    from colonypick.schemas.camera import CameraIntrinsics
+    from colonypick.services.common.geometry import PinholeCamera
 
     if not points or "intrinsics" not in camera_info or "base_T_camera" not in camera_info:
         return None

@@ -4,7 +4,8 @@ IDLE -> HOVER -> CAPTURE -> SEGMENT -> PLAN -> for each target (APPROACH -> SAMP
 DISPENSE) -> DONE, with PAUSED and FAULT from anywhere.
 
 `Orchestrator` drives one run at a time on its own thread and talks to the other services only
-over Zenoh (`services.common.bus.call`). Every step is written to the journal before and after its
+over Zenoh (`colonypick.services.common.bus.call`). Every step is written to the journal before
+and after its
 motion, so a restarted orchestrator resumes where the last one stopped (see `journal.py`).
 
 Failure handling, never silent (each is an event and, for a colony, a reason in the journal):
@@ -33,7 +34,7 @@ from typing import Any, TypeVar
 import numpy as np
 from pydantic import BaseModel
 
-from schemas.arm import (
+from colonypick.schemas.arm import (
     ArmState,
     HomeRequest,
     JointsReply,
@@ -42,11 +43,11 @@ from schemas.arm import (
     SyringeReply,
     SyringeRequest,
 )
-from schemas.camera import CameraIntrinsics, CaptureRequest, FrameHeader
-from schemas.common import ErrorCode, ErrorReply, Point3
-from schemas.ik import Approach, FKReply, FKRequest, IKSolution, SolveReply, SolveRequest
-from schemas.keys import Keys, parse_alive
-from schemas.orchestrator import (
+from colonypick.schemas.camera import CameraIntrinsics, CaptureRequest, FrameHeader
+from colonypick.schemas.common import ErrorCode, ErrorReply, Point3
+from colonypick.schemas.ik import Approach, FKReply, FKRequest, IKSolution, SolveReply, SolveRequest
+from colonypick.schemas.keys import Keys, parse_alive
+from colonypick.schemas.orchestrator import (
     ControlRequest,
     Counts,
     Event,
@@ -55,8 +56,8 @@ from schemas.orchestrator import (
     State,
     StatusReply,
 )
-from schemas.vision import SegmentReply, SegmentRequest
-from services.common.bus import (
+from colonypick.schemas.vision import SegmentReply, SegmentRequest
+from colonypick.services.common.bus import (
     CallError,
     CallTimeout,
     Latest,
@@ -66,10 +67,15 @@ from services.common.bus import (
     call,
     call_blob,
 )
-from services.common.geometry import GeometryError, HandEyeCorrection, PinholeCamera
-from services.orchestrator.config import DestinationConfig, OrchestratorConfig
-from services.orchestrator.journal import DetectionRecord, Journal, JournalError, PickRecord
-from services.orchestrator.planner import Candidate, plan_picks
+from colonypick.services.common.geometry import GeometryError, HandEyeCorrection, PinholeCamera
+from colonypick.services.orchestrator.config import DestinationConfig, OrchestratorConfig
+from colonypick.services.orchestrator.journal import (
+    DetectionRecord,
+    Journal,
+    JournalError,
+    PickRecord,
+)
+from colonypick.services.orchestrator.planner import Candidate, plan_picks
 
 logger = logging.getLogger(__name__)
 

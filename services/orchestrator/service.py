@@ -10,14 +10,14 @@ import argparse
 import logging
 from typing import Any
 
-from schemas.common import Empty
-from schemas.orchestrator import ControlRequest, Event, RunRequest
-from services.common import bus
-from services.common.config import load_config
-from services.common.service import Service, run_service
-from services.orchestrator.config import OrchestratorConfig
-from services.orchestrator.journal import Journal
-from services.orchestrator.runner import Orchestrator
+from colonypick.schemas.common import Empty
+from colonypick.schemas.orchestrator import ControlRequest, Event, RunRequest
+from colonypick.services.common import bus
+from colonypick.services.common.config import load_config
+from colonypick.services.common.service import Service, run_service
+from colonypick.services.orchestrator.config import OrchestratorConfig
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.runner import Orchestrator
 
 logger = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ def setup_orchestrator(svc: Service, cfg: OrchestratorConfig) -> Orchestrator:
 
 def load(args: argparse.Namespace) -> OrchestratorConfig:
     """The orchestrator config from `--config`, the environment and the bus flags."""
-    from services.common.cli import bus_overrides
+    from colonypick.services.common.args import bus_overrides
 
     return load_config(
         OrchestratorConfig, getattr(args, "config", None), "orchestrator", bus_overrides(args)

@@ -32,7 +32,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def _headroom(text: str) -> float:
     """Parse a headroom: a number >= 1 (how far a large frame is spared shrinking)."""
-    from services.vision.inference import check_headroom
+    from colonypick.services.vision.inference import check_headroom
 
     try:
         return check_headroom(float(text))
@@ -63,7 +63,7 @@ def _post_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _post_config(args: argparse.Namespace) -> Any:
-    from services.vision.postprocess import PostConfig
+    from colonypick.services.vision.postprocess import PostConfig
 
     return PostConfig(threshold=args.threshold, strategy=args.strategy,
                       min_area_px=args.min_area, max_area_px=args.max_area,
@@ -72,8 +72,10 @@ def _post_config(args: argparse.Namespace) -> Any:
 
 
 def _segmenter(args: argparse.Namespace) -> Any:
-    from services.vision.config import INPUT_HEADROOM  # not at parser build: --help stays light
-    from services.vision.inference import Segmenter
+    from colonypick.services.vision.config import (
+        INPUT_HEADROOM,  # not at parser build: --help stays light
+    )
+    from colonypick.services.vision.inference import Segmenter
 
     return Segmenter(Path(args.weights) if args.weights else None, backend=args.backend,
                      threads=args.threads,
@@ -84,7 +86,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     """Write synthetic plates (images, masks, instances) to --out."""
     from tqdm import tqdm
 
-    from services.vision.synth import generate
+    from colonypick.services.vision.synth import generate
 
     with tqdm(total=args.n, desc="synth", unit="img") as bar:
         def progress(done: int) -> None:
@@ -98,7 +100,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def _pairs_from_args(folders: list[str] | None, yolo: list[str] | None,
                      labelme: list[str] | None, tmp: Path) -> list[Any]:
-    from services.vision.data import import_labelme, mask_folder_pairs, yolo_pairs
+    from colonypick.services.vision.data import import_labelme, mask_folder_pairs, yolo_pairs
 
     pairs = []
     for d in folders or []:
@@ -116,13 +118,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train the U-Net on the given data and save the best checkpoint to --out."""
     import tempfile
 
-    from services.vision.train import TrainConfig, train
+    from colonypick.services.vision.train import TrainConfig, train
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     with tempfile.TemporaryDirectory(prefix="colonypick-train-") as tmp:
         tmp_p = Path(tmp)
         if args.synth:
-            from services.vision.synth import generate
+            from colonypick.services.vision.synth import generate
 
             generate(tmp_p / "synth", args.synth, args.synth_seed, workers=args.workers)
             args.data = [*(args.data or []), str(tmp_p / "synth")]
@@ -163,7 +165,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate on a folder of images; prints figures (JSON last with --json)."""
-    from services.vision.evaluate import evaluate
+    from colonypick.services.vision.evaluate import evaluate
 
     seg = _segmenter(args)
     res = evaluate(seg, Path(args.images), _post_config(args),
@@ -186,8 +188,8 @@ def cmd_segment(args: argparse.Namespace) -> int:
     """Segment one image file; prints the colonies (JSON with --json), optional overlay PNG."""
     import cv2
 
-    from services.vision.inference import NoDishError, read_rgb
-    from services.vision.postprocess import overlay
+    from colonypick.services.vision.inference import NoDishError, read_rgb
+    from colonypick.services.vision.postprocess import overlay
 
     seg = _segmenter(args)
     try:
@@ -205,7 +207,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
         ov = overlay(img, out.result, out.dish)
         cv2.imwrite(args.overlay, cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
     if args.json:
-        from services.vision.service import to_reply
+        from colonypick.services.vision.service import to_reply
 
         reply = to_reply(out, img.shape[1], img.shape[0], seg.name, 0.0)
         print(reply.model_dump_json())
@@ -220,9 +222,9 @@ def cmd_segment(args: argparse.Namespace) -> int:
 
 def cmd_quantize(args: argparse.Namespace) -> int:
     """Write the int8 copy of a checkpoint (ONNX Runtime, static QDQ) beside it or to --out."""
-    from services.vision.data import list_images
-    from services.vision.inference import DEFAULT_WEIGHTS, read_rgb
-    from services.vision.quantize import quantize
+    from colonypick.services.vision.data import list_images
+    from colonypick.services.vision.inference import DEFAULT_WEIGHTS, read_rgb
+    from colonypick.services.vision.quantize import quantize
 
     extra = [read_rgb(f) for d in args.images or [] for f in list_images(Path(d))]
     res = quantize(Path(args.weights) if args.weights else DEFAULT_WEIGHTS,
@@ -234,7 +236,7 @@ def cmd_quantize(args: argparse.Namespace) -> int:
 
 def cmd_average(args: argparse.Namespace) -> int:
     """Write the weighted mean of checkpoints of one architecture to --out."""
-    from services.vision.model import average_checkpoints, save_checkpoint
+    from colonypick.services.vision.model import average_checkpoints, save_checkpoint
 
     try:
         model, meta = average_checkpoints([Path(p) for p in args.checkpoints], args.mix)
@@ -250,7 +252,7 @@ def cmd_average(args: argparse.Namespace) -> int:
 
 def cmd_labelme(args: argparse.Namespace) -> int:
     """Convert a folder of Labelme JSON files to images/ + masks/ PNGs."""
-    from services.vision.data import import_labelme
+    from colonypick.services.vision.data import import_labelme
 
     n = import_labelme(Path(args.src), Path(args.out))
     print(f"converted {n} Labelme files to {args.out}")

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from services.common.config import ServiceConfig
+from colonypick.services.common.config import ServiceConfig
 
 #: A frame larger than the model's input size is shrunk only to fit this multiple of it, so
 #: its smallest colonies keep their pixels: the network knows colonies larger than at its input

@@ -22,10 +22,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.vision.data import list_images, read_yolo_boxes
-from services.vision.inference import NoDishError, Segmenter, decode_image
-from services.vision.postprocess import ColonyProps, PostConfig, overlay
-from services.vision.train import mask_scores
+from colonypick.services.vision.data import list_images, read_yolo_boxes
+from colonypick.services.vision.inference import NoDishError, Segmenter, decode_image
+from colonypick.services.vision.postprocess import ColonyProps, PostConfig, overlay
+from colonypick.services.vision.train import mask_scores
 
 logger = logging.getLogger(__name__)
 

@@ -24,9 +24,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from services.vision.config import INPUT_HEADROOM
-from services.vision.model import PAD_MULTIPLE, UNet, load_checkpoint
-from services.vision.postprocess import DishRegion, PostConfig, PostResult, find_dish, postprocess
+from colonypick.services.vision.config import INPUT_HEADROOM
+from colonypick.services.vision.model import PAD_MULTIPLE, UNet, load_checkpoint
+from colonypick.services.vision.postprocess import (
+    DishRegion,
+    PostConfig,
+    PostResult,
+    find_dish,
+    postprocess,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -105,7 +111,8 @@ class Segmenter:
         :func:`fit_size`, :data:`INPUT_HEADROOM`); 1.0 shrinks it to the input size.
 
         "int8": ONNX Runtime on the int8 copy beside the weights (see
-        :mod:`services.vision.quantize`), "onnx": ONNX Runtime in float32, "torch": PyTorch.
+        :mod:`colonypick.services.vision.quantize`),
+        "onnx": ONNX Runtime in float32, "torch": PyTorch.
         "auto" on the CPU takes the first of int8 (when a copy made from these weights is there),
         onnx (when `onnx` and `onnxruntime` are importable), torch; CUDA (device="cuda") always
         uses torch.
@@ -213,7 +220,7 @@ def _onnx_session(model: UNet | None, input_size: tuple[int, int], threads: int,
     """
     import onnxruntime as ort
 
-    from services.vision.quantize import export_onnx
+    from colonypick.services.vision.quantize import export_onnx
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
@@ -228,7 +235,7 @@ def _onnx_session(model: UNet | None, input_size: tuple[int, int], threads: int,
 
 def _int8_copy(weights: Path) -> Path | None:
     """The int8 copy of `weights` when there is one made from these very weights."""
-    from services.vision.quantize import file_sha256, int8_path, int8_source
+    from colonypick.services.vision.quantize import file_sha256, int8_path, int8_source
 
     path = int8_path(weights)
     if not path.is_file():

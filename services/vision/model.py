@@ -2,7 +2,7 @@
 
 Example:
     >>> import torch
-    >>> from services.vision.model import create_model
+    >>> from colonypick.services.vision.model import create_model
     >>> net = create_model("unet", base=8, depth=3)
     >>> net(torch.zeros(1, 3, 240, 320)).shape
     torch.Size([1, 1, 240, 320])

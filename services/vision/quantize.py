@@ -4,7 +4,8 @@
 height and width), calibrates the activation ranges on seeded synthetic renders (and any image
 folders given) scaled as the service scales frames, and writes static QDQ int8 quantization
 (weights per channel, int8; activations uint8) beside it as `<W stem>.int8.onnx`. The file
-records the SHA-256 of the checkpoint it came from: :class:`~services.vision.inference.Segmenter`
+records the SHA-256 of the checkpoint it came from:
+:class:`~colonypick.services.vision.inference.Segmenter`
 uses it only while that checkpoint is unchanged, and falls back to float32 otherwise.
 """
 
@@ -71,8 +72,8 @@ def int8_source(path: Path) -> str | None:
 
 def calibration_images(n: int, seed: int) -> list[np.ndarray]:
     """`n` seeded synthetic plate renders (RGB uint8, 640x480) for the activation ranges."""
-    from services.sim.synthetic import render_sample
-    from services.vision.synth import image_seed
+    from colonypick.services.vision.synth import image_seed
+    from colonypick.sim.synthetic import render_sample
 
     return [render_sample(image_seed(seed, i), (640, 480))[0] for i in range(n)]
 
@@ -93,8 +94,12 @@ def quantize(weights: Path, out: Path | None = None, images: Sequence[np.ndarray
     )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from services.vision.inference import DEFAULT_INPUT_SIZE, INPUT_HEADROOM, to_model_input
-    from services.vision.model import load_checkpoint
+    from colonypick.services.vision.inference import (
+        DEFAULT_INPUT_SIZE,
+        INPUT_HEADROOM,
+        to_model_input,
+    )
+    from colonypick.services.vision.model import load_checkpoint
 
     weights = Path(weights)
     out = Path(out) if out is not None else int8_path(weights)

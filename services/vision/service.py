@@ -18,10 +18,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from schemas.common import PixelPoint
-from schemas.vision import Colony, Dish, SegmentReply, SegmentRequest, SegmentTiming
-from services.common.bus import ServiceError
-from services.vision.config import VisionConfig
+from colonypick.schemas.common import PixelPoint
+from colonypick.schemas.vision import Colony, Dish, SegmentReply, SegmentRequest, SegmentTiming
+from colonypick.services.common.bus import ServiceError
+from colonypick.services.vision.config import VisionConfig
 
 logger = logging.getLogger(__name__)
 
@@ -66,7 +66,7 @@ class VisionHandler:
     """The segment handler: pure request + bytes -> reply (or a `ServiceError`)."""
 
     def __init__(self, cfg: VisionConfig) -> None:
-        from services.vision.inference import Segmenter
+        from colonypick.services.vision.inference import Segmenter
 
         self.cfg = cfg
         self.segmenter = Segmenter(Path(cfg.weights) if cfg.weights else None,
@@ -80,7 +80,7 @@ class VisionHandler:
         """Run one blank frame through everything so the first query pays no import cost."""
         import numpy as np
 
-        from services.vision.postprocess import PostConfig
+        from colonypick.services.vision.postprocess import PostConfig
 
         frame = np.full((240, 320, 3), 128, np.uint8)
         self.segmenter.segment(frame, PostConfig(), "auto")
@@ -107,8 +107,8 @@ class VisionHandler:
         """Answer one `vision/segment` query."""
         import cv2
 
-        from services.vision.inference import NoDishError, decode_image
-        from services.vision.postprocess import PostConfig
+        from colonypick.services.vision.inference import NoDishError, decode_image
+        from colonypick.services.vision.postprocess import PostConfig
 
         t0 = time.perf_counter()
         try:
@@ -157,9 +157,9 @@ def setup(svc: Any, cfg: VisionConfig) -> VisionHandler:
 
 def main(args: argparse.Namespace) -> int:
     """Entry of `colonypick serve vision`."""
-    from services.common.cli import bus_overrides
-    from services.common.config import load_config
-    from services.common.service import run_service
+    from colonypick.services.common.args import bus_overrides
+    from colonypick.services.common.config import load_config
+    from colonypick.services.common.service import run_service
 
     cfg = load_config(VisionConfig, getattr(args, "config", None), "vision", bus_overrides(args))
 

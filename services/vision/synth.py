@@ -7,7 +7,7 @@ Layout written under `out_dir`:
 - `instances/<stem>.png`: 16-bit label image, 0 = background, 1..N = colonies;
 - `manifest.json`: one entry per image (stem, seed, colony count, agar, layout) plus the arguments.
 
-The renderer is `services.sim` (the simulated camera draws with the same code). Image `i` is
+The renderer is `colonypick.sim` (the simulated camera draws with the same code). Image `i` is
 rendered from seed `seed * 1_000_003 + i`, so any single image can be reproduced alone and the
 dataset is identical for a given seed whatever `workers` is.
 """
@@ -33,7 +33,7 @@ def _write_one(args: tuple[str, int, int, tuple[int, int]]) -> dict[str, Any]:
     import cv2
     import numpy as np
 
-    from services.sim.synthetic import render_sample
+    from colonypick.sim.synthetic import render_sample
 
     out, seed, index, size = args
     root = Path(out)
@@ -94,7 +94,7 @@ def generate(
                     progress(len(entries))
     dt = time.perf_counter() - t0
     manifest = {
-        "generator": "services.sim.synthetic",
+        "generator": "colonypick.sim.synthetic",
         "seed": int(seed),
         "n": int(n),
         "size": [int(size[0]), int(size[1])],

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from services.vision.data import Pair, SegDataset, describe, split
+from colonypick.services.vision.data import Pair, SegDataset, describe, split
 
 logger = logging.getLogger(__name__)
 
@@ -144,7 +144,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
-    from services.vision.model import count_parameters, create_model, save_checkpoint
+    from colonypick.services.vision.model import count_parameters, create_model, save_checkpoint
 
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
@@ -169,7 +169,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.crop is not None and (cfg.crop[0] % multiple or cfg.crop[1] % multiple):
         raise ValueError(f"crop {cfg.crop} must be a multiple of {multiple} for this model")
     if cfg.init is not None:
-        from services.vision.model import load_checkpoint as _load
+        from colonypick.services.vision.model import load_checkpoint as _load
 
         init_model, _ = _load(cfg.init)
         model.load_state_dict(init_model.state_dict())
@@ -260,7 +260,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                         epoch + 1)
             break
     # rewrite the best checkpoint's meta with the full history
-    from services.vision.model import load_checkpoint
+    from colonypick.services.vision.model import load_checkpoint
 
     best_model, _ = load_checkpoint(cfg.out)
     meta = _meta(cfg, recipe, data_desc, best, history, best_model, t_start)
@@ -275,7 +275,7 @@ def _meta(cfg: TrainConfig, recipe: dict[str, Any], data_desc: dict[str, Any],
           ) -> dict[str, Any]:
     import torch
 
-    from services.vision.model import count_parameters
+    from colonypick.services.vision.model import count_parameters
 
     return {
         "model_name": cfg.extra_meta.get("model_name", f"unet-b{cfg.base}d{cfg.depth}" + (

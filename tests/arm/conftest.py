@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from services.arm.driver import ArmDriver
-from services.arm.firmware import BuildResult, SimArm, build
-from services.arm.jointmap import JointMap
+from colonypick.services.arm.driver import ArmDriver
+from colonypick.services.arm.jointmap import JointMap
+from colonypick.services.arm.simavr import BuildResult, SimArm, build
 
 needs_toolchain = pytest.mark.skipif(
     shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").exists(),

@@ -6,9 +6,9 @@ import io
 
 import pytest
 
-from services.arm.calibrate import calibrate
-from services.arm.driver import ArmDriver
-from services.arm.jointmap import JointMap
+from colonypick.services.arm.calibrate import calibrate
+from colonypick.services.arm.driver import ArmDriver
+from colonypick.services.arm.jointmap import JointMap
 from tests.arm.conftest import needs_toolchain
 
 pytestmark = needs_toolchain

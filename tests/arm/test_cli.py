@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services.arm.jointmap import JointMap
+from colonypick.services.arm.jointmap import JointMap
 from tests.arm.conftest import needs_toolchain
 from tests.conftest import ROOT, colonypick_cmd, run_cli
 

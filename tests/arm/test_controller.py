@@ -8,11 +8,11 @@ from collections.abc import Iterator
 
 import pytest
 
-from schemas.arm import HomeRequest, MoveRequest, SyringeRequest
-from services.arm.config import ArmConfig
-from services.arm.firmware import SimArm
-from services.arm.service import ArmController
-from services.common.bus import ServiceError
+from colonypick.schemas.arm import HomeRequest, MoveRequest, SyringeRequest
+from colonypick.services.arm.config import ArmConfig
+from colonypick.services.arm.service import ArmController
+from colonypick.services.arm.simavr import SimArm
+from colonypick.services.common.bus import ServiceError
 from tests.arm.conftest import needs_toolchain
 
 pytestmark = needs_toolchain

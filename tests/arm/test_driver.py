@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from services.arm import protocol
-from services.arm.driver import ArmDriver, FirmwareReset, LinkDown
-from services.arm.firmware import SimArm
+from colonypick.services.arm import protocol
+from colonypick.services.arm.driver import ArmDriver, FirmwareReset, LinkDown
+from colonypick.services.arm.simavr import SimArm
 from tests.arm.conftest import LossyLink, needs_toolchain
 
 pytestmark = needs_toolchain

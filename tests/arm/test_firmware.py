@@ -8,9 +8,9 @@ import time
 import pytest
 import serial
 
-from services.arm import protocol
-from services.arm.driver import ArmDriver, Nack
-from services.arm.firmware import FLASH_BYTES, RAM_BYTES, SimArm
+from colonypick.services.arm import protocol
+from colonypick.services.arm.driver import ArmDriver, Nack
+from colonypick.services.arm.simavr import FLASH_BYTES, RAM_BYTES, SimArm
 from tests.arm.conftest import needs_toolchain
 from tests.arm.test_protocol import examples
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.arm.jointmap import JointCalibration, JointMap, JointMapError
+from colonypick.services.arm.jointmap import JointCalibration, JointMap, JointMapError
 
 URDF = Path(__file__).resolve().parents[2] / "robots" / "reference_arm.urdf"
 NAMES = ["base_yaw", "shoulder_pitch", "elbow_pitch", "wrist_pitch", "syringe_plunger"]

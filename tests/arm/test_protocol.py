@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from services.arm import protocol
+from colonypick.services.arm import protocol
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "firmware" / "protocol_examples.txt"
 

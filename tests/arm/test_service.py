@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from schemas.arm import (
+from colonypick.schemas.arm import (
     ArmState,
     HomeRequest,
     JointsReply,
@@ -22,13 +22,13 @@ from schemas.arm import (
     SyringeReply,
     SyringeRequest,
 )
-from schemas.common import ServiceInfo
-from schemas.keys import Keys
-from services.arm.config import ArmConfig
-from services.arm.firmware import BuildResult, SimArm
-from services.arm.service import ArmController, serve
-from services.common.bus import RemoteError, call, zenoh_config
-from services.common.service import Service
+from colonypick.schemas.common import ServiceInfo
+from colonypick.schemas.keys import Keys
+from colonypick.services.arm.config import ArmConfig
+from colonypick.services.arm.service import ArmController, serve
+from colonypick.services.arm.simavr import BuildResult, SimArm
+from colonypick.services.common.bus import RemoteError, call, zenoh_config
+from colonypick.services.common.service import Service
 from tests.arm.conftest import needs_toolchain
 from tests.conftest import wait_serving
 
@@ -172,7 +172,7 @@ def test_stop_holds_a_move_where_it_is(arm, session):
 
 
 def test_info_names_the_port_the_firmware_and_the_limits(arm, session):
-    from schemas.common import Empty
+    from colonypick.schemas.common import Empty
 
     info = call(session, K.arm_info, Empty(), ServiceInfo, 5)
     assert info.service == "arm"

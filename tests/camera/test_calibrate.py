@@ -8,15 +8,15 @@ import cv2
 import numpy as np
 import pytest
 
-from services.camera.calibrate import (
+from colonypick.services.camera.calibrate import (
     CalibrationError,
     calibrate_images,
     load_intrinsics,
     parse_pattern,
     save_intrinsics,
 )
-from services.common.geometry import PinholeCamera, make_pose, rot_x, rot_y, rot_z
-from services.sim.checkerboard import render_checkerboard
+from colonypick.services.common.geometry import PinholeCamera, make_pose, rot_x, rot_y, rot_z
+from colonypick.sim.checkerboard import render_checkerboard
 from tests.conftest import run_cli
 
 TRUE = PinholeCamera(640, 480, 598.0, 601.0, 324.0, 236.0, (-0.21, 0.07, 0.0012, -0.0015, 0.0))
@@ -110,8 +110,8 @@ def test_too_few_views_and_bad_patterns_are_errors(tmp_path):
 
 
 def test_handeye_cli_measures_and_removes_a_camera_pose_error(tmp_path):
-    from services.camera.calibrate import save_intrinsics
-    from services.common.geometry import HandEyeCorrection, invert_pose, rotvec_to_matrix
+    from colonypick.services.camera.calibrate import save_intrinsics
+    from colonypick.services.common.geometry import HandEyeCorrection, invert_pose, rotvec_to_matrix
 
     cam = PinholeCamera(640, 480, 579.0, 579.0, 319.5, 239.5, (-0.08, 0.01, 0.0, 0.0, 0.0))
     R = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])

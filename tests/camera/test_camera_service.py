@@ -12,15 +12,15 @@ import cv2
 import numpy as np
 import pytest
 
-from schemas.arm import ArmState
-from schemas.camera import CameraIntrinsics, CaptureRequest, FrameHeader
-from schemas.ik import FKReply, FKRequest
-from services.camera.backends import DeviceBackend, ReplayBackend
-from services.camera.config import CameraConfig
-from services.camera.service import encode, scale_intrinsics, setup_camera
-from services.common import bus
-from services.common.bus import ServiceError
-from services.common.service import Service
+from colonypick.schemas.arm import ArmState
+from colonypick.schemas.camera import CameraIntrinsics, CaptureRequest, FrameHeader
+from colonypick.schemas.ik import FKReply, FKRequest
+from colonypick.services.camera.backends import DeviceBackend, ReplayBackend
+from colonypick.services.camera.config import CameraConfig
+from colonypick.services.camera.service import encode, scale_intrinsics, setup_camera
+from colonypick.services.common import bus
+from colonypick.services.common.bus import ServiceError
+from colonypick.services.common.service import Service
 from tests.conftest import wait_for, wait_serving
 
 DATA = Path("/work/shared/data/colony_v1i_yolov8/Original_img")
@@ -191,14 +191,14 @@ def test_preview_publishes_small_jpeg_frames(bus_config, client, tmp_path):
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def kinematics():
-    from services.ik.kinematics import Kinematics
+    from colonypick.services.ik.kinematics import Kinematics
 
     return Kinematics.from_file(ROOT / "robots" / "reference_arm.urdf", "syringe_tip")
 
 
 def serve_fk(session, keys, kin):
     def fk(req: FKRequest) -> FKReply:
-        from services.ik.service import pose_from_matrix
+        from colonypick.services.ik.service import pose_from_matrix
 
         q = np.array([req.joints.get(n, 0.0) for n in kin.joint_names])
         poses = kin.link_poses(q, req.links)
@@ -259,8 +259,8 @@ def test_sim_without_ik_is_not_ready(bus_config, client):
 
 
 def test_sim_renders_the_scene_from_the_camera_link_pose(bus_config, client, kinematics):
-    from services.common.geometry import PinholeCamera
-    from services.sim.scene import load_scene
+    from colonypick.services.common.geometry import PinholeCamera
+    from colonypick.sim.scene import load_scene
 
     scene = load_scene()
     svc, sess, cam = start(bus_config, client, backend="sim")
@@ -322,9 +322,14 @@ def test_handeye_cli_asks_ik_fk_for_the_camera_pose(
 ):
     import json
 
-    from services.camera.calibrate import save_intrinsics
-    from services.common.geometry import PinholeCamera, invert_pose, make_pose, rotvec_to_matrix
-    from services.sim.checkerboard import render_checkerboard
+    from colonypick.services.camera.calibrate import save_intrinsics
+    from colonypick.services.common.geometry import (
+        PinholeCamera,
+        invert_pose,
+        make_pose,
+        rotvec_to_matrix,
+    )
+    from colonypick.sim.checkerboard import render_checkerboard
     from tests.conftest import run_cli
 
     keys = Service("test", client, bus_config.station).keys

@@ -6,10 +6,10 @@ import sys
 
 from pydantic import Field
 
-from schemas.common import Message
-from services.common.bus import BusConfig, ServiceError
-from services.common.config import ServiceConfig
-from services.common.service import Service, run_service
+from colonypick.schemas.common import Message
+from colonypick.services.common.bus import BusConfig, ServiceError
+from colonypick.services.common.config import ServiceConfig
+from colonypick.services.common.service import Service, run_service
 
 
 class Echo(Message):

@@ -8,9 +8,9 @@ import time
 import pytest
 from pydantic import Field
 
-from schemas.common import Empty, Message, ServiceInfo
-from services.common import bus
-from services.common.bus import (
+from colonypick.schemas.common import Empty, Message, ServiceInfo
+from colonypick.services.common import bus
+from colonypick.services.common.bus import (
     CallTimeout,
     NoReply,
     RemoteError,

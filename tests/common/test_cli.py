@@ -13,8 +13,8 @@ from pathlib import Path
 import jsonschema
 import pytest
 
-from schemas.registry import all_models
-from services.common.bus import BusConfig, open_session
+from colonypick.schemas.registry import all_models
+from colonypick.services.common.bus import BusConfig, open_session
 from tests.conftest import ROOT, colonypick_cmd, free_port, run_cli, wait_for, wait_serving
 
 ECHO = Path(__file__).with_name("echo_service.py")
@@ -106,7 +106,7 @@ def test_status_lists_a_service_with_its_info_and_drops_it_within_a_second_of_si
 
     import zenoh
 
-    from services.common.bus import BusConfig, zenoh_config
+    from colonypick.services.common.bus import BusConfig, zenoh_config
 
     with zenoh.open(zenoh_config(BusConfig(connect=[cli_router]))) as s:
 

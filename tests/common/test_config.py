@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import Field
 
-from services.common.config import ConfigError, ServiceConfig, load_config
+from colonypick.services.common.config import ConfigError, ServiceConfig, load_config
 
 
 class ArmLikeConfig(ServiceConfig):

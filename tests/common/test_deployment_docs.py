@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.common.bus import BusConfig, BusError, open_session
+from colonypick.services.common.bus import BusConfig, BusError, open_session
 from tests.conftest import ROOT, colonypick_cmd, free_port, wait_for
 
 DOCS = ROOT / "docs" / "deployment.md"

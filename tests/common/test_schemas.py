@@ -9,10 +9,10 @@ import jsonschema
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from schemas import arm, ik, vision
-from schemas.common import Point3
-from schemas.keys import Keys, check_station, parse_alive
-from schemas.registry import ENDPOINTS, all_models
+from colonypick.schemas import arm, ik, vision
+from colonypick.schemas.common import Point3
+from colonypick.schemas.keys import Keys, check_station, parse_alive
+from colonypick.schemas.registry import ENDPOINTS, all_models
 
 
 def _example(model: type[BaseModel]) -> BaseModel | None:

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from services.ik.kinematics import Kinematics
-from services.ik.solver import IKSolver
-from services.ik.train import Recipe, paper_recipe, train_mdn
+from colonypick.services.ik.kinematics import Kinematics
+from colonypick.services.ik.solver import IKSolver
+from colonypick.services.ik.train import Recipe, paper_recipe, train_mdn
 
 ROBOTS = Path(__file__).resolve().parents[2] / "robots"
 

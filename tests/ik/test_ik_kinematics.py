@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.ik.kinematics import Kinematics, KinematicsError, UrdfError
+from colonypick.services.ik.kinematics import Kinematics, KinematicsError, UrdfError
 from tests.ik.conftest import ARMS, ROBOTS, kinematics
 
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from services.ik.dataset import IKDataset, make_dataset
-from services.ik.kinematics import KinematicsError
-from services.ik.mdn import MDN, Normaliser, NumpyMDN, mdn_nll
+from colonypick.services.ik.dataset import IKDataset, make_dataset
+from colonypick.services.ik.kinematics import KinematicsError
+from colonypick.services.ik.mdn import MDN, Normaliser, NumpyMDN, mdn_nll
 from tests.ik.conftest import kinematics
 
 
@@ -94,7 +94,7 @@ def test_trained_model_folder(tiny_models: dict[str, Path]) -> None:
 
 
 def test_paper_recipe_is_the_papers_and_the_default_adds_the_pitch() -> None:
-    from services.ik.train import RECIPES, Recipe, paper_recipe
+    from colonypick.services.ik.train import RECIPES, Recipe, paper_recipe
 
     r = paper_recipe()
     assert (r.condition, r.k, r.hidden, r.layers, r.lr, r.lr_decay, r.lr_decay_every, r.epochs,
@@ -108,7 +108,7 @@ def test_paper_recipe_is_the_papers_and_the_default_adds_the_pitch() -> None:
 
 
 def test_pitch_conditioned_and_paper_networks(tiny_models: dict[str, Path]) -> None:
-    from services.ik.solver import IKSolver
+    from colonypick.services.ik.solver import IKSolver
 
     cond = IKSolver.load(tiny_models["reference"])
     paper = IKSolver.load(tiny_models["reference_paper"])

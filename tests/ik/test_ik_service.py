@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from schemas.common import Empty, Point3, ServiceInfo
-from schemas.ik import Approach, FKReply, FKRequest, IKInfo, SolveReply, SolveRequest
-from schemas.keys import Keys
-from services.common.bus import RemoteError, call
-from services.ik import service as ik_service
+from colonypick.schemas.common import Empty, Point3, ServiceInfo
+from colonypick.schemas.ik import Approach, FKReply, FKRequest, IKInfo, SolveReply, SolveRequest
+from colonypick.schemas.keys import Keys
+from colonypick.services.common.bus import RemoteError, call
+from colonypick.services.ik import service as ik_service
 from tests.conftest import Router, wait_for, wait_serving
 
 KEYS = Keys("local")
@@ -31,7 +31,7 @@ def quat_to_matrix(q: tuple[float, float, float, float]) -> np.ndarray:
 
 
 def test_quaternions_of_random_rotations_round_trip() -> None:
-    from services.ik.service import quaternion_xyzw
+    from colonypick.services.ik.service import quaternion_xyzw
 
     rng = np.random.default_rng(0)
     mats = [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]),
@@ -56,7 +56,7 @@ def ik_running(router: Router, session: zenoh.Session, tiny_models: dict[str, Pa
     )
     services: list[object] = []
     # main() imports run_service when it runs: wrap it where it lives to get the Service.
-    import services.common.service as svc_mod
+    import colonypick.services.common.service as svc_mod
 
     real = svc_mod.run_service
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.ik.config import DEFAULT_CAMERA_MODEL, DEFAULT_MODEL, IKConfig
-from services.ik.kinematics import urdf_sha256
-from services.ik.service import IKHandlers
-from services.ik.solver import IKSolver, SolveOptions
-from services.ik.train import Recipe
+from colonypick.services.ik.config import DEFAULT_CAMERA_MODEL, DEFAULT_MODEL, IKConfig
+from colonypick.services.ik.kinematics import urdf_sha256
+from colonypick.services.ik.service import IKHandlers
+from colonypick.services.ik.solver import IKSolver, SolveOptions
+from colonypick.services.ik.train import Recipe
 from tests.ik.conftest import ROBOTS
 
 

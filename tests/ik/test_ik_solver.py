@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.ik.evaluate import outside_targets
-from services.ik.kinematics import KinematicsError
-from services.ik.solver import SEED_NEAR, IKSolver, SolveOptions
+from colonypick.services.ik.evaluate import outside_targets
+from colonypick.services.ik.kinematics import KinematicsError
+from colonypick.services.ik.solver import SEED_NEAR, IKSolver, SolveOptions
 from tests.ik.conftest import ARMS, kinematics
 
 DISH_CENTRE = np.array([0.18, 0.0, 0.010])
@@ -112,7 +112,7 @@ def test_tool_pitch_is_the_solvers_approach_angle(ref_solver: IKSolver) -> None:
 
 
 def test_down_targets_are_reachable_with_the_syringe_down(ref_paper_solver: IKSolver) -> None:
-    from services.ik.evaluate import down_targets, evaluate_down
+    from colonypick.services.ik.evaluate import down_targets, evaluate_down
 
     rng = np.random.default_rng(9)
     x = down_targets(ref_paper_solver, 40, rng, 0.035)
@@ -212,9 +212,9 @@ def test_solver_without_a_model_still_checks_every_answer() -> None:
 def test_random_arms_nobody_tuned_for(
     n_joints: int, seed: int, prismatic: bool, tmp_path: Path
 ) -> None:
-    from services.ik.kinematics import Kinematics
-    from services.ik.random_arm import random_arm_urdf
-    from services.ik.train import train_mdn
+    from colonypick.services.ik.kinematics import Kinematics
+    from colonypick.services.ik.random_arm import random_arm_urdf
+    from colonypick.services.ik.train import train_mdn
     from tests.ik.conftest import TINY
 
     kin = Kinematics(random_arm_urdf(n_joints, seed, prismatic), "tip")
@@ -232,7 +232,7 @@ def test_random_arms_nobody_tuned_for(
 def test_large_batches_are_solved_in_chunks_with_the_same_answers(
     ref_solver: IKSolver, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import services.ik.solver as solver_mod
+    import colonypick.services.ik.solver as solver_mod
 
     kin = ref_solver.kin
     x = kin.fk(kin.sample(50, np.random.default_rng(21)))
@@ -247,7 +247,7 @@ def test_large_batches_are_solved_in_chunks_with_the_same_answers(
 def test_fallback_rescues_targets_no_mode_reaches(ref_solver: IKSolver) -> None:
     """A network whose modes are all useless: the training-set neighbours and random starts
     still find every answer, reported as such."""
-    from services.ik.solver import SEED_FALLBACK
+    from colonypick.services.ik.solver import SEED_FALLBACK
 
     kin = ref_solver.kin
 

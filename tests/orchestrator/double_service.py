@@ -9,7 +9,7 @@ import signal
 import threading
 from pathlib import Path
 
-from services.common.bus import BusConfig, open_session
+from colonypick.services.common.bus import BusConfig, open_session
 from tests.orchestrator.doubles import Station, World
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from schemas.arm import (
+from colonypick.schemas.arm import (
     ArmState,
     HomeRequest,
     JointsReply,
@@ -28,14 +28,14 @@ from schemas.arm import (
     SyringeReply,
     SyringeRequest,
 )
-from schemas.camera import CaptureRequest, FrameHeader
-from schemas.common import ErrorReply, PixelPoint, Point3, Pose
-from schemas.ik import FKReply, FKRequest, IKResult, IKSolution, SolveReply, SolveRequest
-from schemas.keys import Keys
-from schemas.vision import Colony, SegmentReply, SegmentRequest, SegmentTiming
-from services.common import bus
-from services.common.bus import ServiceError, serve, serve_blob
-from services.common.geometry import PinholeCamera, make_pose
+from colonypick.schemas.camera import CaptureRequest, FrameHeader
+from colonypick.schemas.common import ErrorReply, PixelPoint, Point3, Pose
+from colonypick.schemas.ik import FKReply, FKRequest, IKResult, IKSolution, SolveReply, SolveRequest
+from colonypick.schemas.keys import Keys
+from colonypick.schemas.vision import Colony, SegmentReply, SegmentRequest, SegmentTiming
+from colonypick.services.common import bus
+from colonypick.services.common.bus import ServiceError, serve, serve_blob
+from colonypick.services.common.geometry import PinholeCamera, make_pose
 
 JOINTS = ("base_yaw", "shoulder_pitch", "elbow_pitch", "wrist_pitch")
 DOWN = np.diag([1.0, -1.0, -1.0])  # camera z (and syringe) pointing down

@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 import yaml
 
-from schemas.common import Empty
-from schemas.keys import Keys
-from schemas.orchestrator import RunReply, RunRequest, StatusReply
-from services.common.bus import BusConfig, CallError, call, open_session
-from services.common.supervisor import ChildSpec, Supervisor, colonypick_argv, free_port
-from services.orchestrator.journal import Journal
+from colonypick.schemas.common import Empty
+from colonypick.schemas.keys import Keys
+from colonypick.schemas.orchestrator import RunReply, RunRequest, StatusReply
+from colonypick.services.common.bus import BusConfig, CallError, call, open_session
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.stack.supervisor import ChildSpec, Supervisor, colonypick_argv, free_port
 from tests.orchestrator.doubles import orchestrator_yaml
 
 COLONIES = [(0.010, 0.012, 0.0012), (-0.015, 0.004, 0.0010), (0.004, -0.018, 0.0015),

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services.orchestrator.journal import DetectionRecord, Journal, JournalError
+from colonypick.services.orchestrator.journal import DetectionRecord, Journal, JournalError
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -132,7 +132,7 @@ def test_next_pick_resumes_the_interrupted_one_first(tmp_path: Path) -> None:
 CRASHER = textwrap.dedent(
     """
     import os, signal, sys
-    from services.orchestrator.journal import Journal, DetectionRecord
+    from colonypick.services.orchestrator.journal import Journal, DetectionRecord
     j = Journal(sys.argv[1])
     j.create_run("r1", "local", {"plate": "p"})
     j.add_detections("r1", [DetectionRecord(colony_id=i, pick_u=1.0, pick_v=2.0, pickable=True,

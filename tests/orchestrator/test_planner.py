@@ -7,7 +7,12 @@ import itertools
 import numpy as np
 import pytest
 
-from services.orchestrator.planner import Candidate, order_targets, path_length, plan_picks
+from colonypick.services.orchestrator.planner import (
+    Candidate,
+    order_targets,
+    path_length,
+    plan_picks,
+)
 
 
 def test_it_plans_only_pickable_colonies_with_a_target() -> None:

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from schemas.common import Empty
-from schemas.orchestrator import ControlRequest, Event, RunReply, RunRequest, StatusReply
-from services.common.bus import RemoteError, call, decode_sample, open_session
-from services.common.service import Service
-from services.orchestrator.config import OrchestratorConfig
-from services.orchestrator.journal import Journal
-from services.orchestrator.service import setup_orchestrator
+from colonypick.schemas.common import Empty
+from colonypick.schemas.orchestrator import ControlRequest, Event, RunReply, RunRequest, StatusReply
+from colonypick.services.common.bus import RemoteError, call, decode_sample, open_session
+from colonypick.services.common.service import Service
+from colonypick.services.orchestrator.config import OrchestratorConfig
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.service import setup_orchestrator
 from tests.conftest import wait_for, wait_serving
 from tests.orchestrator.doubles import Station, World, orchestrator_yaml
 
@@ -327,8 +327,8 @@ def test_bad_requests_get_typed_errors_and_the_service_keeps_serving(harness) ->
 
 
 def test_the_report_shows_every_pick_with_its_error(harness) -> None:
-    from services.orchestrator.report import Outline, ScoredPick, write_report
-    from services.sim.scoring import Footprint, match_colony, score_pick
+    from colonypick.services.orchestrator.report import Outline, ScoredPick, write_report
+    from colonypick.sim.scoring import Footprint, match_colony, score_pick
 
     h = harness()
     rep = h.run()
@@ -359,16 +359,14 @@ def test_the_report_shows_every_pick_with_its_error(harness) -> None:
 
 def test_colonypick_run_waits_with_a_progress_bar_and_prints_the_status(harness, router) -> None:
     import json
-    import os
     import subprocess
 
-    from services.common.supervisor import REPO_ROOT, colonypick_argv
+    from colonypick.stack.supervisor import colonypick_argv
 
     h = harness()
     proc = subprocess.run(
         colonypick_argv("run", "--json", "--connect", router.endpoint, "--timeout", "60"),
-        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT,
-        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+        capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     final = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -378,8 +376,7 @@ def test_colonypick_run_waits_with_a_progress_bar_and_prints_the_status(harness,
     # a second run on the same stack starts a fresh run (the first one is finished)
     proc2 = subprocess.run(
         colonypick_argv("run", "--no-wait", "--json", "--connect", router.endpoint),
-        capture_output=True, text=True, timeout=120, cwd=REPO_ROOT,
-        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+        capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc2.returncode == 0, proc2.stderr
     second = json.loads(proc2.stdout.strip().splitlines()[-1])
@@ -411,8 +408,8 @@ def test_unpickable_colonies_are_recorded_with_their_reason_and_never_visited(ha
 
 
 def test_demo_figures_score_the_run_against_the_scene(harness) -> None:
-    from services.orchestrator.demo import figures_of, score_run
-    from services.sim.scene import ColonyModel, PlateModel, Scene
+    from colonypick.sim.scene import ColonyModel, PlateModel, Scene
+    from colonypick.stack.demo import figures_of, score_run
 
     h = harness(World(colonies=list(COLONIES), unreachable_near=(0.020, -0.002)))
     rep = h.run()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.sim.scoring import Footprint, match_colony, score_pick, summarize
+from colonypick.sim.scoring import Footprint, match_colony, score_pick, summarize
 
 
 def test_a_tip_inside_a_disc_scores_zero_and_outside_its_gap() -> None:

@@ -21,13 +21,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from schemas.common import Empty
-from schemas.keys import Keys
-from schemas.orchestrator import RunReply, RunRequest, StatusReply
-from services.common.bus import BusConfig, CallError, call, open_session
-from services.common.supervisor import colonypick_argv, free_port
-from services.orchestrator.demo import station_config
-from services.orchestrator.journal import Journal
+from colonypick.schemas.common import Empty
+from colonypick.schemas.keys import Keys
+from colonypick.schemas.orchestrator import RunReply, RunRequest, StatusReply
+from colonypick.services.common.bus import BusConfig, CallError, call, open_session
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.stack.demo import station_config
+from colonypick.stack.supervisor import colonypick_argv, free_port
 
 REPO = Path(__file__).resolve().parents[2]
 IK_MODEL = REPO / "services" / "ik" / "models" / "reference_arm" / "model.pt"
@@ -40,7 +40,7 @@ pytestmark = pytest.mark.skipif(
 
 
 def small_scene(tmp: Path, n: int = 3) -> Path:
-    from services.sim.scene import load_scene, save_scene
+    from colonypick.sim.scene import load_scene, save_scene
 
     scene = load_scene()
     keep = set(scene.isolated(4e-3)[:n])
@@ -78,7 +78,7 @@ def test_the_demo_picks_a_small_plate_inside_every_colony(tmp_path: Path) -> Non
     (log,) = (tmp_path / "runs" / ".demo").glob("*/services.log")
     assert log.read_text().rstrip().endswith("stopped router (0)")
     # every colony of the scene was hit (the scene is the ground truth, not vision's count)
-    from services.sim.scene import load_scene
+    from colonypick.sim.scene import load_scene
 
     truth = load_scene(scene)
     (db,) = (tmp_path / "runs" / ".demo").glob("*/journal.sqlite")
@@ -109,7 +109,7 @@ ORDER = ["HOVER", "CAPTURE", "SEGMENT", "PLAN", "APPROACH", "SAMPLE", "RETRACT",
 
 
 def test_sigkill_each_service_mid_run_under_colonypick_up(tmp_path: Path) -> None:
-    from services.sim.scene import load_scene
+    from colonypick.sim.scene import load_scene
 
     scene_path = small_scene(tmp_path, 3)
     scene = load_scene(scene_path)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from services.common.supervisor import ChildSpec, Supervisor, free_port, tcp_ready
+from colonypick.stack.supervisor import ChildSpec, Supervisor, free_port, tcp_ready
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -157,7 +157,7 @@ def test_sigterm_to_the_supervisor_stops_every_child(tmp_path: Path) -> None:
     script = textwrap.dedent(
         f"""
         import sys
-        from services.common.supervisor import ChildSpec, Supervisor
+        from colonypick.stack.supervisor import ChildSpec, Supervisor
         code = "import os,time; open({str(pidfile)!r},'w').write(str(os.getpid())); time.sleep(600)"
         child = [sys.executable, "-c", code]
         sys.exit(Supervisor([ChildSpec("c", child)]).run_until_signal())
@@ -212,7 +212,7 @@ def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
     script = textwrap.dedent(
         f"""
         import sys
-        from services.common.supervisor import ChildSpec, Supervisor
+        from colonypick.stack.supervisor import ChildSpec, Supervisor
         code = "import os,time; open({str(pidfile)!r},'w').write(str(os.getpid())); time.sleep(600)"
         sys.exit(Supervisor([ChildSpec("c", [sys.executable, "-c", code])]).run_until_signal())
         """

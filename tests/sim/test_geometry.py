@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.common.geometry import (
+from colonypick.services.common.geometry import (
     GeometryError,
     HandEyeCorrection,
     PinholeCamera,

@@ -9,8 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from services.common.geometry import PinholeCamera, look_at, make_pose
-from services.sim.plate import (
+from colonypick.services.common.geometry import PinholeCamera, look_at, make_pose
+from colonypick.services.vision.synth import generate
+from colonypick.sim.plate import (
     AgarSpec,
     ColonySpec,
     Photometric,
@@ -19,8 +20,7 @@ from services.sim.plate import (
     render_texture,
     render_view,
 )
-from services.sim.synthetic import random_plate, relabel, render_sample
-from services.vision.synth import generate
+from colonypick.sim.synthetic import random_plate, relabel, render_sample
 
 
 def plate_with(colonies: list[ColonySpec], **kw) -> PlateSpec:

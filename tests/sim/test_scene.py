@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import yaml
 
-from services.common.geometry import look_at, make_pose
-from services.sim.scene import (
+from colonypick.services.common.geometry import look_at, make_pose
+from colonypick.sim.scene import (
     DEFAULT_SCENE,
     DestinationModel,
     SceneError,
@@ -18,7 +18,7 @@ from services.sim.scene import (
     random_scene,
     save_scene,
 )
-from services.sim.scoring import score_pick
+from colonypick.sim.scoring import score_pick
 
 HOVER_R = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 

@@ -26,8 +26,8 @@ def drawn_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_ckpt(drawn_set: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny U-Net trained for 2 epochs on the drawn plates by the training code."""
-    from services.vision.data import mask_folder_pairs
-    from services.vision.train import TrainConfig, train
+    from colonypick.services.vision.data import mask_folder_pairs
+    from colonypick.services.vision.train import TrainConfig, train
 
     out = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
     pairs = mask_folder_pairs(drawn_set / "images", drawn_set / "masks")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.vision.data import (
+from colonypick.services.vision.data import (
     Pair,
     SegDataset,
     augment,
@@ -26,7 +26,12 @@ from services.vision.data import (
     split,
     yolo_pairs,
 )
-from services.vision.model import count_parameters, create_model, load_checkpoint, save_checkpoint
+from colonypick.services.vision.model import (
+    count_parameters,
+    create_model,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 TILES = Path("/work/shared/data/colony_v1i_yolov8")
 

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.vision.postprocess import (
+from colonypick.services.vision.postprocess import (
     ColonyProps,
     DishRegion,
     PostConfig,
@@ -351,8 +351,8 @@ def test_filter_defaults_agree_in_the_request_the_cli_and_post_config() -> None:
     # the defaults are written three times (wire contract, library, shell); they must not drift
     import argparse
 
-    from schemas.vision import SegmentRequest
-    from services.vision.cli import _post_config, register
+    from colonypick.schemas.vision import SegmentRequest
+    from colonypick.services.vision.cli import _post_config, register
 
     ap = argparse.ArgumentParser()
     register(ap.add_subparsers())

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.vision.postprocess import (
+from colonypick.services.vision.postprocess import (
     PostConfig,
     _assign,
     _colonies,
@@ -236,7 +236,7 @@ def test_the_mask_window_should_measure_as_the_whole_frame() -> None:
 
 
 def test_images_without_three_channels_should_be_refused() -> None:
-    from services.vision.inference import to_model_input
+    from colonypick.services.vision.inference import to_model_input
 
     for bad in (np.zeros((50, 60), np.uint8), np.zeros((50, 60, 1), np.uint8),
                 np.zeros((50, 60, 4), np.uint8)):

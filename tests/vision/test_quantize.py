@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.sim.synthetic import render_sample
-from services.vision.inference import DEFAULT_WEIGHTS, Segmenter
-from services.vision.quantize import file_sha256, int8_path, int8_source, quantize
-from services.vision.train import mask_scores
+from colonypick.services.vision.inference import DEFAULT_WEIGHTS, Segmenter
+from colonypick.services.vision.quantize import file_sha256, int8_path, int8_source, quantize
+from colonypick.services.vision.train import mask_scores
+from colonypick.sim.synthetic import render_sample
 from tests.conftest import run_cli
 
 

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from schemas.common import Empty, ErrorReply, ServiceInfo
-from schemas.keys import Keys
-from schemas.vision import SegmentReply, SegmentRequest
-from services.common.bus import RemoteError, call, call_blob
-from services.vision import service as vision_service
-from services.vision.inference import DEFAULT_WEIGHTS
+from colonypick.schemas.common import Empty, ErrorReply, ServiceInfo
+from colonypick.schemas.keys import Keys
+from colonypick.schemas.vision import SegmentReply, SegmentRequest
+from colonypick.services.common.bus import RemoteError, call, call_blob
+from colonypick.services.vision import service as vision_service
+from colonypick.services.vision.inference import DEFAULT_WEIGHTS
 from tests.conftest import Router, run_cli, wait_for, wait_serving
 from tests.vision.drawn import draw_plate
 
@@ -36,7 +36,7 @@ def _start(router: Router, session: zenoh.Session, monkeypatch: pytest.MonkeyPat
     monkeypatch.setenv("COLONYPICK_VISION__THREADS", "1")
     args = argparse.Namespace(config=None, connect=[router.endpoint], listen=None,
                               station="local", mode="client")
-    import services.common.service as svc_mod
+    import colonypick.services.common.service as svc_mod
 
     started: list[object] = []
     real = svc_mod.run_service
@@ -169,7 +169,7 @@ def test_colonypick_query_with_a_real_photo_returns_pick_points(
 def test_the_config_headroom_reaches_the_network(tiny_ckpt: Path) -> None:
     from pydantic import ValidationError
 
-    from services.vision.config import VisionConfig
+    from colonypick.services.vision.config import VisionConfig
 
     h = vision_service.VisionHandler(VisionConfig(weights=str(tiny_ckpt), headroom=1.0))
     assert h.segmenter.headroom == 1.0 and h.info()["headroom"] == 1.0

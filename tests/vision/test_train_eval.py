@@ -11,16 +11,22 @@ import cv2
 import numpy as np
 import pytest
 
-from services.vision.evaluate import KEYS, evaluate, match_boxes, match_instances, read_counts
-from services.vision.inference import (
+from colonypick.services.vision.evaluate import (
+    KEYS,
+    evaluate,
+    match_boxes,
+    match_instances,
+    read_counts,
+)
+from colonypick.services.vision.inference import (
     DEFAULT_WEIGHTS,
     Segmenter,
     decode_image,
     fit_size,
     to_model_input,
 )
-from services.vision.postprocess import ColonyProps, PostConfig
-from services.vision.train import mask_scores
+from colonypick.services.vision.postprocess import ColonyProps, PostConfig
+from colonypick.services.vision.train import mask_scores
 from tests.conftest import run_cli
 
 
@@ -240,7 +246,7 @@ def test_cli_synth_writes_images_masks_and_instances(tmp_path: Path) -> None:
 
 
 def test_one_cycle_lr_warms_up_then_anneals() -> None:
-    from services.vision.train import one_cycle_lr
+    from colonypick.services.vision.train import one_cycle_lr
 
     assert one_cycle_lr(1.0, 0.0) == pytest.approx(1 / 25)
     assert one_cycle_lr(1.0, 0.1) == pytest.approx(1.0)
@@ -251,8 +257,8 @@ def test_one_cycle_lr_warms_up_then_anneals() -> None:
 
 
 def test_training_stops_within_its_time_budget(drawn_set: Path, tmp_path: Path) -> None:
-    from services.vision.data import mask_folder_pairs
-    from services.vision.train import TrainConfig, train
+    from colonypick.services.vision.data import mask_folder_pairs
+    from colonypick.services.vision.train import TrainConfig, train
 
     pairs = mask_folder_pairs(drawn_set / "images", drawn_set / "masks")
     meta = train(TrainConfig(train_pairs=pairs, out=tmp_path / "m.pt", epochs=1000,
@@ -264,7 +270,7 @@ def test_training_stops_within_its_time_budget(drawn_set: Path, tmp_path: Path) 
 
 
 def test_space_to_depth_model_runs_on_any_size_and_both_backends_agree(tmp_path: Path) -> None:
-    from services.vision.model import create_model, save_checkpoint
+    from colonypick.services.vision.model import create_model, save_checkpoint
 
     net = create_model("unet", base=8, depth=3, s2d=2, max_channels=16)
     assert net.cfg.pad_multiple == 16 and net.cfg.channels() == [8, 16, 16, 16]
@@ -282,8 +288,8 @@ def test_space_to_depth_model_runs_on_any_size_and_both_backends_agree(tmp_path:
 
 
 def test_tile_repeat_repeats_only_box_tiles() -> None:
-    from services.vision.data import Pair
-    from services.vision.train import repeat_tiles
+    from colonypick.services.vision.data import Pair
+    from colonypick.services.vision.train import repeat_tiles
 
     renders = [Pair(Path(f"r{i}.png"), Path(f"m{i}.png")) for i in range(3)]
     tiles = [Pair(Path(f"t{i}.jpg"), Path(f"t{i}.txt"), "yolo") for i in range(2)]
@@ -297,7 +303,7 @@ def test_tile_repeat_repeats_only_box_tiles() -> None:
 def test_per_image_dice_weighs_an_empty_crop_as_much_as_a_crowded_one() -> None:
     import torch
 
-    from services.vision.train import soft_dice_loss
+    from colonypick.services.vision.train import soft_dice_loss
 
     crowded = torch.zeros(1, 1, 20, 20)
     crowded[..., :10, :] = 1.0  # 200 colony pixels, predicted right
@@ -317,8 +323,8 @@ def test_per_image_dice_weighs_an_empty_crop_as_much_as_a_crowded_one() -> None:
 
 
 def test_hard_examples_repeat_the_worst_renders_and_never_the_tiles() -> None:
-    from services.vision.data import Pair
-    from services.vision.train import repeat_hardest
+    from colonypick.services.vision.data import Pair
+    from colonypick.services.vision.train import repeat_hardest
 
     renders = [Pair(Path(f"r{i}.png"), Path(f"m{i}.png")) for i in range(4)]
     tile = Pair(Path("t.jpg"), Path("t.txt"), "yolo")
@@ -336,8 +342,8 @@ def test_hard_examples_repeat_the_worst_renders_and_never_the_tiles() -> None:
 
 def test_hard_example_training_needs_an_initial_model_and_records_the_repeats(
         tiny_ckpt: Path, drawn_set: Path, tmp_path: Path) -> None:
-    from services.vision.data import mask_folder_pairs
-    from services.vision.train import TrainConfig, train
+    from colonypick.services.vision.data import mask_folder_pairs
+    from colonypick.services.vision.train import TrainConfig, train
 
     pairs = mask_folder_pairs(drawn_set / "images", drawn_set / "masks")
     kw = dict(train_pairs=pairs, out=tmp_path / "h.pt", epochs=1, batch_size=4,
@@ -358,7 +364,7 @@ def test_average_is_the_weighted_mean_and_refuses_other_architectures(
         tiny_ckpt: Path, tmp_path: Path) -> None:
     import torch
 
-    from services.vision.model import (
+    from colonypick.services.vision.model import (
         average_checkpoints,
         create_model,
         load_checkpoint,
@@ -393,7 +399,7 @@ def test_the_shipped_recipe_parses_and_chains_its_files() -> None:
     # `colonypick` command, and each checkpoint a step reads must be one an earlier step wrote
     import shlex
 
-    from services.common.cli import build_parser
+    from colonypick.cli import build_parser
 
     meta = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     parser = build_parser()

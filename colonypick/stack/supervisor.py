@@ -28,8 +28,6 @@ from typing import IO
 
 logger = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
 _PR_SET_PDEATHSIG = 1
 
 
@@ -43,7 +41,7 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child between 
 
 def colonypick_argv(*args: str) -> list[str]:
     """Command line that runs the `colonypick` CLI with this interpreter (installed or not)."""
-    return [sys.executable, "-m", "services.common.cli", *args]
+    return [sys.executable, "-m", "colonypick.cli", *args]
 
 
 @dataclass
@@ -105,7 +103,8 @@ class Supervisor:
         stable_s: a child that lived this long gets its backoff reset [s].
         stop_grace_s: time between SIGTERM and SIGKILL when stopping [s].
         ready_timeout_s: how long to wait for a `ready_tcp` child [s].
-        cwd: working directory of the children (the repository root by default).
+        cwd: working directory of the children (the caller's by default, so that relative paths
+                and `runs/` mean what they meant to the person who started the stack).
     """
 
     def __init__(
@@ -131,7 +130,7 @@ class Supervisor:
         self.stable_s = stable_s
         self.stop_grace_s = stop_grace_s
         self.ready_timeout_s = ready_timeout_s
-        self.cwd = cwd or REPO_ROOT
+        self.cwd = cwd or Path.cwd()
         self._lock = threading.RLock()
         self._stopping = threading.Event()  # no more restarts
         self._monitor_done = threading.Event()
@@ -262,11 +261,9 @@ class Supervisor:
         env = os.environ.copy()
         env.update(child.spec.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
-        root = str(self.cwd)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         proc = subprocess.Popen(
             child.spec.argv,
-            cwd=root,
+            cwd=str(self.cwd),
             env=env,
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,

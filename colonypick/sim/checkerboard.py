@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from services.common.geometry import PinholeCamera
-from services.sim.plate import PlateTexture, render_view
+from colonypick.services.common.geometry import PinholeCamera
+from colonypick.sim.plate import PlateTexture, render_view
 
 
 def board_texture(

@@ -30,7 +30,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from services.common.geometry import PinholeCamera
+from colonypick.services.common.geometry import PinholeCamera
 
 logger = logging.getLogger(__name__)
 

@@ -21,66 +21,21 @@ import time
 from pathlib import Path
 from typing import Any
 
-from schemas.keys import PREFIX, SERVICES, Keys
+from colonypick.schemas.keys import PREFIX, SERVICES, Keys
+from colonypick.services.common.args import add_bus_flags, bus_config
 
 log = logging.getLogger(__name__)
 
 SERVE_NAMES = ("camera", "vision", "ik", "arm", "orchestrator")
 GROUP_MODULES = (
-    "services.vision.cli",
-    "services.ik.cli",
-    "services.arm.cli",
-    "services.camera.cli",
+    "colonypick.services.vision.cli",
+    "colonypick.services.ik.cli",
+    "colonypick.services.arm.cli",
+    "colonypick.services.camera.cli",
 )
-TOP_LEVEL_MODULE = "services.orchestrator.cli"
+TOP_LEVEL_MODULE = "colonypick.stack.cli"
 
 EXIT_OK, EXIT_ERROR_REPLY, EXIT_NO_REPLY, EXIT_NO_CONNECT = 0, 1, 2, 3
-
-
-def add_bus_flags(parser: argparse.ArgumentParser) -> None:
-    """Add `--config`, `--connect`, `--listen`, `--mode`, `--station` unless already there."""
-    have = set(parser._option_string_actions)
-    if "--config" not in have:
-        parser.add_argument("--config", default=None, help="station YAML config file")
-    if "--connect" not in have:
-        parser.add_argument(
-            "--connect",
-            action="append",
-            default=None,
-            metavar="ENDPOINT",
-            help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-        )
-    if "--listen" not in have:
-        parser.add_argument(
-            "--listen",
-            action="append",
-            default=None,
-            metavar="ENDPOINT",
-            help="endpoint to listen on",
-        )
-    if "--mode" not in have:
-        parser.add_argument("--mode", choices=["client", "peer"], default=None, help="Zenoh mode")
-    if "--station" not in have:
-        parser.add_argument("--station", default=None, help="station name (default: local)")
-
-
-def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """The bus fields given on the command line, for `load_config(..., overrides=...)`."""
-    bus: dict[str, Any] = {}
-    for name in ("connect", "listen", "mode", "station"):
-        value = getattr(args, name, None)
-        if value is not None:
-            bus[name] = value
-    return {"bus": bus} if bus else {}
-
-
-def bus_config(args: argparse.Namespace, section: str = "bus") -> Any:
-    """The `BusConfig` for a command that is not a service (query, status, run)."""
-    from services.common.bus import BusConfig
-    from services.common.config import ServiceConfig, load_config
-
-    cfg = load_config(ServiceConfig, getattr(args, "config", None), section, bus_overrides(args))
-    return cfg.bus if isinstance(cfg.bus, BusConfig) else BusConfig.model_validate(cfg.bus)
 
 
 def _full_key(key: str, station: str) -> str:
@@ -93,7 +48,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     """Run a Zenoh router in this process until SIGINT/SIGTERM."""
     import zenoh
 
-    from services.common.bus import BusConfig, zenoh_config
+    from colonypick.services.common.bus import BusConfig, zenoh_config
 
     # a Zenoh file (TLS, access control) keeps its own endpoints unless --listen is given
     listen = args.listen or ([] if args.zenoh_config else ["tcp/127.0.0.1:7447"])
@@ -124,7 +79,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     """Send one query and print the reply JSON."""
     import zenoh
 
-    from services.common.bus import BusError, open_session
+    from colonypick.services.common.bus import BusError, open_session
 
     try:
         cfg = bus_config(args)
@@ -187,9 +142,9 @@ def cmd_query(args: argparse.Namespace) -> int:
 
 def live_services(session: Any, station: str, timeout_s: float = 1.0) -> list[dict[str, Any]]:
     """Each live service of `station` (from liveliness tokens) with its `<service>/info`."""
-    from schemas.common import Empty, ServiceInfo
-    from schemas.keys import parse_alive
-    from services.common.bus import CallError, call
+    from colonypick.schemas.common import Empty, ServiceInfo
+    from colonypick.schemas.keys import parse_alive
+    from colonypick.services.common.bus import CallError, call
 
     keys = Keys(station)
     names: list[tuple[str, str]] = []
@@ -212,7 +167,7 @@ def live_services(session: Any, station: str, timeout_s: float = 1.0) -> list[di
 
 def cmd_status(args: argparse.Namespace) -> int:
     """List the live services of a station."""
-    from services.common.bus import BusError, open_session
+    from colonypick.services.common.bus import BusError, open_session
 
     try:
         cfg = bus_config(args)
@@ -240,7 +195,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def cmd_schemas(args: argparse.Namespace) -> int:
     """Write the JSON Schema of every message model to a folder."""
-    from schemas.registry import ENDPOINTS, all_models
+    from colonypick.schemas.registry import ENDPOINTS, all_models
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -259,7 +214,7 @@ def cmd_schemas(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     """Run one service: `colonypick serve NAME`."""
     try:
-        module = importlib.import_module(f"services.{args.name}.service")
+        module = importlib.import_module(f"colonypick.services.{args.name}.service")
     except ImportError as exc:
         print(
             f"error: the {args.name} service is not available here ({exc}); "
@@ -267,7 +222,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    from services.common.config import ConfigError
+    from colonypick.services.common.config import ConfigError
 
     try:
         return int(module.main(args))

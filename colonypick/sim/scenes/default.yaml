@@ -2,7 +2,7 @@
 # metres and radians. Source dish at (0.180, 0.000) with the agar at z = 0.010 and the destination
 # dish at (0.090, 0.1559), as in robots/README.md. 12 well-isolated colonies (ids 8-19) and three
 # touching or merged groups (ids 1-7) that a picker should refuse.
-# Made with: services.sim.scene.random_scene(1), renamed "default" (then saved with save_scene).
+# Made with: colonypick.sim.scene.random_scene(1), renamed "default" (then saved with save_scene).
 name: default
 plate:
   center_m: [0.18, 0.0]

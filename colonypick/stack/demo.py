@@ -4,7 +4,7 @@ Steps: write a station config for the scene (plate centre, agar height, destinat
 journal), start the router and every service under the supervisor with `--sim` (the firmware in
 simavr, the rendered camera), start a run, wait for "nothing found: all samples collected", score
 every pick against the scene (distance from FK of the reached joints to the colony outline, 0
-inside: `services.sim.scoring`), write the report, stop everything.
+inside: `colonypick.sim.scoring`), write the report, stop everything.
 
 Figures (the JSON keys of `colonypick demo --json`):
 
@@ -31,9 +31,9 @@ from typing import Any
 
 import yaml
 
-from services.common.supervisor import STACK_SERVICES, Supervisor, free_port, stack_specs
-from services.orchestrator.journal import Journal
-from services.orchestrator.report import Outline, ScoredPick, cycle_s, write_report
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.report import Outline, ScoredPick, cycle_s, write_report
+from colonypick.stack.supervisor import STACK_SERVICES, Supervisor, free_port, stack_specs
 
 logger = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ def wait_alive(
     Raises DemoError on timeout, or as soon as a service has exited twice without coming up
     (`exits`: the exit codes per service, filled by the supervisor).
     """
-    from schemas.keys import Keys, parse_alive
+    from colonypick.schemas.keys import Keys, parse_alive
 
     keys = Keys(station)
     deadline = time.monotonic() + timeout_s
@@ -100,7 +100,7 @@ def wait_alive(
 
 def score_run(journal: Journal, run_id: str, scene: Any) -> list[ScoredPick]:
     """Score every pick that reached its sample against the scene colony it aimed at."""
-    from services.sim.scoring import match_colony, score_pick
+    from colonypick.sim.scoring import match_colony, score_pick
 
     footprints = scene.footprints()
     out: list[ScoredPick] = []
@@ -166,11 +166,11 @@ def run_demo(
     Raises:
         DemoError: a service did not come up, the run ended in FAULT, or `timeout_s` passed.
     """
-    from schemas.keys import Keys
-    from schemas.orchestrator import RunReply, RunRequest
-    from services.common.bus import BusConfig, CallError, call, open_session
-    from services.orchestrator.cli import wait_for_run
-    from services.sim.scene import load_scene
+    from colonypick.schemas.keys import Keys
+    from colonypick.schemas.orchestrator import RunReply, RunRequest
+    from colonypick.services.common.bus import BusConfig, CallError, call, open_session
+    from colonypick.sim.scene import load_scene
+    from colonypick.stack.cli import wait_for_run
 
     t0 = time.monotonic()
     runs_dir = str(Path(runs_dir).resolve())  # the services run from the repository root

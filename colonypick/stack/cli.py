@@ -1,6 +1,6 @@
 """`colonypick up`, `colonypick run` and `colonypick demo`.
 
-- `up [--sim]`: the router and every service as child processes (`services.common.supervisor`),
+- `up [--sim]`: the router and every service as child processes (`colonypick.stack.supervisor`),
   logs prefixed by service, restarts with backoff, all stopped on Ctrl-C / SIGTERM.
 - `run`: start a picking run on a live stack, show a progress bar, wait for the end.
 - `demo [--json]`: `up --sim`, the default scene's plate picked, a report in `runs/<id>/`,
@@ -58,7 +58,7 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run the whole stack under the supervisor until Ctrl-C / SIGTERM."""
-    from services.common.supervisor import STACK_SERVICES, Supervisor, stack_specs
+    from colonypick.stack.supervisor import STACK_SERVICES, Supervisor, stack_specs
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s [up] %(levelname)s %(message)s")
     services = STACK_SERVICES
@@ -105,10 +105,10 @@ def wait_for_run(
     No reply for a while is expected when the orchestrator restarts (it resumes from its journal),
     so status errors are tolerated until `timeout_s`.
     """
-    from schemas.common import Empty
-    from schemas.keys import Keys
-    from schemas.orchestrator import StatusReply
-    from services.common.bus import CallError, call
+    from colonypick.schemas.common import Empty
+    from colonypick.schemas.keys import Keys
+    from colonypick.schemas.orchestrator import StatusReply
+    from colonypick.services.common.bus import CallError, call
 
     keys = Keys(station)
     bar = None
@@ -153,9 +153,9 @@ def wait_for_run(
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Start a run (or resume the unfinished one) and wait for its end."""
-    from schemas.orchestrator import RunReply, RunRequest
-    from services.common.bus import BusError, CallError, RemoteError, call, open_session
-    from services.common.cli import bus_config
+    from colonypick.schemas.orchestrator import RunReply, RunRequest
+    from colonypick.services.common.args import bus_config
+    from colonypick.services.common.bus import BusError, CallError, RemoteError, call, open_session
 
     try:
         cfg = bus_config(args)
@@ -163,7 +163,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (BusError, Exception) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_NO_CONNECT
-    from schemas.keys import Keys
+    from colonypick.schemas.keys import Keys
 
     with session:
         req = RunRequest(
@@ -204,7 +204,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """`up --sim`, one full plate picked, a report, everything stopped."""
-    from services.orchestrator.demo import DemoError, run_demo
+    from colonypick.stack.demo import DemoError, run_demo
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s [demo] %(levelname)s %(message)s")
     try:

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from services.common.geometry import PinholeCamera, look_at
-from services.sim.plate import (
+from colonypick.services.common.geometry import PinholeCamera, look_at
+from colonypick.sim.plate import (
     RGB,
     AgarSpec,
     ColonySpec,

@@ -7,7 +7,8 @@ the agar at `plate.agar_z_m`.
 
 `load_scene` reads YAML, `random_scene` makes a realistic one from a seed (well-isolated colonies
 and a few touching or merged groups that a picker must refuse), `SceneRenderer` draws what a
-camera at a given pose sees, through `services.common.geometry` and `services.sim.plate`.
+camera at a given pose sees, through `colonypick.services.common.geometry` and
+`colonypick.sim.plate`.
 """
 
 # Matrix and image-size names (R, T, K, H, W) follow the maths and OpenCV.
@@ -25,8 +26,8 @@ import yaml
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from services.common.geometry import PinholeCamera, make_pose, rot_z
-from services.sim.plate import (
+from colonypick.services.common.geometry import PinholeCamera, make_pose, rot_z
+from colonypick.sim.plate import (
     AgarSpec,
     ColonySpec,
     Photometric,
@@ -37,7 +38,7 @@ from services.sim.plate import (
     render_view,
     smooth_noise,
 )
-from services.sim.scoring import Footprint
+from colonypick.sim.scoring import Footprint
 
 logger = logging.getLogger(__name__)
 
@@ -62,7 +63,7 @@ def _check_color(v: Color) -> Color:
 
 
 class AgarModel(_Model):
-    """The medium (see `services.sim.plate.AgarSpec`)."""
+    """The medium (see `colonypick.sim.plate.AgarSpec`)."""
 
     kind: Literal["lab", "homemade"] = Field(default="lab", description="Commercial or homemade.")
     color: Color = Field(default=(0.78, 0.68, 0.45), description="RGB in [0, 1] over white.")
@@ -262,7 +263,7 @@ class Scene(_Model):
         return self.to_base(self.colony_spec(c).outline(n))
 
     def footprints(self, n: int = 180) -> list[Footprint]:
-        """Every colony's footprint in base, for pick scoring (`services.sim.scoring`)."""
+        """Every colony's footprint in base, for pick scoring (`colonypick.sim.scoring`)."""
         return [
             Footprint(
                 colony_id=c.id,

@@ -44,11 +44,29 @@ RAM_BYTES = 2048
 
 
 def firmware_dir() -> Path:
-    """The ``firmware/`` folder of this checkout (override with ``COLONYPICK_FIRMWARE_DIR``)."""
+    """The firmware sources, or ``COLONYPICK_FIRMWARE_DIR`` when set.
+
+    They are the package ``colonypick.firmware``: the checkout's ``firmware/`` in an editable
+    install, package data in a wheel.
+    """
     env = os.environ.get("COLONYPICK_FIRMWARE_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "firmware"
+    import colonypick.firmware
+
+    return Path(colonypick.firmware.__file__).resolve().parent
+
+
+def build_dir(sources: Path) -> Path:
+    """Where make writes the firmware.
+
+    ``build/`` beside writable sources (a checkout), else a per-user cache: an installed package's
+    site-packages is no place for build outputs.
+    """
+    if os.access(sources, os.W_OK) and not any(p.name == "site-packages" for p in sources.parents):
+        return sources / "build"
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return cache / "colonypick" / "firmware-build"
 
 
 class FirmwareError(RuntimeError):
@@ -101,16 +119,19 @@ def build(with_sim: bool = True, directory: Path | None = None) -> BuildResult:
     if shutil.which("avr-gcc") is None:
         raise FirmwareError("avr-gcc not found: apt-get install gcc-avr avr-libc")
     targets = ["all"] + (["sim"] if with_sim else [])
+    out = build_dir(d)
     with _build_lock:
-        proc = subprocess.run(["make", "-C", str(d), *targets], capture_output=True, text=True)
+        proc = subprocess.run(
+            ["make", "-C", str(d), f"BUILD={out}", *targets], capture_output=True, text=True
+        )
     if proc.returncode != 0:
         raise FirmwareError(f"make failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
-    elf = d / "build" / "colonypick_arm.elf"
+    elf = out / "colonypick_arm.elf"
     flash, ram = memory_use(elf)
     return BuildResult(
         elf=elf,
-        hex=d / "build" / "colonypick_arm.hex",
-        sim=(d / "build" / "armsim") if with_sim else None,
+        hex=out / "colonypick_arm.hex",
+        sim=(out / "armsim") if with_sim else None,
         flash_bytes=flash,
         ram_bytes=ram,
     )
