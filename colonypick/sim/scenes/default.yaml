@@ -1,4 +1,4 @@
-# The default simulated world (DESIGN.md, Simulation): base frame of robots/reference_arm.urdf,
+# The default simulated world (docs/architecture.md, Simulation): base frame of robots/reference_arm.urdf,
 # metres and radians. Source dish at (0.180, 0.000) with the agar at z = 0.010 and the destination
 # dish at (0.090, 0.1559), as in robots/README.md. 12 well-isolated colonies (ids 8-19) and three
 # touching or merged groups (ids 1-7) that a picker should refuse.
