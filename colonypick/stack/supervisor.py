@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from colonypick.schemas.keys import SERVICES
+
 logger = logging.getLogger(__name__)
 
 _PR_SET_PDEATHSIG = 1
@@ -355,7 +357,10 @@ class Supervisor:
         return proc.returncode
 
 
-STACK_SERVICES: tuple[str, ...] = ("camera", "vision", "ik", "arm", "orchestrator")
+# The orchestrator starts last (it pauses until the services it calls are alive) and, as stop()
+# goes in reverse, stops first; the others keep the order of `SERVICES`.
+STACK_SERVICES: tuple[str, ...] = tuple(sorted(SERVICES, key=lambda name: name == "orchestrator"))
+"""Every service of the stack, in start order."""
 
 
 SIM_SERVICES: tuple[str, ...] = ("camera", "arm")
