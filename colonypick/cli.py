@@ -5,7 +5,8 @@ service contributes (`vision`, `ik`, `arm`, `camera`) plus `up`, `run` and `demo
 orchestrator. Service modules are imported lazily so a machine with only some extras installed still
 runs the commands it has.
 
-Exit codes of `query`: 0 reply, 1 error reply, 2 no reply or timeout, 3 cannot connect.
+Exit codes: `colonypick.exitcodes.ExitCode` (0 ok, 1 error reply, 2 no reply or timeout, 3 cannot
+connect).
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from colonypick.schemas.keys import PREFIX, SERVICES, Keys
+from colonypick.exitcodes import ExitCode
+from colonypick.schemas.keys import PREFIX, SERVICES
 from colonypick.services.common.args import add_bus_flags, bus_config
 
 log = logging.getLogger(__name__)
 
-SERVE_NAMES = ("camera", "vision", "ik", "arm", "orchestrator")
 GROUP_MODULES = (
     "colonypick.services.vision.cli",
     "colonypick.services.ik.cli",
@@ -34,8 +35,6 @@ GROUP_MODULES = (
     "colonypick.services.camera.cli",
 )
 TOP_LEVEL_MODULE = "colonypick.stack.cli"
-
-EXIT_OK, EXIT_ERROR_REPLY, EXIT_NO_REPLY, EXIT_NO_CONNECT = 0, 1, 2, 3
 
 
 def _full_key(key: str, station: str) -> str:
@@ -62,13 +61,13 @@ def cmd_router(args: argparse.Namespace) -> int:
         session = zenoh.open(zenoh_config(cfg))
     except Exception as exc:
         print(f"error: cannot start the router on {listen}: {exc}", file=sys.stderr)
-        return EXIT_NO_CONNECT
+        return ExitCode.NO_CONNECT
     with session:
         where = " ".join(listen) if listen else f"the endpoints of {args.zenoh_config}"
         print(f"colonypick router listening on {where}", flush=True)
         while not stop.is_set():
             stop.wait(0.5)
-    return 0
+    return ExitCode.OK
 
 
 def _print_json(data: Any) -> None:
@@ -85,7 +84,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         cfg = bus_config(args)
     except Exception as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_NO_CONNECT
+        return ExitCode.NO_CONNECT
     key = _full_key(args.key, cfg.station)
     body = args.json if args.json is not None else "{}"
     if body.startswith("@"):
@@ -95,7 +94,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         session = open_session(cfg)
     except BusError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_NO_CONNECT
+        return ExitCode.NO_CONNECT
     with session:
         kwargs: dict[str, Any] = {"timeout": args.timeout}
         if blob is not None:
@@ -121,76 +120,50 @@ def cmd_query(args: argparse.Namespace) -> int:
                         f"({len(payload)} bytes of payload; save them with --out FILE)",
                         file=sys.stderr,
                     )
-                return EXIT_OK
+                return ExitCode.OK
             err = bytes(reply.err.payload.to_bytes()) if reply.err is not None else b""
             try:
                 _print_json(json.loads(err))
-                return EXIT_ERROR_REPLY
+                return ExitCode.ERROR
             except ValueError:
                 message = err.decode("utf-8", "replace")
                 if message.strip().lower() == "timeout":
                     print(f"error: no reply from {key} within {args.timeout} s", file=sys.stderr)
-                    return EXIT_NO_REPLY
+                    return ExitCode.NO_REPLY
                 _print_json({"code": "internal", "message": message})
-                return EXIT_ERROR_REPLY
+                return ExitCode.ERROR
         elapsed = time.monotonic() - start
         what = "timed out" if elapsed >= args.timeout * 0.95 else "no service answers"
         print(f"error: {key}: {what}", file=sys.stderr)
         _ = zenoh
-        return EXIT_NO_REPLY
-
-
-def live_services(session: Any, station: str, timeout_s: float = 1.0) -> list[dict[str, Any]]:
-    """Each live service of `station` (from liveliness tokens) with its `<service>/info`."""
-    from colonypick.schemas.common import Empty, ServiceInfo
-    from colonypick.schemas.keys import parse_alive
-    from colonypick.services.common.bus import CallError, call
-
-    keys = Keys(station)
-    names: list[tuple[str, str]] = []
-    for reply in session.liveliness().get(keys.alive_all, timeout=timeout_s):
-        if reply.ok is not None:
-            parsed = parse_alive(str(reply.ok.key_expr))
-            if parsed and parsed not in names:
-                names.append(parsed)
-    out: list[dict[str, Any]] = []
-    for st, name in sorted(names):
-        entry: dict[str, Any] = {"service": name, "station": st, "alive": True}
-        try:
-            info = call(session, Keys(st).info(name), Empty(), ServiceInfo, timeout_s=timeout_s)
-            entry.update(info.model_dump(exclude={"schema_version"}))
-        except CallError as exc:
-            entry["info_error"] = str(exc)
-        out.append(entry)
-    return out
+        return ExitCode.NO_REPLY
 
 
 def cmd_status(args: argparse.Namespace) -> int:
     """List the live services of a station."""
-    from colonypick.services.common.bus import BusError, open_session
+    from colonypick.station import Station
 
     try:
-        cfg = bus_config(args)
-        session = open_session(cfg)
-    except (BusError, Exception) as exc:
+        station = Station(connect=bus_config(args)).open()
+    except Exception as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_NO_CONNECT
-    with session:
-        services = live_services(session, cfg.station, args.timeout)
+        return ExitCode.NO_CONNECT
+    with station:
+        services = station.services(args.timeout)
     if args.json:
-        print(json.dumps({"station": cfg.station, "services": services}))
-        return 0
+        print(json.dumps({"station": station.station, "services": services}))
+        return ExitCode.OK
     if not services:
-        print(f"station {cfg.station}: no live services")
-        return 0
-    print(f"station {cfg.station}:")
+        print(f"station {station.station}: no live services")
+        return ExitCode.OK
+    print(f"station {station.station}:")
     for s in services:
         up = f"{s.get('uptime_s', 0):.0f} s" if "uptime_s" in s else "?"
         print(f"  {s['service']:<13} host={s.get('host', '?')} pid={s.get('pid', '?')} up {up}")
     missing = [n for n in SERVICES if n not in {s["service"] for s in services}]
     if missing:
         print(f"  not running: {', '.join(missing)}")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_schemas(args: argparse.Namespace) -> int:
@@ -208,7 +181,7 @@ def cmd_schemas(args: argparse.Namespace) -> int:
     }
     (out / "endpoints.json").write_text(json.dumps(index, indent=2))
     print(f"wrote {len(models)} schemas and endpoints.json to {out}")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -221,14 +194,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"install it with: pip install 'colonypick[{args.name}]'",
             file=sys.stderr,
         )
-        return 1
+        return ExitCode.ERROR
     from colonypick.services.common.config import ConfigError
 
     try:
         return int(module.main(args))
     except ConfigError as exc:  # every service's config errors end the same way
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.USAGE
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -264,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_schemas)
 
     p = sub.add_parser("serve", help="run one service")
-    p.add_argument("name", choices=SERVE_NAMES)
+    p.add_argument("name", choices=SERVICES)
     p.add_argument("--sim", action="store_true", help="use the simulated device (arm, camera)")
     p.set_defaults(func=cmd_serve)
 
@@ -302,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     func = getattr(args, "func", None)
     if func is None:
         parser.print_help()
-        return 2
+        return ExitCode.USAGE
     try:
         return int(func(args) or 0)
     except KeyboardInterrupt:

@@ -13,12 +13,11 @@ import argparse
 import json
 import logging
 import sys
-import time
-from typing import Any
+
+from colonypick.exitcodes import ExitCode
 
 logger = logging.getLogger(__name__)
 
-EXIT_OK, EXIT_FAILED, EXIT_NO_REPLY, EXIT_NO_CONNECT = 0, 1, 2, 3
 
 
 def register_top_level(subparsers: argparse._SubParsersAction) -> None:
@@ -69,7 +68,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(
                 f"error: unknown services {unknown}; choose from {STACK_SERVICES}", file=sys.stderr
             )
-            return 2
+            return ExitCode.USAGE
     specs = stack_specs(
         args.port,
         station=args.station or "local",
@@ -86,109 +85,50 @@ def cmd_up(args: argparse.Namespace) -> int:
         return Supervisor(specs).run_until_signal()
     except RuntimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
 
 
 # run ----------------------------------------------------------------------------------------------
 
 
-def wait_for_run(
-    session: Any,
-    station: str,
-    run_id: str,
-    timeout_s: float,
-    progress: bool = True,
-    poll_s: float = 0.25,
-) -> Any:
-    """Poll orchestrator/status until the run is DONE or FAULT; returns the last StatusReply.
-
-    No reply for a while is expected when the orchestrator restarts (it resumes from its journal),
-    so status errors are tolerated until `timeout_s`.
-    """
-    from colonypick.schemas.common import Empty
-    from colonypick.schemas.keys import Keys
-    from colonypick.schemas.orchestrator import StatusReply
-    from colonypick.services.common.bus import CallError, call
-
-    keys = Keys(station)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=0, unit="colony", desc="picking", file=sys.stderr, leave=True, mininterval=0.5
-        )
-    deadline = time.monotonic() + timeout_s
-    last: StatusReply | None = None
-    shown: tuple[Any, ...] | None = None
-    try:
-        while time.monotonic() < deadline:
-            try:
-                st = call(session, keys.orchestrator_status, Empty(), StatusReply, timeout_s=3.0)
-            except CallError as exc:
-                logger.debug("status: %s", exc)
-                time.sleep(poll_s)
-                continue
-            if st.run_id == run_id:
-                last = st
-                seen = (st.state, st.current_colony, st.counts.picked, st.counts.failed, st.reason)
-                if bar is not None and seen != shown:
-                    shown = seen
-                    bar.total = st.counts.pickable
-                    bar.n = st.counts.picked + st.counts.failed
-                    bar.set_postfix_str(
-                        f"{st.state} colony={st.current_colony} failed={st.counts.failed}"
-                        + (f" ({st.reason})" if st.state in ("PAUSED", "FAULT") else ""),
-                        refresh=False,
-                    )
-                    bar.refresh()
-                if st.state in ("DONE", "FAULT") or (st.state == "IDLE" and st.reason):
-                    return st
-            time.sleep(poll_s)
-    finally:
-        if bar is not None:
-            bar.close()
-    return last
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     """Start a run (or resume the unfinished one) and wait for its end."""
-    from colonypick.schemas.orchestrator import RunReply, RunRequest
     from colonypick.services.common.args import bus_config
-    from colonypick.services.common.bus import BusError, CallError, RemoteError, call, open_session
+    from colonypick.stack.progress import RunProgress
+    from colonypick.station import BusError, CallError, RemoteError, RunTimeout, Station
 
     try:
-        cfg = bus_config(args)
-        session = open_session(cfg)
+        station = Station(connect=bus_config(args), timeout_s=10.0).open()
     except (BusError, Exception) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return EXIT_NO_CONNECT
-    from colonypick.schemas.keys import Keys
-
-    with session:
-        req = RunRequest(
-            plate=args.plate,
-            strategy=args.strategy,
-            destination=args.destination,
-            max_colonies=args.max_colonies,
-        )
+        return ExitCode.NO_CONNECT
+    with station:
         try:
-            rep = call(session, Keys(cfg.station).orchestrator_run, req, RunReply, timeout_s=10.0)
+            rep = station.start_run(
+                plate=args.plate,
+                strategy=args.strategy,
+                destination=args.destination,
+                max_colonies=args.max_colonies,
+            )
         except RemoteError as exc:
             print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
-            return EXIT_FAILED
+            return ExitCode.ERROR
         except CallError as exc:
             print(f"error: the orchestrator does not answer: {exc}", file=sys.stderr)
-            return EXIT_NO_REPLY
+            return ExitCode.NO_REPLY
         print(f"run {rep.run_id} {'resumed' if rep.resumed else 'started'}", file=sys.stderr)
         if args.no_wait:
             if args.json:
                 print(rep.model_dump_json())
-            return EXIT_OK
-        st = wait_for_run(session, cfg.station, rep.run_id, args.timeout, progress=True)
-    if st is None:
-        print("error: no status from the orchestrator", file=sys.stderr)
-        return EXIT_NO_REPLY
+            return ExitCode.OK
+        try:
+            with RunProgress() as bar:
+                st = station.wait(rep.run_id, timeout_s=args.timeout, on_status=bar)
+        except RunTimeout as exc:
+            if exc.last is None:
+                print("error: no status from the orchestrator", file=sys.stderr)
+                return ExitCode.NO_REPLY
+            st = exc.last
     print(
         f"run {rep.run_id}: {st.state}: {st.reason or ''} (picked {st.counts.picked}, "
         f"failed {st.counts.failed} of {st.counts.pickable} pickable)",
@@ -196,7 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     if args.json:
         print(st.model_dump_json())
-    return EXIT_OK if st.state == "DONE" else EXIT_FAILED
+    return ExitCode.OK if st.state == "DONE" else ExitCode.ERROR
 
 
 # demo ---------------------------------------------------------------------------------------------
@@ -220,7 +160,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         if args.json:
             print(json.dumps({"error": str(exc)}))
-        return EXIT_FAILED
+        return ExitCode.ERROR
     ok = figures["pickable"] > 0 and figures["picked"] == figures["pickable"]
     print(
         f"demo: picked {figures['picked']} of {figures['pickable']} pickable colonies "
@@ -232,4 +172,4 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     if args.json:
         print(json.dumps(figures))
-    return EXIT_OK if ok else EXIT_FAILED
+    return ExitCode.OK if ok else ExitCode.ERROR

@@ -27,13 +27,17 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.services.orchestrator.report import Outline, ScoredPick, cycle_s, write_report
 from colonypick.stack.supervisor import STACK_SERVICES, Supervisor, free_port, stack_specs
+
+if TYPE_CHECKING:
+    from colonypick.schemas.orchestrator import StatusReply
+    from colonypick.station import Station
 
 logger = logging.getLogger(__name__)
 
@@ -152,6 +156,22 @@ def figures_of(
     }
 
 
+def _wait_run(
+    client: Station, run_id: str, timeout_s: float, progress: bool
+) -> StatusReply | None:
+    """The run's final status, or its last one (None if none came) when `timeout_s` passes."""
+    from colonypick.stack.progress import RunProgress
+    from colonypick.station import RunTimeout
+
+    try:
+        if not progress:
+            return client.wait(run_id, timeout_s=timeout_s)
+        with RunProgress() as bar:
+            return client.wait(run_id, timeout_s=timeout_s, on_status=bar)
+    except RunTimeout as exc:
+        return exc.last
+
+
 def run_demo(
     scene_path: str | None = None,
     runs_dir: str = "runs",
@@ -166,11 +186,8 @@ def run_demo(
     Raises:
         DemoError: a service did not come up, the run ended in FAULT, or `timeout_s` passed.
     """
-    from colonypick.schemas.keys import Keys
-    from colonypick.schemas.orchestrator import RunReply, RunRequest
-    from colonypick.services.common.bus import BusConfig, CallError, call, open_session
     from colonypick.sim.scene import load_scene
-    from colonypick.stack.cli import wait_for_run
+    from colonypick.station import CallError, Station
 
     t0 = time.monotonic()
     runs_dir = str(Path(runs_dir).resolve())  # the services run from the repository root
@@ -188,26 +205,23 @@ def run_demo(
     sup = Supervisor(specs, out=out)
     exits: dict[str, list[int]] = {}
     sup.on_exit = lambda name, code: exits.setdefault(name, []).append(code)
-    keys = Keys(station)
     run_id: str | None = None
     try:
         sup.start()
-        with open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"], station=station)) as session:
-            wait_alive(session, station, STACK_SERVICES, startup_timeout_s, exits)
+        with Station(connect=f"tcp/127.0.0.1:{port}", station=station, timeout_s=10.0) as client:
+            wait_alive(client.session, station, STACK_SERVICES, startup_timeout_s, exits)
             logger.info("stack up after %.1f s", time.monotonic() - t0)
             deadline = time.monotonic() + 60
             while True:
                 try:
-                    rep = call(session, keys.orchestrator_run, RunRequest(plate=scene.name),
-                               RunReply, timeout_s=10.0)  # fmt: skip
+                    run_id = client.start_run(plate=scene.name).run_id
                     break
                 except CallError as exc:
                     if time.monotonic() > deadline:
                         raise DemoError(f"the orchestrator does not take the run: {exc}") from exc
                     time.sleep(1.0)
-            run_id = rep.run_id
             left = max(10.0, timeout_s - (time.monotonic() - t0))
-            st = wait_for_run(session, station, run_id, left, progress=log_children is False)
+            st = _wait_run(client, run_id, left, progress=log_children is False)
         if st is None or st.state != "DONE":
             raise DemoError(
                 f"run {run_id} ended in {st.state if st else 'silence'}: "
