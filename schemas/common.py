@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -19,17 +19,10 @@ ErrorCode = Literal[
     "device_fault",
     "internal",
 ]
-"""The typed failure of any endpoint (DESIGN.md, Messages)."""
+"""The typed failure of any endpoint (docs/architecture.md, Messages)."""
 
-ERROR_CODES: tuple[str, ...] = (
-    "invalid_request",
-    "unreachable",
-    "out_of_limits",
-    "busy",
-    "not_ready",
-    "device_fault",
-    "internal",
-)
+ERROR_CODES: tuple[str, ...] = get_args(ErrorCode)
+"""The error codes as a tuple, in the order `ErrorCode` lists them."""
 
 Frame = Literal["base", "camera"]
 """Named 3D frames: `base` is the arm's URDF root, `camera` the OpenCV optical frame (z out of the

@@ -1,15 +1,19 @@
 """Every Zenoh key expression of colonypick, built from a station name.
 
-Keys are `colonypick/<station>/<service>/<endpoint>` (DESIGN.md, Keys). Use `Keys(station)`; never
-write a key string by hand elsewhere.
+Keys are `colonypick/<station>/<service>/<endpoint>` (docs/architecture.md, Keys). Use
+`Keys(station)`; never write a key string by hand elsewhere. The endpoints, and so the attributes of
+`Keys`, come from the table in `colonypick.schemas.endpoints`.
 """
 
 from __future__ import annotations
 
 import re
 
+from colonypick.schemas.endpoints import SERVICES, TABLE
+
+__all__ = ["PREFIX", "SERVICES", "Keys", "check_station", "key", "parse_alive"]
+
 PREFIX = "colonypick"
-SERVICES: tuple[str, ...] = ("camera", "vision", "ik", "arm", "orchestrator")
 
 _STATION_RE = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
 
@@ -29,31 +33,24 @@ def key(station: str, service: str, endpoint: str) -> str:
 
 
 class Keys:
-    """All keys of one station. `Keys("*")` gives wildcard keys that match every station."""
+    """All keys of one station. `Keys("*")` gives wildcard keys that match every station.
+
+    Every endpoint of the table is an attribute `<service>_<endpoint>` (`keys.arm_move`,
+    `keys.camera_preview`, ...); `alive_all` matches every liveliness token of the station.
+    """
 
     def __init__(self, station: str = "local") -> None:
         self.station = check_station(station)
-        s = self.station
-        self.camera_capture = key(s, "camera", "capture")
-        self.camera_preview = key(s, "camera", "preview")
-        self.vision_segment = key(s, "vision", "segment")
-        self.vision_info = key(s, "vision", "info")
-        self.ik_solve = key(s, "ik", "solve")
-        self.ik_fk = key(s, "ik", "fk")
-        self.ik_info = key(s, "ik", "info")
-        self.arm_move = key(s, "arm", "move")
-        self.arm_syringe = key(s, "arm", "syringe")
-        self.arm_home = key(s, "arm", "home")
-        self.arm_stop = key(s, "arm", "stop")
-        self.arm_state = key(s, "arm", "state")
-        self.arm_info = key(s, "arm", "info")
-        self.orchestrator_run = key(s, "orchestrator", "run")
-        self.orchestrator_control = key(s, "orchestrator", "control")
-        self.orchestrator_status = key(s, "orchestrator", "status")
-        self.orchestrator_events = key(s, "orchestrator", "events")
-        self.orchestrator_info = key(s, "orchestrator", "info")
-        self.camera_info = key(s, "camera", "info")
-        self.alive_all = f"{PREFIX}/{s}/alive/*"
+        for e in TABLE:
+            setattr(self, e.attr, key(self.station, e.service, e.name))
+        self.alive_all = f"{PREFIX}/{self.station}/alive/*"
+
+    def __getattr__(self, name: str) -> str:
+        """Only reached for a name that is not an endpoint: say which ones exist."""
+        if name.startswith("__"):
+            raise AttributeError(name)
+        known = ", ".join(e.attr for e in TABLE)
+        raise AttributeError(f"Keys has no endpoint {name!r}; the endpoints are: {known}")
 
     def alive(self, service: str) -> str:
         """Liveliness token key of a service: `colonypick/<station>/alive/<service>`."""

@@ -8,7 +8,9 @@ and always answer: a `ServiceError` becomes that typed error reply, a validation
 
 Callers use `call` / `call_blob`, which return the reply model or raise exactly one of
 `RemoteError` (the service answered a typed error), `NoReply` (nobody serves the key),
-`CallTimeout` (a server matched but did not answer in time).
+`CallTimeout` (a server matched but did not answer in time). `call_endpoint` names the endpoint
+by its row in the endpoint table (`colonypick.schemas.endpoints`), which gives the key, checks the
+request's model and parses the reply's.
 
 Example::
 
@@ -30,7 +32,8 @@ import zenoh
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from colonypick.schemas.common import ErrorCode, ErrorReply
-from colonypick.schemas.keys import check_station
+from colonypick.schemas.endpoints import lookup
+from colonypick.schemas.keys import check_station, key
 
 log = logging.getLogger(__name__)
 
@@ -367,6 +370,32 @@ def call(
         _raise_err(key, err)
     assert sample is not None
     return _parse(key, reply_type, _to_bytes(sample.payload))
+
+
+def call_endpoint(
+    session: zenoh.Session,
+    station: str,
+    path: str,
+    request: BaseModel,
+    timeout_s: float = 5.0,
+) -> BaseModel:
+    """Call the JSON endpoint `path` (`<service>/<endpoint>`) of `station`, typed by the table.
+
+    Raises:
+        KeyError: `path` is not in the endpoint table.
+        TypeError: `request` is not the endpoint's request model (nothing is sent).
+        ValueError: the endpoint is a publisher or carries bytes (use `call_blob`).
+        RemoteError, NoReply, CallTimeout, CallError: as `call`.
+    """
+    service, _, name = path.partition("/")
+    row = lookup(service, name)
+    if row.kind != "queryable" or row.request is None:
+        raise ValueError(f"{path} is a publisher: subscribe to it")
+    if row.request_bytes or row.reply_bytes:
+        raise ValueError(f"{path} carries bytes: use call_blob")
+    if not isinstance(request, row.request):
+        raise TypeError(f"{path} takes {row.request.__name__}, not {type(request).__name__}")
+    return call(session, key(station, service, name), request, row.reply, timeout_s)
 
 
 def call_blob(
