@@ -41,11 +41,11 @@ def latency(weights: Path | None, backend: str, threads: int, frames: list[bytes
             ) -> dict[str, Any]:
     from colonypick.schemas.vision import SegmentRequest
     from colonypick.services.vision.config import VisionConfig
-    from colonypick.services.vision.service import VisionHandler
+    from colonypick.services.vision.service import VisionHandlers
 
     cfg = VisionConfig(weights=str(weights) if weights else None, backend=backend,
                        threads=threads)
-    h = VisionHandler(cfg)
+    h = VisionHandlers(cfg)
     req = SegmentRequest(dish_mode="auto")
     for f in frames[:3]:
         h.segment(req, f)

@@ -17,8 +17,7 @@ import contextlib
 import logging
 import threading
 import time
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from colonypick.schemas.arm import (
     ArmInfo,
@@ -44,10 +43,10 @@ from colonypick.services.arm.driver import (
 from colonypick.services.arm.jointmap import JointMap, JointMapError
 from colonypick.services.arm.protocol import ProtocolError
 from colonypick.services.arm.simavr import FirmwareError, SimArm, build
+from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
-
-if TYPE_CHECKING:
-    from colonypick.services.common.service import Service
+from colonypick.services.common.config import load_config
+from colonypick.services.common.service import Service, run_service
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +54,7 @@ MAX_DURATION_S = 600.0
 """The longest move duration the firmware takes (``M`` accepts 0..600000 ms)."""
 
 
-class ArmController:
+class ArmHandlers:
     """The arm service without the bus: joint map + driver + syringe bookkeeping.
 
     Handlers take and return the `colonypick.schemas.arm` models and raise `ServiceError` with a
@@ -372,9 +371,6 @@ class ArmController:
 
 def load(args: argparse.Namespace) -> ArmConfig:
     """The `ArmConfig` from ``--config``, the environment and the command line."""
-    from colonypick.services.common.args import bus_overrides
-    from colonypick.services.common.config import load_config
-
     overrides: dict[str, Any] = bus_overrides(args)
     if getattr(args, "sim", False):
         overrides["port"] = "sim"
@@ -383,53 +379,20 @@ def load(args: argparse.Namespace) -> ArmConfig:
     return load_config(ArmConfig, getattr(args, "config", None), "arm", overrides)
 
 
+def setup(svc: Service, cfg: ArmConfig) -> ArmHandlers:
+    """Connect the arm (or start its sim) and declare its endpoints and the arm/state stream."""
+    arm = ArmHandlers(cfg)
+    svc.on_close(arm.close)
+    arm.start()
+    svc.answer("move", arm.move)
+    svc.answer("syringe", arm.syringe)
+    svc.answer("home", arm.home)
+    svc.answer("stop", arm.stop, workers=2)  # a stop must not wait behind a move
+    svc.info_extra = lambda: arm.info().model_dump(mode="json")
+    svc.publish_every("state", 1.0 / cfg.state_hz, arm.state)
+    return arm
+
+
 def main(args: argparse.Namespace) -> int:
     """Entry point of `colonypick serve arm [--sim]`."""
-    return serve(load(args))
-
-
-def serve(
-    cfg: ArmConfig,
-    ready: Callable[[Service, ArmController], None] | None = None,
-) -> int:
-    """Run the arm service with ``cfg`` until SIGINT/SIGTERM (or ``svc.stop_event``).
-
-    ``ready(svc, controller)`` is called once everything is served (tests use it).
-    """
-    from colonypick.services.common.service import run_service
-
-    ctl = ArmController(cfg)
-    publisher_stop = threading.Event()
-
-    def setup(svc: Service) -> None:
-        ctl.start()
-        svc.on_close(ctl.close)
-        svc.serve(svc.keys.arm_move, MoveRequest, ctl.move)
-        svc.serve(svc.keys.arm_syringe, SyringeRequest, ctl.syringe)
-        svc.serve(svc.keys.arm_home, HomeRequest, ctl.home)
-        svc.serve(svc.keys.arm_stop, StopRequest, ctl.stop, workers=2)
-        svc.info_extra = lambda: ctl.info().model_dump(mode="json")
-        pub = svc.publisher(svc.keys.arm_state)
-
-        def publish() -> None:
-            period = 1.0 / cfg.state_hz
-            nxt = time.monotonic()
-            while not publisher_stop.is_set():
-                try:
-                    pub.put(ctl.state().model_dump_json())
-                except Exception:
-                    log.debug("arm/state put failed", exc_info=True)
-                nxt += period
-                publisher_stop.wait(max(0.0, nxt - time.monotonic()))
-
-        t = threading.Thread(target=publish, name="arm-state", daemon=True)
-        t.start()
-        def stop_publisher() -> None:
-            publisher_stop.set()
-            t.join(timeout=2)
-
-        svc.on_close(stop_publisher)
-
-    return run_service(
-        "arm", cfg, setup, ready=(lambda svc: ready(svc, ctl)) if ready is not None else None
-    )
+    return run_service("arm", load(args), setup)

@@ -12,13 +12,11 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
-import time
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel
 
 from colonypick.schemas.camera import CameraIntrinsics, CaptureRequest, Encoding, FrameHeader
 from colonypick.services.camera.backends import (
@@ -29,7 +27,7 @@ from colonypick.services.camera.backends import (
     SimBackend,
 )
 from colonypick.services.camera.config import CameraConfig
-from colonypick.services.common import bus
+from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
 from colonypick.services.common.config import ConfigError, load_config
 from colonypick.services.common.service import Service, run_service
@@ -68,7 +66,7 @@ def scale_intrinsics(intr: CameraIntrinsics, width: int, height: int) -> CameraI
     )
 
 
-class CameraService:
+class CameraHandlers:
     """The handlers of the camera service around one backend.
 
     Args:
@@ -159,8 +157,8 @@ def make_backend(cfg: CameraConfig, svc: Service | None = None) -> Backend:
     )
 
 
-def setup_camera(svc: Service, cfg: CameraConfig, backend: Backend | None = None) -> CameraService:
-    """Declare camera/capture and start the preview publisher on `svc`.
+def setup(svc: Service, cfg: CameraConfig, backend: Backend | None = None) -> CameraHandlers:
+    """Declare camera/capture and start the camera/preview stream on `svc`.
 
     Args:
         svc: the running service.
@@ -171,44 +169,26 @@ def setup_camera(svc: Service, cfg: CameraConfig, backend: Backend | None = None
 
     intr = load_intrinsics(cfg.intrinsics_file) if cfg.intrinsics_file else None
     be = backend or make_backend(cfg, svc)
-    cam = CameraService(be, intr)
+    cam = CameraHandlers(be, intr)
     svc.on_close(be.close)
-    # bus.serve sends a (reply, bytes) result as a blob reply (header in the attachment)
-    svc.serve(
-        svc.keys.camera_capture,
-        CaptureRequest,
-        cast("Any", cam.capture),
-    )
+    svc.answer("capture", cam.capture)
     svc.info_extra = lambda: {
         "backend": be.source,
         "frames": cam.seq,
         "intrinsics": cam.intrinsics.model_dump() if cam.intrinsics else None,
     }
     if cfg.preview_hz > 0:
-        pub = svc.publisher(svc.keys.camera_preview)
-        period = 1.0 / cfg.preview_hz
-
-        def loop() -> None:
-            while not svc.stop_event.wait(period):
-                try:
-                    header, data = cam.preview(cfg.preview_width, cfg.preview_quality)
-                    bus.publish(pub, cast(BaseModel, header), data)
-                except ServiceError as exc:
-                    logger.debug("no preview frame: %s", exc)
-                except Exception:
-                    logger.exception("preview failed")
-                    time.sleep(period)
-
-        thread = threading.Thread(target=loop, name="camera-preview", daemon=True)
-        thread.start()
-        svc.on_close(lambda: thread.join(timeout=5))
+        svc.publish_every(
+            "preview",
+            1.0 / cfg.preview_hz,
+            lambda: cam.preview(cfg.preview_width, cfg.preview_quality),
+            first_now=False,
+        )
     return cam
 
 
 def load(args: argparse.Namespace) -> CameraConfig:
     """The camera config from `--config`, the environment, the bus flags and `--sim`."""
-    from colonypick.services.common.args import bus_overrides
-
     overrides: dict[str, Any] = dict(bus_overrides(args))
     if getattr(args, "sim", False):
         overrides["backend"] = "sim"
@@ -222,9 +202,4 @@ def load(args: argparse.Namespace) -> CameraConfig:
 
 def main(args: argparse.Namespace) -> int:
     """Entry of `colonypick serve camera`; returns the exit code."""
-    cfg = load(args)
-
-    def setup(svc: Service) -> None:
-        setup_camera(svc, cfg)
-
-    return run_service("camera", cfg, setup)
+    return run_service("camera", load(args), setup)

@@ -1,8 +1,11 @@
 """The life of a service process: session, liveliness token, info endpoint, signals, shutdown.
 
-A service's `main` builds its config and calls `run_service(name, config, setup)`; `setup(svc)`
-declares the endpoints with `svc.serve(...)`. `run_service` blocks until SIGINT or SIGTERM, then
-undeclares everything and closes the session (an open Zenoh session hangs the interpreter at exit).
+Every service has one shape, in its `services/<name>/service.py`: a config model, a handlers class
+`<Name>Handlers` whose methods take and return the schema models, `setup(svc, cfg) -> handlers`
+that declares the endpoints (`svc.answer(...)`) and periodic publishers (`svc.publish_every(...)`),
+and `main(args)`, which is `run_service("<name>", load(args), setup)`. `run_service` blocks until
+SIGINT or SIGTERM, then stops the publishers, undeclares everything and closes the session (an open
+Zenoh session hangs the interpreter at exit).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import zenoh
 from pydantic import BaseModel
 
 from colonypick.schemas.common import Empty, ServiceInfo
+from colonypick.schemas.endpoints import lookup
 from colonypick.schemas.keys import Keys
 from colonypick.services.common import bus
 from colonypick.services.common.config import ServiceConfig
@@ -29,6 +33,11 @@ from colonypick.services.common.config import ServiceConfig
 log = logging.getLogger(__name__)
 
 Req = TypeVar("Req", bound=BaseModel)
+Cfg = TypeVar("Cfg", bound=ServiceConfig)
+H = TypeVar("H")
+
+Produced = BaseModel | tuple[BaseModel, bytes] | None
+"""What a periodic producer returns: a sample, a sample with bytes, or None (nothing this time)."""
 
 
 def package_version() -> str:
@@ -77,6 +86,121 @@ class Service:
         self._served.append(
             bus.serve_blob(self.session, key, request_type, handler, workers=workers)
         )
+
+    def answer(
+        self,
+        endpoint: str,
+        handler: Callable[[Any], BaseModel | tuple[BaseModel, bytes]] | Callable[
+            [Any, bytes], BaseModel | tuple[BaseModel, bytes]
+        ],
+        *,
+        workers: int = 1,
+        key: str | None = None,
+    ) -> None:
+        """Serve this service's `endpoint` of the contract with `handler`.
+
+        The endpoint table gives the request model and whether the request carries bytes (then
+        `handler(request, bytes)`, else `handler(request)`); a `(reply, bytes)` result is sent as
+        a blob reply.
+
+        Args:
+            endpoint: the endpoint's name within this service (`move`, `segment`, ...).
+            handler: request (and bytes) -> reply; raise `ServiceError` for a typed error.
+            workers: handler threads; 1 serialises the requests of this endpoint.
+            key: serve this key expression instead of the station's (e.g. a wildcard station).
+
+        Raises:
+            KeyError: the endpoint is not in the table.
+            ValueError: it is a publisher, not a queryable.
+        """
+        row = lookup(self.name, endpoint)
+        if row.kind != "queryable" or row.request is None:
+            raise ValueError(f"{row.path} is a publisher: use publish_every")
+        k = key or self.keys.endpoint(self.name, endpoint)
+        if row.request_bytes:
+            self._served.append(
+                bus.serve_blob(self.session, k, row.request, handler, workers=workers)  # type: ignore[arg-type]
+            )
+        else:
+            self._served.append(
+                bus.serve(self.session, k, row.request, handler, workers=workers)  # type: ignore[arg-type]
+            )
+
+    def every(
+        self, period_s: float, fn: Callable[[], None], *, name: str, first_now: bool = True
+    ) -> threading.Thread:
+        """Call `fn` every `period_s` seconds in a thread that stops when the service closes.
+
+        The rate is fixed (a slow call delays the next one, never the whole schedule). An exception
+        from `fn` is logged and the schedule goes on: a periodic job must not die on one bad tick.
+
+        Args:
+            period_s: seconds between calls (> 0).
+            fn: the job.
+            name: the thread's name (shows in logs and stack dumps).
+            first_now: call `fn` at once; otherwise the first call is one period after start.
+        """
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, not {period_s}")
+        stop = threading.Event()
+
+        def loop() -> None:
+            nxt = time.monotonic() + (0.0 if first_now else period_s)
+            while not stop.wait(max(0.0, nxt - time.monotonic())):
+                try:
+                    fn()
+                except Exception:
+                    log.exception("%s: periodic job %s failed", self.name, name)
+                nxt = max(nxt + period_s, time.monotonic())
+
+        thread = threading.Thread(target=loop, name=name, daemon=True)
+
+        def halt() -> None:
+            stop.set()
+            thread.join(timeout=5)
+
+        self._closers.append(halt)
+        thread.start()
+        return thread
+
+    def publish_every(
+        self,
+        endpoint: str,
+        period_s: float,
+        produce: Callable[[], Produced],
+        *,
+        first_now: bool = True,
+    ) -> threading.Thread:
+        """Publish what `produce()` returns on this service's `endpoint` every `period_s` seconds.
+
+        The publisher is declared here and undeclared at shutdown, after its thread stopped. A
+        `ServiceError` from `produce` (no frame, no link) skips that tick quietly.
+
+        Raises:
+            KeyError: the endpoint is not in the table.
+            ValueError: it is a queryable, not a publisher.
+        """
+        row = lookup(self.name, endpoint)
+        if row.kind != "publisher":
+            raise ValueError(f"{row.path} is a queryable: use answer")
+        pub = self.publisher(self.keys.endpoint(self.name, endpoint))
+
+        def tick() -> None:
+            try:
+                out = produce()
+            except bus.ServiceError as exc:
+                log.debug("%s: nothing to publish: %s", row.path, exc)
+                return
+            if out is None:
+                return
+            model, blob = out if isinstance(out, tuple) else (out, None)
+            if not isinstance(model, row.reply):
+                raise TypeError(
+                    f"{row.path} publishes {row.reply.__name__}, not {type(model).__name__}"
+                )
+            bus.publish(pub, model, blob)
+
+        return self.every(period_s, tick, name=f"{self.name}-{endpoint}", first_now=first_now)
 
     def publisher(self, key: str) -> Any:
         """Declare a publisher that is undeclared on shutdown."""
@@ -138,18 +262,19 @@ def configure_logging(level: str = "INFO", name: str | None = None) -> None:
 
 def run_service(
     name: str,
-    config: ServiceConfig,
-    setup: Callable[[Service], None],
+    config: Cfg,
+    setup: Callable[[Service, Cfg], H],
     *,
-    ready: Callable[[Service], None] | None = None,
+    ready: Callable[[Service, H], None] | None = None,
 ) -> int:
-    """Run a service until SIGINT/SIGTERM; returns the process exit code.
+    """Run a service until SIGINT/SIGTERM (or `svc.stop_event`); returns the process exit code.
 
     Args:
         name: service name (`camera`, `vision`, `ik`, `arm`, `orchestrator`).
         config: the service's config (its `bus` section says how to connect).
-        setup: declares the endpoints; may raise to abort start-up (exit code 1).
-        ready: optional callback once serving (tests use it).
+        setup: `setup(svc, config) -> handlers` declares the endpoints; may raise to abort
+            start-up (exit code 1).
+        ready: optional `ready(svc, handlers)` once serving (tests use it).
     """
     configure_logging(config.log_level, name)
     stop = threading.Event()
@@ -172,10 +297,10 @@ def run_service(
         with session:
             svc = Service(name, session, config.bus.station)
             try:
-                setup(svc)
+                handlers = setup(svc, config)
                 svc.start()
                 if ready is not None:
-                    ready(svc)
+                    ready(svc, handlers)
                 while not stop.is_set() and not svc.stop_event.is_set():
                     stop.wait(0.2)
             except Exception:

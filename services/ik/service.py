@@ -27,7 +27,10 @@ from colonypick.schemas.ik import (
     SolveReply,
     SolveRequest,
 )
+from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
+from colonypick.services.common.config import load_config
+from colonypick.services.common.service import Service, run_service
 from colonypick.services.ik.config import IKConfig
 from colonypick.services.ik.kinematics import Kinematics, KinematicsError
 from colonypick.services.ik.solver import IKSolver, SolveOptions
@@ -277,22 +280,24 @@ def _velocities(text: str) -> dict[str, float]:
     return out
 
 
+def load(args: argparse.Namespace) -> IKConfig:
+    """The ik config from `--config`, the environment and the bus flags."""
+    return load_config(IKConfig, getattr(args, "config", None), "ik", bus_overrides(args))
+
+
+def setup(svc: Service, cfg: IKConfig) -> IKHandlers:
+    """Load the IK models and declare ik/solve and ik/fk on `svc`."""
+    handlers = IKHandlers.from_config(cfg)
+    svc.answer("solve", handlers.solve, workers=cfg.workers)
+    svc.answer("fk", handlers.fk, workers=cfg.workers)
+    info = handlers.info().model_dump(exclude={"schema_version"})
+    svc.info_extra = lambda: info
+    log.info(
+        "ik: %s, tip %s, model %s", handlers.kin.robot_name, handlers.kin.tip_link, cfg.model
+    )
+    return handlers
+
+
 def main(args: argparse.Namespace) -> int:
     """Entry of ``colonypick serve ik`` (args: config, connect, listen, station, mode)."""
-    from colonypick.services.common.args import bus_overrides
-    from colonypick.services.common.config import load_config
-    from colonypick.services.common.service import Service, run_service
-
-    cfg = load_config(IKConfig, getattr(args, "config", None), "ik", bus_overrides(args))
-
-    def setup(svc: Service) -> None:
-        handlers = IKHandlers.from_config(cfg)
-        svc.serve(svc.keys.ik_solve, SolveRequest, handlers.solve, workers=cfg.workers)
-        svc.serve(svc.keys.ik_fk, FKRequest, handlers.fk, workers=cfg.workers)
-        info = handlers.info().model_dump(exclude={"schema_version"})
-        svc.info_extra = lambda: info
-        log.info(
-            "ik: %s, tip %s, model %s", handlers.kin.robot_name, handlers.kin.tip_link, cfg.model
-        )
-
-    return run_service("ik", cfg, setup)
+    return run_service("ik", load(args), setup)

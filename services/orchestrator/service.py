@@ -11,8 +11,9 @@ import logging
 from typing import Any
 
 from colonypick.schemas.common import Empty
-from colonypick.schemas.orchestrator import ControlRequest, Event, RunRequest
+from colonypick.schemas.orchestrator import ControlRequest, Event, RunReply, RunRequest, StatusReply
 from colonypick.services.common import bus
+from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.config import load_config
 from colonypick.services.common.service import Service, run_service
 from colonypick.services.orchestrator.config import OrchestratorConfig
@@ -22,39 +23,65 @@ from colonypick.services.orchestrator.runner import Orchestrator
 logger = logging.getLogger(__name__)
 
 
-def setup_orchestrator(svc: Service, cfg: OrchestratorConfig) -> Orchestrator:
-    """Declare the orchestrator's endpoints on `svc`; returns the state machine (already serving).
+class OrchestratorHandlers:
+    """The orchestrator's endpoints around its state machine and the journal it writes.
 
-    The journal and the state machine are closed when the service closes.
+    Args:
+        machine: the state machine that runs the picks.
+        journal: the station's journal (closed with the handlers).
     """
+
+    def __init__(self, machine: Orchestrator, journal: Journal) -> None:
+        self.machine = machine
+        self.journal = journal
+
+    def run(self, req: RunRequest) -> RunReply:
+        """orchestrator/run: start a run; answers at once with its id."""
+        return self.machine.start_run(req)
+
+    def control(self, req: ControlRequest) -> StatusReply:
+        """orchestrator/control: pause, resume, abort or stop the run."""
+        return self.machine.control(req)
+
+    def status(self, _req: Empty) -> StatusReply:
+        """orchestrator/status: where the run is."""
+        return self.machine.status()
+
+    def info(self) -> dict[str, Any]:
+        """The `extra` of orchestrator/info: the journal, the state and the run."""
+        st = self.machine.status()
+        return {"journal": str(self.journal.path), "state": st.state, "run_id": st.run_id}
+
+    def close(self) -> None:
+        """Stop the state machine (the run stays unfinished in the journal), then the journal."""
+        try:
+            self.machine.close()
+        finally:
+            self.journal.close()
+
+
+def setup(svc: Service, cfg: OrchestratorConfig) -> OrchestratorHandlers:
+    """Open the journal, declare the orchestrator's endpoints and resume an unfinished run."""
     journal = Journal(cfg.journal_file())
     events = svc.publisher(svc.keys.orchestrator_events)
 
     def publish(ev: Event) -> None:
         bus.publish(events, ev)
 
-    orch = Orchestrator(svc.session, cfg, journal, publish)
-    svc.on_close(journal.close)
-    svc.on_close(orch.close)
+    handlers = OrchestratorHandlers(Orchestrator(svc.session, cfg, journal, publish), journal)
+    svc.on_close(handlers.close)
     # run/control answer at once; status may be asked while either works.
-    svc.serve(svc.keys.orchestrator_run, RunRequest, orch.start_run)
-    svc.serve(svc.keys.orchestrator_control, ControlRequest, orch.control)
-    svc.serve(svc.keys.orchestrator_status, Empty, lambda _r: orch.status(), workers=2)
-
-    def extra() -> dict[str, Any]:
-        st = orch.status()
-        return {"journal": str(journal.path), "state": st.state, "run_id": st.run_id}
-
-    svc.info_extra = extra
+    svc.answer("run", handlers.run)
+    svc.answer("control", handlers.control)
+    svc.answer("status", handlers.status, workers=2)
+    svc.info_extra = handlers.info
     if cfg.auto_resume:
-        orch.resume_unfinished()
-    return orch
+        handlers.machine.resume_unfinished()
+    return handlers
 
 
 def load(args: argparse.Namespace) -> OrchestratorConfig:
     """The orchestrator config from `--config`, the environment and the bus flags."""
-    from colonypick.services.common.args import bus_overrides
-
     return load_config(
         OrchestratorConfig, getattr(args, "config", None), "orchestrator", bus_overrides(args)
     )
@@ -62,9 +89,4 @@ def load(args: argparse.Namespace) -> OrchestratorConfig:
 
 def main(args: argparse.Namespace) -> int:
     """Entry of `colonypick serve orchestrator`; returns the exit code."""
-    cfg = load(args)
-
-    def setup(svc: Service) -> None:
-        setup_orchestrator(svc, cfg)
-
-    return run_service("orchestrator", cfg, setup)
+    return run_service("orchestrator", load(args), setup)

@@ -20,7 +20,10 @@ from typing import Any
 
 from colonypick.schemas.common import PixelPoint
 from colonypick.schemas.vision import Colony, Dish, SegmentReply, SegmentRequest, SegmentTiming
+from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
+from colonypick.services.common.config import load_config
+from colonypick.services.common.service import Service, run_service
 from colonypick.services.vision.config import VisionConfig
 
 logger = logging.getLogger(__name__)
@@ -62,7 +65,7 @@ def to_reply(seg: Any, width: int, height: int, model_name: str, decode_ms: floa
     )
 
 
-class VisionHandler:
+class VisionHandlers:
     """The segment handler: pure request + bytes -> reply (or a `ServiceError`)."""
 
     def __init__(self, cfg: VisionConfig) -> None:
@@ -144,26 +147,22 @@ class VisionHandler:
         return reply, png.tobytes()
 
 
-def setup(svc: Any, cfg: VisionConfig) -> VisionHandler:
-    """Load the model and declare `vision/segment` on `svc` (a `common.service.Service`)."""
-    handler = VisionHandler(cfg)
-    key = svc.keys.vision_segment
+def load(args: argparse.Namespace) -> VisionConfig:
+    """The vision config from `--config`, the environment and the bus flags."""
+    return load_config(VisionConfig, getattr(args, "config", None), "vision", bus_overrides(args))
+
+
+def setup(svc: Service, cfg: VisionConfig) -> VisionHandlers:
+    """Load the model and declare `vision/segment` on `svc`."""
+    handlers = VisionHandlers(cfg)
+    key = None
     if cfg.serve_all_stations:
-        key = key.replace(f"/{svc.station}/", "/*/", 1)
-    svc.serve_blob(key, SegmentRequest, handler.segment)
-    svc.info_extra = handler.info
-    return handler
+        key = svc.keys.vision_segment.replace(f"/{svc.station}/", "/*/", 1)
+    svc.answer("segment", handlers.segment, key=key)
+    svc.info_extra = handlers.info
+    return handlers
 
 
 def main(args: argparse.Namespace) -> int:
     """Entry of `colonypick serve vision`."""
-    from colonypick.services.common.args import bus_overrides
-    from colonypick.services.common.config import load_config
-    from colonypick.services.common.service import run_service
-
-    cfg = load_config(VisionConfig, getattr(args, "config", None), "vision", bus_overrides(args))
-
-    def _setup(svc: Any) -> None:
-        setup(svc, cfg)
-
-    return run_service("vision", cfg, _setup)
+    return run_service("vision", load(args), setup)

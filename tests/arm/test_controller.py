@@ -10,7 +10,7 @@ import pytest
 
 from colonypick.schemas.arm import HomeRequest, MoveRequest, SyringeRequest
 from colonypick.services.arm.config import ArmConfig
-from colonypick.services.arm.service import ArmController
+from colonypick.services.arm.service import ArmHandlers
 from colonypick.services.arm.simavr import SimArm
 from colonypick.services.common.bus import ServiceError
 from tests.arm.conftest import needs_toolchain
@@ -19,8 +19,8 @@ pytestmark = needs_toolchain
 
 
 @pytest.fixture
-def slow(sim: SimArm) -> Iterator[ArmController]:
-    ctl = ArmController(ArmConfig(port=sim.port, speed_scale=0.5))
+def slow(sim: SimArm) -> Iterator[ArmHandlers]:
+    ctl = ArmHandlers(ArmConfig(port=sim.port, speed_scale=0.5))
     ctl.start()
     try:
         yield ctl
@@ -28,14 +28,14 @@ def slow(sim: SimArm) -> Iterator[ArmController]:
         ctl.close()
 
 
-def test_speed_scale_slows_every_channel_in_the_firmware(slow: ArmController):
+def test_speed_scale_slows_every_channel_in_the_firmware(slow: ArmHandlers):
     assert slow.driver is not None
     assert [c.vmax_cdeg_s for c in slow.driver.channels] == [6000, 6000, 6000, 6000, 3600]
     rep = slow.move(MoveRequest(joints={"base_yaw": -1.2}))  # 68.8 deg at 60 deg/s
     assert rep.elapsed_s > 68.8 / 60
 
 
-def test_a_firmware_reset_during_a_move_is_a_device_fault(slow: ArmController):
+def test_a_firmware_reset_during_a_move_is_a_device_fault(slow: ArmHandlers):
     assert slow.driver is not None
     drv = slow.driver
 
@@ -55,7 +55,7 @@ def test_a_firmware_reset_during_a_move_is_a_device_fault(slow: ArmController):
     assert home.joints["shoulder_pitch"] == pytest.approx(0.0, abs=1e-3)
 
 
-def test_busy_while_another_motion_waits(slow: ArmController):
+def test_busy_while_another_motion_waits(slow: ArmHandlers):
     t = threading.Thread(target=lambda: slow.move(MoveRequest(joints={"wrist_pitch": 1.0})))
     t.start()
     time.sleep(0.2)
@@ -77,7 +77,7 @@ def test_busy_while_another_motion_waits(slow: ArmController):
         (MoveRequest(joints={"base_yaw": 0.2}, duration_s=5.0, timeout_s=1.0), "invalid_request"),
     ],
 )
-def test_bad_moves_are_refused_before_anything_reaches_the_port(slow: ArmController, req, code):
+def test_bad_moves_are_refused_before_anything_reaches_the_port(slow: ArmHandlers, req, code):
     assert slow.driver is not None
     sent = slow.driver.frames_sent
     with pytest.raises(ServiceError) as e:
@@ -87,7 +87,7 @@ def test_bad_moves_are_refused_before_anything_reaches_the_port(slow: ArmControl
     assert slow.move(MoveRequest(joints={"base_yaw": 0.05})).accepted  # and it still serves
 
 
-def test_a_move_that_outlasts_its_timeout_is_stopped_not_left_running(slow: ArmController):
+def test_a_move_that_outlasts_its_timeout_is_stopped_not_left_running(slow: ArmHandlers):
     assert slow.driver is not None
     with pytest.raises(ServiceError) as e:
         slow.move(MoveRequest(joints={"base_yaw": -1.5}, timeout_s=0.4))  # 86 deg at 60 deg/s
@@ -98,7 +98,7 @@ def test_a_move_that_outlasts_its_timeout_is_stopped_not_left_running(slow: ArmC
     assert 1000 < st.current_cdeg[0] < 8500 and st.target_cdeg[0] == st.current_cdeg[0]
 
 
-def test_the_syringe_counts_from_where_the_plunger_is_going(slow: ArmController):
+def test_the_syringe_counts_from_where_the_plunger_is_going(slow: ArmHandlers):
     slow.syringe(SyringeRequest(action="aspirate", volume_ul=600, wait=False))
     # the plunger has barely moved: counting from its position would let this overfill
     with pytest.raises(ServiceError) as e:

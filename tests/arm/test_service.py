@@ -25,10 +25,10 @@ from colonypick.schemas.arm import (
 from colonypick.schemas.common import ServiceInfo
 from colonypick.schemas.keys import Keys
 from colonypick.services.arm.config import ArmConfig
-from colonypick.services.arm.service import ArmController, serve
+from colonypick.services.arm.service import ArmHandlers, setup
 from colonypick.services.arm.simavr import BuildResult, SimArm
 from colonypick.services.common.bus import RemoteError, call, zenoh_config
-from colonypick.services.common.service import Service
+from colonypick.services.common.service import Service, run_service
 from tests.arm.conftest import needs_toolchain
 from tests.conftest import wait_serving
 
@@ -46,13 +46,16 @@ class Running:
         self.cfg = ArmConfig(bus=router.client_config(), port=str(self.link))
         self.ready = threading.Event()
         self.svc: Service | None = None
-        self.ctl: ArmController | None = None
+        self.ctl: ArmHandlers | None = None
 
-        def on_ready(svc: Service, ctl: ArmController) -> None:
+        def on_ready(svc: Service, ctl: ArmHandlers) -> None:
             self.svc, self.ctl = svc, ctl
             self.ready.set()
 
-        self.thread = threading.Thread(target=serve, args=(self.cfg, on_ready), daemon=True)
+        self.thread = threading.Thread(
+            target=run_service, args=("arm", self.cfg, setup), kwargs={"ready": on_ready},
+            daemon=True,
+        )
         self.thread.start()
         assert self.ready.wait(20), "the arm service did not start"
         wait_serving(session, "local", "arm")
@@ -229,18 +232,20 @@ def test_a_pulled_cable_mid_move_is_a_device_fault_at_once_and_never_replayed(ar
 def test_the_service_starts_its_own_sim_with_port_sim(router, built, tmp_path):
     cfg = ArmConfig(bus=router.client_config(), port="sim", sim_link=tmp_path / "sim.pty")
     ready = threading.Event()
-    holder: dict[str, Service | ArmController] = {}
+    holder: dict[str, Service | ArmHandlers] = {}
 
-    def on_ready(svc: Service, ctl: ArmController) -> None:
+    def on_ready(svc: Service, ctl: ArmHandlers) -> None:
         holder["svc"], holder["ctl"] = svc, ctl
         ready.set()
 
-    t = threading.Thread(target=serve, args=(cfg, on_ready), daemon=True)
+    t = threading.Thread(
+        target=run_service, args=("arm", cfg, setup), kwargs={"ready": on_ready}, daemon=True
+    )
     t.start()
     try:
         assert ready.wait(20)
         ctl = holder["ctl"]
-        assert isinstance(ctl, ArmController) and ctl.sim is not None
+        assert isinstance(ctl, ArmHandlers) and ctl.sim is not None
         assert (tmp_path / "sim.pty").is_symlink()
         with zenoh.open(zenoh_config(router.client_config())) as s:
             wait_serving(s, "local", "arm")

@@ -17,7 +17,7 @@ from colonypick.schemas.camera import CameraIntrinsics, CaptureRequest, FrameHea
 from colonypick.schemas.ik import FKReply, FKRequest
 from colonypick.services.camera.backends import DeviceBackend, ReplayBackend
 from colonypick.services.camera.config import CameraConfig
-from colonypick.services.camera.service import encode, scale_intrinsics, setup_camera
+from colonypick.services.camera.service import encode, scale_intrinsics, setup
 from colonypick.services.common import bus
 from colonypick.services.common.bus import ServiceError
 from colonypick.services.common.service import Service
@@ -38,7 +38,7 @@ def start(bus_config, client, be=None, **cfg_kw):
     cfg = CameraConfig(bus=bus_config, preview_hz=0, **cfg_kw)
     sess = bus.open_session(bus_config)
     svc = Service("camera", sess, bus_config.station)
-    cam = setup_camera(svc, cfg, be)
+    cam = setup(svc, cfg, be)
     svc.start()
     wait_serving(client, bus_config.station, "camera")
     return svc, sess, cam
@@ -171,7 +171,7 @@ def test_preview_publishes_small_jpeg_frames(bus_config, client, tmp_path):
     sub = client.declare_subscriber(
         svc.keys.camera_preview, lambda s: got.append(bus.decode_sample(s, FrameHeader))
     )
-    setup_camera(svc, cfg)
+    setup(svc, cfg)
     svc.start()
     try:
         assert wait_for(lambda: len(got) >= 2, timeout=10)

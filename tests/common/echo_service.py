@@ -26,12 +26,12 @@ def main() -> int:
             raise ServiceError("busy", "asked to fail")
         return Echo(text=req.text.upper())
 
-    def setup(svc: Service) -> None:
+    def setup(svc: Service, _cfg: ServiceConfig) -> None:
         svc.info_extra = lambda: {"kind": "echo"}
         svc.serve(svc.keys.endpoint("ik", "echo"), Echo, handle)
 
     # Registers as "ik" so `colonypick status` sees a known service name.
-    return run_service("ik", cfg, setup, ready=lambda _svc: print("READY", flush=True))
+    return run_service("ik", cfg, setup, ready=lambda _svc, _h: print("READY", flush=True))
 
 
 if __name__ == "__main__":

@@ -55,15 +55,13 @@ def ik_running(router: Router, session: zenoh.Session, tiny_models: dict[str, Pa
         config=None, connect=[router.endpoint], listen=None, station="local", mode="client"
     )
     services: list[object] = []
-    # main() imports run_service when it runs: wrap it where it lives to get the Service.
-    import colonypick.services.common.service as svc_mod
-
-    real = svc_mod.run_service
+    # wrap the run_service that main() calls to get the Service.
+    real = ik_service.run_service
 
     def run(name, cfg, setup, ready=None):
-        return real(name, cfg, setup, ready=lambda s: services.append(s))
+        return real(name, cfg, setup, ready=lambda s, _handlers: services.append(s))
 
-    monkeypatch.setattr(svc_mod, "run_service", run)
+    monkeypatch.setattr(ik_service, "run_service", run)
     rc: list[int] = []
     thread = threading.Thread(target=lambda: rc.append(ik_service.main(args)), daemon=True)
     thread.start()

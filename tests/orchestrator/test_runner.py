@@ -16,7 +16,7 @@ from colonypick.services.common.bus import RemoteError, call, decode_sample, ope
 from colonypick.services.common.service import Service
 from colonypick.services.orchestrator.config import OrchestratorConfig
 from colonypick.services.orchestrator.journal import Journal
-from colonypick.services.orchestrator.service import setup_orchestrator
+from colonypick.services.orchestrator.service import setup
 from tests.conftest import wait_for, wait_serving
 from tests.orchestrator.doubles import Station, World, orchestrator_yaml
 
@@ -45,7 +45,7 @@ class Harness:
     def start_orchestrator(self) -> None:
         self.orch_session = open_session(self.cfg.bus)
         self.svc = Service("orchestrator", self.orch_session, "local")
-        self.orch = setup_orchestrator(self.svc, self.cfg)
+        self.orch = setup(self.svc, self.cfg).machine
         self.svc.start()
         wait_serving(self.session, "local", "orchestrator")
 

@@ -42,9 +42,9 @@ def _start(router: Router, session: zenoh.Session, monkeypatch: pytest.MonkeyPat
     real = svc_mod.run_service
 
     def run(name: str, cfg: Any, setup: Any, ready: Any = None) -> int:
-        return real(name, cfg, setup, ready=lambda s: started.append(s))
+        return real(name, cfg, setup, ready=lambda s, _handlers: started.append(s))
 
-    monkeypatch.setattr(svc_mod, "run_service", run)
+    monkeypatch.setattr(vision_service, "run_service", run)
     rc: list[int] = []
     thread = threading.Thread(target=lambda: rc.append(vision_service.main(args)), daemon=True)
     thread.start()
@@ -171,7 +171,7 @@ def test_the_config_headroom_reaches_the_network(tiny_ckpt: Path) -> None:
 
     from colonypick.services.vision.config import VisionConfig
 
-    h = vision_service.VisionHandler(VisionConfig(weights=str(tiny_ckpt), headroom=1.0))
+    h = vision_service.VisionHandlers(VisionConfig(weights=str(tiny_ckpt), headroom=1.0))
     assert h.segmenter.headroom == 1.0 and h.info()["headroom"] == 1.0
     with pytest.raises(ValidationError, match="headroom"):
         VisionConfig(headroom=0.5)
