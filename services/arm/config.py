@@ -2,21 +2,33 @@
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
+from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from colonypick.services.common.config import ServiceConfig
+
+log = logging.getLogger(__name__)
+
+Backend = Literal["serial", "sim"]
+
+DEFAULT_PORT = "/dev/ttyACM0"
 
 
 class ArmConfig(ServiceConfig):
     """The serial link, the joint map, the syringe and the state stream of the arm service."""
 
+    backend: Backend = Field(
+        default="serial",
+        description="`serial` (the arm on `port`) or `sim` (the compiled firmware in simavr, on "
+        "the pty it opens; `port` is not used).",
+    )
     port: str = Field(
-        default="/dev/ttyACM0",
-        description="Serial URL (pyserial serial_for_url): a device, a simavr pty, loop://; "
-        "`sim` starts the compiled firmware in simavr and uses its pty.",
+        default=DEFAULT_PORT,
+        description="Serial URL (pyserial serial_for_url): a device, a simavr pty, loop://.",
     )
     baudrate: int = Field(default=115200, gt=0, description="Serial speed [baud].")
     calibration: Path | None = Field(
@@ -24,10 +36,11 @@ class ArmConfig(ServiceConfig):
     )
     sim_link: Path | None = Field(
         default=None,
-        description="With port `sim`: also point this symlink at the sim's pty (for other tools).",
+        description="With backend `sim`: also point this symlink at the sim's pty (other tools).",
     )
     firmware_dir: Path | None = Field(
-        default=None, description="The firmware/ folder to build with port `sim` (default: repo)."
+        default=None,
+        description="The firmware/ folder to build with backend `sim` (default: the package's).",
     )
     state_hz: float = Field(default=20.0, ge=10.0, le=50.0, description="arm/state rate [Hz].")
     stream_hz: int = Field(
@@ -55,6 +68,16 @@ class ArmConfig(ServiceConfig):
         gt=0,
         description="Inner diameter of the syringe barrel [m] (1 ml over 20 mm of plunger).",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _port_sim_is_backend_sim(cls, data: Any) -> Any:
+        """Read the old spelling `port: sim` as `backend: sim`, saying so once."""
+        if isinstance(data, dict) and data.get("port") == "sim":
+            log.warning("arm config: `port: sim` is deprecated; write `backend: sim`")
+            data = {k: v for k, v in data.items() if k != "port"}
+            data["backend"] = "sim"
+        return data
 
     def ul_per_m(self) -> float:
         """Microlitres per metre of plunger travel (the barrel's cross-section)."""

@@ -6,7 +6,7 @@ Endpoints: ``arm/move``, ``arm/syringe``, ``arm/home``, ``arm/stop`` (and ``arm/
 Every target goes through the joint map's checks before anything is written to the port; the
 firmware checks it again against its own limits. A lost link answers ``device_fault`` at once
 (a move waiting for its motion included), the service reconnects in the background, and a move
-that was in flight is never sent again. With ``port: sim`` (``--sim``) the service builds the
+that was in flight is never sent again. With ``backend: sim`` (``--sim``) the service builds the
 firmware and runs it in simavr itself, and restarts it if it dies.
 """
 
@@ -76,8 +76,8 @@ class ArmHandlers:
 
     # ---- life cycle ----
     def start(self) -> None:
-        """Start the sim (port `sim`), connect (or keep retrying in the background)."""
-        if self.cfg.port == "sim":
+        """Start the sim (backend `sim`), connect (or keep retrying in the background)."""
+        if self.cfg.backend == "sim":
             self._start_sim()
         self.driver = ArmDriver(
             self.port,
@@ -373,7 +373,7 @@ def load(args: argparse.Namespace) -> ArmConfig:
     """The `ArmConfig` from ``--config``, the environment and the command line."""
     overrides: dict[str, Any] = bus_overrides(args)
     if getattr(args, "sim", False):
-        overrides["port"] = "sim"
+        overrides["backend"] = "sim"
     if getattr(args, "port", None):
         overrides["port"] = args.port
     return load_config(ArmConfig, getattr(args, "config", None), "arm", overrides)

@@ -229,8 +229,12 @@ def test_a_pulled_cable_mid_move_is_a_device_fault_at_once_and_never_replayed(ar
     assert rep.reached["base_yaw"] == pytest.approx(0.3, abs=1e-3)
 
 
-def test_the_service_starts_its_own_sim_with_port_sim(router, built, tmp_path):
-    cfg = ArmConfig(bus=router.client_config(), port="sim", sim_link=tmp_path / "sim.pty")
+def test_the_service_starts_its_own_sim_with_backend_sim(router, built, tmp_path):
+    # the port names nothing: with backend sim the service must use the sim's own pty
+    cfg = ArmConfig(
+        bus=router.client_config(), backend="sim", port=str(tmp_path / "no-such-tty"),
+        sim_link=tmp_path / "sim.pty",
+    )
     ready = threading.Event()
     holder: dict[str, Service | ArmHandlers] = {}
 
