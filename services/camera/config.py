@@ -34,7 +34,8 @@ class CameraConfig(ServiceConfig):
     )
     replay_dir: str | None = Field(default=None, description="Folder of images for `replay`.")
     scene: str | None = Field(
-        default=None, description="Scene YAML for `sim`; None = services/sim/scenes/default.yaml."
+        default=None,
+        description="Scene YAML for `sim`; None = the packaged colonypick/sim/scenes/default.yaml.",
     )
     intrinsics_file: str | None = Field(
         default=None,
