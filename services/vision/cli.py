@@ -13,6 +13,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from colonypick.services.vision.config import (
+    BACKENDS,
+    RECIPE_CROP_PX,
+    RECIPE_INPUT_SIZE,
+    RENDER_SIZE,
+)
+
 logger = logging.getLogger(__name__)
 
 
@@ -32,7 +39,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def _headroom(text: str) -> float:
     """Parse a headroom: a number >= 1 (how far a large frame is spared shrinking)."""
-    from colonypick.services.vision.inference import check_headroom
+    from colonypick.services.vision.preprocess import check_headroom
 
     try:
         return check_headroom(float(text))
@@ -42,7 +49,7 @@ def _headroom(text: str) -> float:
 
 def _post_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None, help="checkpoint .pt (default: shipped weights)")
-    p.add_argument("--backend", choices=["auto", "int8", "onnx", "torch"], default="auto")
+    p.add_argument("--backend", choices=list(BACKENDS), default="auto")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for the network")
     p.add_argument("--headroom", type=_headroom, default=None,
                    help="a frame larger than the model's input is shrunk only to fit this "
@@ -223,8 +230,9 @@ def cmd_segment(args: argparse.Namespace) -> int:
 def cmd_quantize(args: argparse.Namespace) -> int:
     """Write the int8 copy of a checkpoint (ONNX Runtime, static QDQ) beside it or to --out."""
     from colonypick.services.vision.data import list_images
-    from colonypick.services.vision.inference import DEFAULT_WEIGHTS, read_rgb
+    from colonypick.services.vision.preprocess import read_rgb
     from colonypick.services.vision.quantize import quantize
+    from colonypick.services.vision.runtime import DEFAULT_WEIGHTS
 
     extra = [read_rgb(f) for d in args.images or [] for f in list_images(Path(d))]
     res = quantize(Path(args.weights) if args.weights else DEFAULT_WEIGHTS,
@@ -269,7 +277,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--n", type=int, default=100, help="number of images")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", type=_size, default=(640, 480), help="WxH (default 640x480)")
+    p.add_argument("--size", type=_size, default=RENDER_SIZE,
+                   help="WxH (default {}x{})".format(*RENDER_SIZE))
     p.add_argument("--workers", type=int, default=1, help="render processes")
     p.set_defaults(func=cmd_synth)
 
@@ -312,8 +321,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--hard-repeat", type=int, default=2)
     p.add_argument("--loader-workers", type=int, default=0,
                    help="processes preparing augmented batches (0 = in the training process)")
-    p.add_argument("--input-size", type=_size, default=(480, 360), help="model input WxH")
-    p.add_argument("--crop", type=int, default=160, help="training crop side [px]; 0 = whole")
+    p.add_argument("--input-size", type=_size, default=RECIPE_INPUT_SIZE, help="model input WxH")
+    p.add_argument("--crop", type=int, default=RECIPE_CROP_PX,
+                   help="training crop side [px]; 0 = whole")
     p.add_argument("--base", type=int, default=16, help="U-Net channels at the top level")
     p.add_argument("--depth", type=int, default=4, help="U-Net poolings")
     p.add_argument("--s2d", type=int, default=2, help="space-to-depth factor: the U-Net runs at "

@@ -324,7 +324,7 @@ def ink(img: np.ndarray, mask: np.ndarray, rng: np.random.Generator, words: int 
 def fit_pair(img: np.ndarray, mask: np.ndarray, max_wh: tuple[int, int]
              ) -> tuple[np.ndarray, np.ndarray]:
     """Scale a pair to fit inside `max_wh` keeping the aspect ratio (the inference rule)."""
-    from colonypick.services.vision.inference import fit_size
+    from colonypick.services.vision.preprocess import fit_size
 
     h, w = mask.shape
     nw, nh, s = fit_size(w, h, max_wh)

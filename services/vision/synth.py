@@ -21,6 +21,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from colonypick.services.vision.config import RENDER_SIZE
+
 logger = logging.getLogger(__name__)
 
 
@@ -52,7 +54,7 @@ def generate(
     out_dir: Path,
     n: int,
     seed: int,
-    size: tuple[int, int] = (640, 480),
+    size: tuple[int, int] = RENDER_SIZE,
     workers: int = 1,
     progress: Callable[[int], None] | None = None,
 ) -> None:

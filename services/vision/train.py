@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from colonypick.services.vision.config import RECIPE_CROP_PX, RECIPE_INPUT_SIZE
 from colonypick.services.vision.data import Pair, SegDataset, describe, split
 
 logger = logging.getLogger(__name__)
@@ -56,11 +57,11 @@ class TrainConfig:
     # `hard_repeat` times in all, each time with other augmentations
     hard: float = 0.0
     hard_repeat: int = 2
-    # the architecture of the shipped weights: 2x2 space-to-depth, 16 channels at the top,
-    # capped at 64 below; 480x360 input, as their stages 1-4 were trained (stages 5 and 6 ran
-    # with --input-size 640x480, which the checkpoint records and inference follows)
-    input_size: tuple[int, int] = (480, 360)
-    crop: tuple[int, int] | None = (160, 160)
+    # the recipe's input size and crops (see config.RECIPE_INPUT_SIZE) and the architecture of
+    # the shipped weights: 2x2 space-to-depth, 16 channels at the top, capped at 64 below; the
+    # checkpoint records its input size, and inference follows it
+    input_size: tuple[int, int] = RECIPE_INPUT_SIZE
+    crop: tuple[int, int] | None = (RECIPE_CROP_PX, RECIPE_CROP_PX)
     base: int = 16
     depth: int = 4
     s2d: int = 2  # space-to-depth factor of the U-Net (see UNetConfig)

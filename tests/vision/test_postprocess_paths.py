@@ -14,20 +14,15 @@ import cv2
 import numpy as np
 import pytest
 
-from colonypick.services.vision.postprocess import (
-    PostConfig,
-    _assign,
-    _colonies,
+from colonypick.services.vision.dish import find_dish
+from colonypick.services.vision.measure import (
     _contact_depth_full,
-    _contact_free_depth,
-    _cores,
-    _deep_lines,
-    _label_perimeters,
-    _split_touching,
     circularity,
-    find_dish,
-    postprocess,
+    contact_free_depth,
+    label_perimeters,
 )
+from colonypick.services.vision.postprocess import PostConfig, _colonies, postprocess
+from colonypick.services.vision.split import _assign, _cores, _deep_lines, split_touching
 from tests.vision.drawn import draw_plate
 
 
@@ -53,7 +48,7 @@ def _clutter(seed: int, shape: tuple[int, int] = (240, 320)) -> np.ndarray:
 
 
 def _split_blob_by_blob(mask: np.ndarray, r: float, min_area: float, ridge: float) -> np.ndarray:
-    """The definition of :func:`_split_touching`: every blob through `_cores` and `_assign`."""
+    """The definition of :func:`split_touching`: every blob through `_cores` and `_assign`."""
     n, cc, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
     labels = np.zeros(mask.shape, np.int32)
@@ -78,7 +73,7 @@ def _split_blob_by_blob(mask: np.ndarray, r: float, min_area: float, ridge: floa
 @pytest.mark.parametrize("radius", [1.0, 1.5, 2.0])
 def test_split_should_label_as_the_blob_by_blob_definition(seed: int, radius: float) -> None:
     mask = _clutter(seed)
-    blobs = _split_touching(mask, radius, 4.0, 0.85)
+    blobs = split_touching(mask, radius, 4.0, 0.85)
     want = _split_blob_by_blob(mask, radius, 4.0, 0.85)
     assert want.max() > 40 and len(blobs.split) >= 3  # the mask holds groups to split
     np.testing.assert_array_equal(blobs.labels, want)
@@ -93,7 +88,7 @@ def test_a_core_just_over_the_floor_should_still_split_its_blob() -> None:
     yy, xx = np.mgrid[:40, :60]
     m[abs(yy - 18) + abs(xx - 45) <= 5] = 1
     m[18, 32:40] = 1
-    blobs = _split_touching(m, 1.0, 4.0, 0.85)
+    blobs = split_touching(m, 1.0, 4.0, 0.85)
     np.testing.assert_array_equal(blobs.labels, _split_blob_by_blob(m, 1.0, 4.0, 0.85))
     cols = postprocess(m.astype(np.float32), np.full((40, 60, 3), 128, np.uint8), PostConfig())
     assert sorted(c.area_px for c in cols.colonies) == [62.0, 736.0]
@@ -127,10 +122,10 @@ def test_ridge_lines_should_sample_as_linspace_does_pair_by_pair() -> None:
 @pytest.mark.parametrize("seed", range(6))
 def test_depth_should_match_the_whole_frame_measure(seed: int) -> None:
     mask = _clutter(seed)
-    blobs = _split_touching(mask, 1.0, 4.0, 0.85)
+    blobs = split_touching(mask, 1.0, 4.0, 0.85)
     labels = blobs.labels.copy()
     labels[labels % 7 == 3] = 0  # pieces dropped after the split (under a floor)
-    np.testing.assert_array_equal(_contact_free_depth(labels, blobs), _contact_depth_full(labels))
+    np.testing.assert_array_equal(contact_free_depth(labels, blobs), _contact_depth_full(labels))
 
 
 def _circularity_by_arclength(blob: np.ndarray) -> float:
@@ -149,12 +144,12 @@ def _circularity_by_arclength(blob: np.ndarray) -> float:
 @pytest.mark.parametrize("seed", range(6))
 def test_perimeters_should_match_the_circularity_of_each_blob(seed: int) -> None:
     mask = _clutter(seed)
-    blobs = _split_touching(mask, 1.0, 4.0, 0.85)
+    blobs = split_touching(mask, 1.0, 4.0, 0.85)
     labels = blobs.labels
     present = np.unique(labels[labels > 0])
     boxes = [cv2.boundingRect((labels == i).astype(np.uint8)) for i in present]
     x0, y0, bw, bh = (np.array(v) for v in zip(*boxes, strict=True))
-    perim = _label_perimeters(labels, blobs, present, x0, y0, x0 + bw, y0 + bh)
+    perim = label_perimeters(labels, blobs, present, x0, y0, x0 + bw, y0 + bh)
     for k, i in enumerate(present):
         blob = (labels[y0[k]:y0[k] + bh[k], x0[k]:x0[k] + bw[k]] == i).astype(np.uint8)
         area = float(blob.sum())
@@ -236,7 +231,7 @@ def test_the_mask_window_should_measure_as_the_whole_frame() -> None:
 
 
 def test_images_without_three_channels_should_be_refused() -> None:
-    from colonypick.services.vision.inference import to_model_input
+    from colonypick.services.vision.preprocess import to_model_input
 
     for bad in (np.zeros((50, 60), np.uint8), np.zeros((50, 60, 1), np.uint8),
                 np.zeros((50, 60, 4), np.uint8)):

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from colonypick.services.vision.inference import DEFAULT_WEIGHTS, Segmenter
-from colonypick.services.vision.quantize import file_sha256, int8_path, int8_source, quantize
+from colonypick.services.vision.quantize import quantize
+from colonypick.services.vision.runtime import file_sha256, int8_path, int8_source
 from colonypick.services.vision.train import mask_scores
 from colonypick.sim.synthetic import render_sample
 from tests.conftest import run_cli

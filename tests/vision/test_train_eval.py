@@ -18,14 +18,10 @@ from colonypick.services.vision.evaluate import (
     match_instances,
     read_counts,
 )
-from colonypick.services.vision.inference import (
-    DEFAULT_WEIGHTS,
-    Segmenter,
-    decode_image,
-    fit_size,
-    to_model_input,
-)
-from colonypick.services.vision.postprocess import ColonyProps, PostConfig
+from colonypick.services.vision.inference import DEFAULT_WEIGHTS, Segmenter
+from colonypick.services.vision.measure import ColonyProps
+from colonypick.services.vision.postprocess import PostConfig
+from colonypick.services.vision.preprocess import decode_image, fit_size, to_model_input
 from colonypick.services.vision.train import mask_scores
 from tests.conftest import run_cli
 
@@ -96,13 +92,13 @@ def test_segmenter_runs_the_network_at_the_size_its_headroom_gives(tiny_ckpt: Pa
     shapes = []
     for headroom in (1.0, 2.0):
         seg = Segmenter(tiny_ckpt, backend="onnx", threads=1, headroom=headroom)
-        run = seg._ort.run
+        run = seg.runtime.session.run
 
         def spy(out: object, feeds: dict[str, np.ndarray], run: object = run) -> object:
             shapes.append(feeds["image"].shape[2:])
             return run(out, feeds)  # type: ignore[operator]
 
-        seg._ort.run = spy
+        seg.runtime.session.run = spy
         assert seg.probability(img).shape == (480, 640)
     # the tiny model's input is 160x120: 640x480 is shrunk to it, or only to 320x240
     assert shapes == [(120, 160), (240, 320)]
