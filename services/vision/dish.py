@@ -39,10 +39,8 @@ def find_dish(image_rgb: np.ndarray, prob: np.ndarray | None = None,
     the rim may be out of the frame, and the best circle left is some ring across the agar:
     better no dish than half the colonies). Nor is one holding less than `min_near_held` of the
     blobs within `near` radii of its centre: colonies just past a ring show that the agar goes
-    on there, while clutter far out on the bench does not count against the rim. On the held-out
-    renders (seed 2) the second test lifted IoU 0.7205 -> 0.7271 (seed 13: 0.7290 -> 0.7315),
-    and of the 34 real `Original_img` plates it changed one, a close-up (24.Rhodobacter) whose
-    inner ring had cut off 52 of its 218 colonies.
+    on there, while clutter far out on the bench does not count against the rim (what that test
+    gained: weights/MODEL_CARD.md).
 
     Candidates are Hough circles on a blurred copy scaled to 128 px on the long side (the blur
     removes colony edges, the rim stays). A candidate needs at least 40 % of its circumference
