@@ -13,8 +13,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from colonypick.services.vision.config import (
+from colonypick.services.vision.defaults import (
     BACKENDS,
+    INPUT_HEADROOM,
     RECIPE_CROP_PX,
     RECIPE_INPUT_SIZE,
     RENDER_SIZE,
@@ -79,9 +80,6 @@ def _post_config(args: argparse.Namespace) -> Any:
 
 
 def _segmenter(args: argparse.Namespace) -> Any:
-    from colonypick.services.vision.config import (
-        INPUT_HEADROOM,  # not at parser build: --help stays light
-    )
     from colonypick.services.vision.inference import Segmenter
 
     return Segmenter(Path(args.weights) if args.weights else None, backend=args.backend,

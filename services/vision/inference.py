@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from colonypick.services.vision.config import INPUT_HEADROOM
+from colonypick.services.vision.defaults import INPUT_HEADROOM
 from colonypick.services.vision.dish import DishRegion, find_dish
 from colonypick.services.vision.postprocess import PostConfig, PostResult, postprocess
 from colonypick.services.vision.preprocess import (

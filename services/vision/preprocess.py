@@ -4,7 +4,7 @@ How images are scaled: an image smaller than the model's input size (the `input_
 checkpoint records; 640x480 for the shipped weights) is enlarged to fit inside it, aspect ratio
 kept (a 100x100 tile becomes 480x480, the scale the real tiles were trained at); a larger one
 is shrunk only as far as it must to fit inside `headroom` times that size (see
-:data:`~colonypick.services.vision.config.INPUT_HEADROOM`), and never enlarged by it, so the
+:data:`~colonypick.services.vision.defaults.INPUT_HEADROOM`), and never enlarged by it, so the
 smallest colonies keep their pixels. Area interpolation down, bilinear up; padded by edge
 replication to a multiple of the model's `pad_multiple`.
 """

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from colonypick.services.vision.config import INPUT_HEADROOM, RENDER_SIZE
+from colonypick.services.vision.defaults import INPUT_HEADROOM, RENDER_SIZE
 from colonypick.services.vision.model import load_checkpoint
 from colonypick.services.vision.preprocess import to_model_input
 from colonypick.services.vision.runtime import (

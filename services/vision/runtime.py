@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from colonypick.services.vision.config import DEFAULT_INPUT_SIZE
+from colonypick.services.vision.defaults import DEFAULT_INPUT_SIZE
 from colonypick.services.vision.model import UNet, load_checkpoint
 
 logger = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ class Runtime:
 
     def __init__(self, weights: Path | None = None, backend: str = "auto", threads: int = 2,
                  device: str = "cpu") -> None:
-        """Load `weights` (default: the shipped ones) for `backend` (see config.BACKENDS).
+        """Load `weights` (default: the shipped ones) for `backend` (see defaults.BACKENDS).
 
         "auto" on the CPU takes the first of int8 (when a copy made from these weights is
         there), onnx (when `onnx` and `onnxruntime` are importable), torch; CUDA

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from colonypick.services.vision.config import RENDER_SIZE
+from colonypick.services.vision.defaults import RENDER_SIZE
 
 logger = logging.getLogger(__name__)
 

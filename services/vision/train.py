@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from colonypick.services.vision.config import RECIPE_CROP_PX, RECIPE_INPUT_SIZE
 from colonypick.services.vision.data import Pair, SegDataset, describe, split
+from colonypick.services.vision.defaults import RECIPE_CROP_PX, RECIPE_INPUT_SIZE
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ class TrainConfig:
     # `hard_repeat` times in all, each time with other augmentations
     hard: float = 0.0
     hard_repeat: int = 2
-    # the recipe's input size and crops (see config.RECIPE_INPUT_SIZE) and the architecture of
+    # the recipe's input size and crops (see defaults.RECIPE_INPUT_SIZE) and the architecture of
     # the shipped weights: 2x2 space-to-depth, 16 channels at the top, capped at 64 below; the
     # checkpoint records its input size, and inference follows it
     input_size: tuple[int, int] = RECIPE_INPUT_SIZE
