@@ -22,9 +22,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from colonypick.services.vision.colony import ColonyProps
 from colonypick.services.vision.data import list_images, read_yolo_boxes
 from colonypick.services.vision.inference import NoDishError, Segmenter
-from colonypick.services.vision.measure import ColonyProps
 from colonypick.services.vision.postprocess import PostConfig, overlay
 from colonypick.services.vision.preprocess import decode_image
 from colonypick.services.vision.train import mask_scores

@@ -1,4 +1,4 @@
-"""Measurements of colony instances: depth to the colony's edge, perimeter and circularity.
+"""Measurements of colony instances: area, centroid, box, colour, score, depth, circularity.
 
 Pixels of the original image. Pure numpy/OpenCV.
 """
@@ -6,30 +6,13 @@ Pixels of the original image. Pure numpy/OpenCV.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from colonypick.services.vision.colony import ColonyProps
+from colonypick.services.vision.picks import pick_points, pixel_order
 from colonypick.services.vision.split import Blobs
-
-
-@dataclass
-class ColonyProps:
-    """Measurements of one colony instance (pixels of the original image)."""
-
-    id: int
-    centroid: tuple[float, float]
-    pick: tuple[float, float]
-    area_px: float
-    bbox: tuple[int, int, int, int]
-    circularity: float
-    mean_rgb: tuple[float, float, float]
-    score: float
-    inscribed_radius_px: float
-    nearest_neighbour_px: float | None = None
-    pickable: bool = True
-    reject_reason: str | None = None
 
 
 def contact_free_depth(labels: np.ndarray, blobs: Blobs) -> np.ndarray:
@@ -141,3 +124,81 @@ def label_perimeters(labels: np.ndarray, blobs: Blobs, present: np.ndarray, x0: 
     origin = np.stack([x0, y0], 1)[own] if len(own) else np.zeros((0, 2))
     per = perimeters(contours, origin)
     return np.bincount(own, weights=per, minlength=len(present))
+
+
+def measure_colonies(blobs: Blobs, prob: np.ndarray, image_rgb: np.ndarray,
+                     origin: tuple[int, int], min_detect_area_px: float, min_score: float,
+                     strategy: str) -> tuple[np.ndarray, list[ColonyProps]]:
+    """Labels (H, W) int32 and the measured colonies of the split `blobs` of a window.
+
+    Pieces smaller than `min_detect_area_px`, or whose mean probability in `prob` is under
+    `min_score`, are dropped and the rest renumbered. Each colony gets its area, centroid, box,
+    circularity, mean colour, score and its pick point by `strategy` (see
+    :func:`~colonypick.services.vision.picks.pixel_order`). The arrays are a window of the
+    frame whose corner is `origin` (u, v): positions are in the frame's pixels, the labels in
+    the window.
+    """
+    labels = blobs.labels
+    n = int(labels.max())
+    if n == 0:
+        return labels, []
+    blobs.cut = blobs.cut[:n + 1]  # a last core that won no pixel left no label
+    h, w = labels.shape
+    ou, ov = origin
+    # statistics over the foreground pixels only (a few % of the frame)
+    fg = np.flatnonzero(labels.ravel())
+    lab = labels.ravel()[fg]
+    area = np.bincount(lab, minlength=n + 1).astype(np.float64)
+    keep = area >= min_detect_area_px
+    if min_score > 0:  # blobs the model is unsure of as a whole are not colonies
+        mean_p = np.bincount(lab, weights=prob.ravel()[fg], minlength=n + 1) / np.maximum(
+            area, 1.0)
+        keep &= mean_p >= min_score
+    keep[0] = False
+    if not keep[1:].all():  # split pieces under the floors: drop, renumber
+        remap = np.zeros(n + 1, np.int32)
+        remap[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
+        labels = remap[labels]
+        n = int(keep.sum())
+        if n == 0:
+            return labels, []
+        lab = remap[lab]
+        fg, lab = fg[lab > 0], lab[lab > 0]
+        blobs.cut = np.r_[False, blobs.cut[keep]]
+        area = np.bincount(lab, minlength=n + 1).astype(np.float64)
+    ys, xs = np.divmod(fg, w)
+    us, vs = xs + ou, ys + ov  # in the frame
+    safe = np.maximum(area, 1.0)
+    cx = np.bincount(lab, weights=us, minlength=n + 1) / safe
+    cy = np.bincount(lab, weights=vs, minlength=n + 1) / safe
+    px_rgb = image_rgb.reshape(-1, 3)[fg].astype(np.float64)
+    rgb = [np.bincount(lab, weights=px_rgb[:, j], minlength=n + 1) / safe for j in range(3)]
+    score = np.bincount(lab, weights=prob.ravel()[fg], minlength=n + 1) / safe
+    depth_map = contact_free_depth(labels, blobs)
+    order = pixel_order(strategy, lab, depth_map.ravel()[fg])
+    starts = np.r_[0, np.flatnonzero(np.diff(lab[order])) + 1]
+    present = lab[order[starts]]  # labels with pixels, ascending
+    x0 = np.minimum.reduceat(xs[order], starts)
+    x1 = np.maximum.reduceat(xs[order], starts) + 1
+    y0 = np.minimum.reduceat(ys[order], starts)
+    y1 = np.maximum.reduceat(ys[order], starts) + 1
+    picks = pick_points(strategy, order, starts, us, vs, cx[present], cy[present])
+    perim = label_perimeters(labels, blobs, present, x0, y0, x1, y1)
+    colonies: list[ColonyProps] = []
+    for k, i in enumerate(present.tolist()):
+        px, py = float(picks[k, 0]), float(picks[k, 1])
+        iy = min(max(round(py) - ov, 0), h - 1)
+        ix = min(max(round(px) - ou, 0), w - 1)
+        depth = float(depth_map[iy, ix]) if labels[iy, ix] == i else 0.0
+        colonies.append(ColonyProps(
+            id=int(i),
+            centroid=(float(cx[i]), float(cy[i])),
+            pick=(px, py),
+            area_px=float(area[i]),
+            bbox=(int(x0[k]) + ou, int(y0[k]) + ov, int(x1[k] - x0[k]), int(y1[k] - y0[k])),
+            circularity=circularity_of(float(area[i]), float(perim[k])),
+            mean_rgb=(float(rgb[0][i]), float(rgb[1][i]), float(rgb[2][i])),
+            score=float(score[i]),
+            inscribed_radius_px=depth,
+        ))
+    return labels, colonies

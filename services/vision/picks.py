@@ -10,8 +10,8 @@ import math
 import cv2
 import numpy as np
 
+from colonypick.services.vision.colony import ColonyProps
 from colonypick.services.vision.dish import DishRegion
-from colonypick.services.vision.measure import ColonyProps
 
 #: How a colony's pick point is chosen: "inscribed", the pixel deepest inside the colony
 #: (farthest from its edge and from any colony it touches), so the tip lands in the colony even

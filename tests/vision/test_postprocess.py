@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
+from colonypick.services.vision.colony import ColonyProps
 from colonypick.services.vision.dish import DishRegion, find_dish
-from colonypick.services.vision.measure import ColonyProps, circularity
+from colonypick.services.vision.measure import circularity
 from colonypick.services.vision.postprocess import PostConfig, overlay, postprocess
 from tests.vision.drawn import draw_plate
 

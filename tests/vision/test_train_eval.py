@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from colonypick.services.vision.colony import ColonyProps
 from colonypick.services.vision.evaluate import (
     KEYS,
     evaluate,
@@ -19,7 +20,6 @@ from colonypick.services.vision.evaluate import (
     read_counts,
 )
 from colonypick.services.vision.inference import DEFAULT_WEIGHTS, Segmenter
-from colonypick.services.vision.measure import ColonyProps
 from colonypick.services.vision.postprocess import PostConfig
 from colonypick.services.vision.preprocess import decode_image, fit_size, to_model_input
 from colonypick.services.vision.train import mask_scores
