@@ -5,7 +5,8 @@ checkpoint records; 640x480 for the shipped weights) is enlarged to fit inside i
 kept (a 100x100 tile becomes 480x480, the scale the real tiles were trained at); a larger one
 is shrunk only as far as it must to fit inside `headroom` times that size (see
 :data:`~colonypick.services.vision.defaults.INPUT_HEADROOM`), and never enlarged by it, so the
-smallest colonies keep their pixels. Area interpolation down, bilinear up; padded by edge
+smallest colonies keep their pixels: through the shipped weights a 1280x960 frame runs whole, a
+1920x1080 one at 1280x720. Area interpolation down, bilinear up; padded by edge
 replication to a multiple of the model's `pad_multiple`.
 """
 

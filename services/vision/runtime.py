@@ -131,7 +131,7 @@ class Runtime:
 
         "auto" on the CPU takes the first of int8 (when a copy made from these weights is
         there), onnx (when `onnx` and `onnxruntime` are importable), torch; CUDA
-        (device="cuda") always uses torch, as ONNX Runtime here is the CPU build.
+        (device="cuda") always uses torch, as the ONNX sessions here run on the CPU provider.
         """
         import torch
 
