@@ -22,12 +22,13 @@ apt:
 		$(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$missing; \
 	fi
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	@$(MAKE) --no-print-directory apt
 	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	# torch is pinned to the CPU build that pyproject.toml names; -e keeps the checkout live.
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	# constraints.txt pins torch to the CPU build (pyproject.toml names a range); -e keeps the
+	# checkout live.
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev]'
 	@touch $(STAMP)
 
 demo: setup
