@@ -1,7 +1,8 @@
 # colonypick on one machine with Docker Compose v2: one image, one service per container.
 #
-#   docker compose --profile hardware up      # the real arm (/dev/ttyACM0) and camera (/dev/video0)
 #   docker compose --profile sim up           # the firmware in simavr and the rendered camera
+#   docker compose --profile hardware up      # the real arm (/dev/ttyACM0) and camera (/dev/video0)
+#   docker compose -f compose.yaml -f compose.gpu.yaml --profile hardware up   # vision on a GPU
 #   docker compose run --rm orchestrator colonypick run --connect tcp/router:7447
 #
 # Every service is a Zenoh client of the router (multicast scouting off, shared memory off: the
@@ -76,14 +77,8 @@ services:
 
   vision:
     <<: *service
+    # on the CPU here; compose.gpu.yaml gives it an NVIDIA GPU on a box with the container toolkit
     command: ["colonypick", "serve", "vision", "--connect", "tcp/router:7447"]
-    deploy:
-      resources:
-        reservations:
-          devices:
-            - driver: nvidia
-              count: 1
-              capabilities: [gpu]
 
   ik:
     <<: *service

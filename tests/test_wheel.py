@@ -8,6 +8,7 @@ job (.ci/wheel-demo); this test installs nothing.
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -168,3 +169,16 @@ def test_the_command_and_a_torch_range_that_takes_jetpacks_build(wheel: Path) ->
 def test_constraints_pin_the_torch_that_ci_installs() -> None:
     pins = [ln.split("#")[0].strip() for ln in (ROOT / "constraints.txt").read_text().splitlines()]
     assert "torch==2.13.0" in pins
+
+
+def test_the_image_builds_the_same_wheel_with_the_same_torch_pin() -> None:
+    # no Docker engine here: read the Dockerfile for what its build needs from the checkout
+    text = (ROOT / "Dockerfile").read_text()
+    copied = {ln.split()[1] for ln in text.splitlines() if ln.startswith("COPY ")}
+    assert set(MAPPING) <= copied, f"the image's wheel would lack {set(MAPPING) - copied}"
+    assert {"pyproject.toml", "constraints.txt"} <= copied
+    assert "pip wheel" in text
+    assert re.search(r"pip install [^\n]*\\\n\s*-c /tmp/constraints\.txt [^\n]*colonypick-\*\.whl",
+                     text), "the image installs the wheel without the torch constraint"
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert not set(MAPPING) & {p.rstrip("/") for p in ignored}
