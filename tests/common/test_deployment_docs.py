@@ -117,3 +117,22 @@ def test_a_client_without_a_certificate_of_the_ca_does_not_get_in(
     (other / "orchestrator.json5").write_text(cfg.replace(f"{other}/ca.pem", f"{d}/ca.pem"))
     with pytest.raises(BusError):
         open_session(BusConfig(connect=[endpoint], zenoh_config=str(other / "orchestrator.json5")))
+
+
+def test_the_install_table_names_real_extras_and_the_torch_constraint() -> None:
+    from importlib.metadata import metadata
+
+    extras = set(metadata("colonypick").get_all("Provides-Extra") or [])
+    assert {"ik", "vision", "all"} <= extras
+    rows = [ln for ln in DOCS.read_text().splitlines()
+            if ln.startswith("|") and "pip install" in ln]
+    assert len(rows) == 4, rows  # base, the Jetson, the GPU box, all
+    for row in rows:
+        _role, named, size, command = (c.strip() for c in row.strip("|").split("|"))
+        assert int(size) > 0, row
+        asked = re.findall(r"\[([a-z,]+)\]", command)
+        assert [set(a.split(",")) for a in asked] == (
+            [set(named.strip("`").split(","))] if asked else []), row
+        assert all(set(a.split(",")) <= extras for a in asked), row
+        assert command.rstrip("`").endswith("-c constraints.txt"), row
+    assert (ROOT / "constraints.txt").is_file()
