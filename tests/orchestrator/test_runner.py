@@ -290,11 +290,11 @@ def test_the_syringe_volume_follows_the_newest_of_reply_and_arm_state(harness) -
     h.wait_state("DONE")
     with world.lock:
         after_run = world.held_ul
-    assert h.orch._held_ul() == pytest.approx(after_run)
+    assert h.orch.station.held_ul() == pytest.approx(after_run)
     with world.lock:
         world.held_ul = after_run + 123.0  # e.g. `colonypick query arm/syringe` by hand
     # the next arm/state reports carry it
-    assert wait_for(lambda: h.orch._held_ul() == pytest.approx(after_run + 123.0), timeout=5)
+    assert wait_for(lambda: h.orch.station.held_ul() == pytest.approx(after_run + 123.0), timeout=5)
 
 
 def test_an_aspirate_that_never_reached_the_syringe_is_redone_after_a_crash(harness) -> None:

@@ -1,0 +1,543 @@
+"""The pick sequence of one run, as a state machine on its own thread.
+
+IDLE -> HOVER -> CAPTURE -> SEGMENT -> PLAN -> for each target (APPROACH -> SAMPLE -> RETRACT ->
+DISPENSE) -> DONE, with PAUSED and FAULT from anywhere:
+
+- HOVER: the arm takes the camera above the plate centre;
+- CAPTURE: one frame, saved beside the run, decoded (captured again if it does not decode);
+- SEGMENT: vision finds the colonies and their pick points [px];
+- PLAN: each pick point is back-projected onto the agar [m, base] and the planner orders them;
+- per colony: APPROACH above it and down into it, SAMPLE (aspirate), RETRACT, DISPENSE into the
+  next destination slot.
+
+Every step is written to the journal before and after its motion, so a restarted orchestrator
+resumes where the last one stopped (see `journal.py`). The calls to the other services, and what
+their failures become, are `station.py`'s; here a failed colony is recorded and the run goes on,
+a device fault or `RunFault` waits in FAULT for the operator's resume (which homes the arm) or
+abort, and an operator's pause waits in PAUSED between steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from colonypick.schemas.camera import CameraIntrinsics, FrameHeader
+from colonypick.schemas.orchestrator import Event, RunRequest, State
+from colonypick.schemas.vision import SegmentReply
+from colonypick.services.common.geometry import GeometryError, HandEyeCorrection, PinholeCamera
+from colonypick.services.orchestrator.config import DestinationConfig, OrchestratorConfig
+from colonypick.services.orchestrator.events import Emitter
+from colonypick.services.orchestrator.journal import (
+    DetectionRecord,
+    Journal,
+    JournalError,
+    PickRecord,
+)
+from colonypick.services.orchestrator.planner import Candidate, plan_picks
+from colonypick.services.orchestrator.station import (
+    ColonyFailed,
+    DeviceFault,
+    Frame,
+    Retake,
+    RunFault,
+    StationClient,
+    arm_joints,
+)
+
+logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+END_MESSAGE = "nothing found: all samples collected"
+
+
+class RunAborted(Exception):
+    """The operator aborted the run."""
+
+
+class Closing(Exception):
+    """The orchestrator is shutting down; the run stays unfinished."""
+
+
+class PickMachine:
+    """The state machine of one station: one run at a time, on its own thread.
+
+    Args:
+        session: an open Zenoh session (for its `StationClient`).
+        cfg: the orchestrator config.
+        journal: the station's journal.
+        publish: called with every lifecycle event.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        cfg: OrchestratorConfig,
+        journal: Journal,
+        publish: Callable[[Event], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.journal = journal
+        self._lock = threading.RLock()
+        self._state: State = "IDLE"
+        self._resume_state: State = "IDLE"
+        self._run_id: str | None = None
+        self._colony: int | None = None
+        self._reason: str | None = None
+        self._thread: threading.Thread | None = None
+        self._pause = threading.Event()
+        self._abort = threading.Event()
+        self._resume_fault = threading.Event()
+        self._closing = threading.Event()
+        self.events = Emitter(publish, self._context)
+        self.emit = self.events.emit
+        self.station = StationClient(session, cfg, self, self.emit)
+
+    # where it is ----------------------------------------------------------------------------------
+
+    def _context(self) -> tuple[str | None, State]:
+        with self._lock:
+            return self._run_id, self._state
+
+    @property
+    def lock(self) -> threading.RLock:
+        """The lock of the state; held by whoever checks `busy()` before `launch`."""
+        return self._lock
+
+    def snapshot(self) -> tuple[str | None, State, int | None, str | None]:
+        """The run id, state, current colony and reason, read together."""
+        with self._lock:
+            return self._run_id, self._state, self._colony, self._reason
+
+    def _set_state(self, state: State, reason: str | None = None) -> None:
+        with self._lock:
+            self._state = state
+            if state not in ("PAUSED", "FAULT"):
+                self._resume_state = state
+            self._reason = reason
+
+    def busy(self) -> bool:
+        """Whether a run thread is working."""
+        return self._thread is not None and self._thread.is_alive()
+
+    # what the operator asks -----------------------------------------------------------------------
+
+    def launch(self, run_id: str) -> None:
+        """Start (or resume, from the journal) run `run_id` on a new thread."""
+        self._pause.clear()
+        self._abort.clear()
+        self._resume_fault.clear()
+        with self._lock:
+            self._run_id = run_id
+            self._colony = None
+        self._set_state("IDLE")
+        self._thread = threading.Thread(
+            target=self._run, args=(run_id,), name=f"run:{run_id}", daemon=True
+        )
+        self._thread.start()
+
+    def pause(self) -> None:
+        """Pause at the next step."""
+        self._pause.set()
+
+    def resume(self) -> None:
+        """Leave an operator's pause or a FAULT."""
+        self._pause.clear()
+        self._resume_fault.set()
+        self.station.wake()
+
+    def abort(self) -> None:
+        """Abort the run at the next step or wait."""
+        self._abort.set()
+        self.station.wake()
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stop the run thread (the run stays unfinished in the journal) and undeclare."""
+        self._closing.set()
+        self.station.wake()
+        if self._thread is not None:
+            self._thread.join(timeout=timeout_s)
+        self.station.close()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Wait for the run thread to end; True if it did."""
+        if self._thread is None:
+            return True
+        self._thread.join(timeout=timeout_s)
+        return not self._thread.is_alive()
+
+    # the run --------------------------------------------------------------------------------------
+
+    def _run(self, run_id: str) -> None:
+        try:
+            self.journal.set_run_state(run_id, "running")
+            self.emit("run.start.started")
+            while True:
+                try:
+                    if not self.journal.is_planned(run_id):
+                        self._prepare(run_id)
+                    self._pick_all(run_id)
+                    break
+                except RunFault as exc:
+                    self._fault_wait(run_id, str(exc), None)
+                except DeviceFault as exc:
+                    self._fault_wait(run_id, f"device_fault: {exc}", None)
+            with self._lock:
+                self._colony = None
+            self.journal.set_run_state(run_id, "done", END_MESSAGE)
+            self._set_state("DONE", END_MESSAGE)
+            counts = self.journal.counts(run_id)
+            self.emit("run.start.completed", message=END_MESSAGE, counts=counts)
+        except RunAborted:
+            for p in self.journal.picks(run_id):
+                if p.outcome is None:
+                    self.journal.finish_pick(run_id, p.colony_id, "skipped", "aborted")
+            self.journal.set_run_state(run_id, "aborted", "aborted by the operator")
+            self._set_state("IDLE", "aborted by the operator")
+            self.emit("run.abort.completed")
+        except Closing:
+            logger.info("run %s left unfinished for the next start", run_id)
+        except Exception as exc:
+            logger.exception("run %s failed", run_id)
+            reason = f"internal: {type(exc).__name__}: {exc}"
+            self.journal.set_run_state(run_id, "fault", reason)
+            self._set_state("FAULT", reason)
+            self.emit("run.start.failed", error=reason)
+
+    def _phase(self, run_id: str, state: State, step: Callable[..., T], *args: Any) -> T:
+        """`step(*args)` in `state`; its time goes to the journal (also when it asks a retake)."""
+        t0 = time.perf_counter()
+        self._set_state(state)
+        try:
+            out = step(*args)
+        except Retake:
+            self.journal.add_run_phase_time(run_id, state.lower(), time.perf_counter() - t0)
+            raise
+        self.journal.add_run_phase_time(run_id, state.lower(), time.perf_counter() - t0)
+        return out
+
+    def _prepare(self, run_id: str) -> None:
+        """HOVER -> CAPTURE -> SEGMENT -> PLAN: the journal gets detections and the pick list."""
+        request = RunRequest.model_validate(self.journal.run(run_id).request)
+        attempt = 0
+        while True:
+            attempt += 1
+            try:
+                hover = self._phase(run_id, "HOVER", self._hover)
+                frame = self._phase(run_id, "CAPTURE", self._capture, run_id)
+                seg = self._phase(
+                    run_id, "SEGMENT", self.station.segment, frame.data, request.strategy
+                )
+            except Retake as exc:
+                if attempt >= self.cfg.capture_retries:
+                    self._fault_wait(run_id, exc.reason, None)
+                    attempt = 0
+                continue
+            break
+        joints = hover if frame.header.joints is None else frame.header.joints
+        self._phase(run_id, "PLAN", self._plan, run_id, request, joints, frame.header, seg)
+
+    def _hover(self) -> dict[str, float]:
+        self.need(["arm"])
+        joints = self.hover_joints()
+        self.emit("run.hover.started", joints=joints)
+        try:
+            reached = self.station.move(joints)
+        except ColonyFailed as exc:
+            raise RunFault(f"cannot reach the hover pose: {exc}") from exc
+        self.emit("run.hover.completed", reached=reached)
+        return reached
+
+    def hover_joints(self) -> dict[str, float]:
+        """Joints [rad] that put the camera above the plate centre, looking down.
+
+        The configured `hover_joints`, or else found with the syringe tip's IK: the camera sits
+        beside the syringe on the tool, so the tip target is shifted by the camera's offset (from
+        `ik/fk` of the camera link) until the camera is within 1 mm of the wanted point.
+        """
+        if self.cfg.hover_joints is not None:
+            return dict(self.cfg.hover_joints)
+        x, y = self.cfg.plate_center_m
+        want = np.array([x, y, self.cfg.agar_z_m + self.cfg.hover_height_m])
+        goal = want.copy()
+        joints: dict[str, float] = {}
+        for _ in range(6):
+            try:
+                joints = self.station.solve([tuple(goal)])[0].joints
+            except ColonyFailed as exc:
+                raise RunFault(f"no hover pose over the plate: {exc}") from exc
+            cam = self.station.fk(joints, self.cfg.camera_link)[:3, 3]
+            err = want - cam
+            if float(np.linalg.norm(err)) < 1e-3:
+                break
+            goal = goal + err
+        return joints
+
+    def _capture(self, run_id: str) -> Frame:
+        """A decoded frame, saved in the run's folder and journalled with its joints."""
+        frame = self.station.capture()
+        header = frame.header
+        ext = "png" if header.encoding == "image/png" else "jpg"
+        folder = Path(self.cfg.runs_dir) / run_id
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"capture.{ext}"
+        path.write_bytes(frame.data)
+        joints = header.joints or self.station.current_joints()
+        self.journal.set_capture(
+            run_id, str(path), joints, {"header": header.model_dump(mode="json")}
+        )
+        self.emit("camera.capture.completed", seq=header.seq, path=str(path))
+        return frame
+
+    def camera_model(self, header: FrameHeader) -> PinholeCamera:
+        """The pinhole model of a frame: its header's intrinsics, else the configured ones."""
+        if header.intrinsics is not None:
+            return PinholeCamera.from_intrinsics(header.intrinsics)
+        if self.cfg.intrinsics is not None:
+            return PinholeCamera.from_intrinsics(
+                CameraIntrinsics.model_validate(self.cfg.intrinsics)
+            )
+        raise RunFault("no camera intrinsics: calibrate the camera (colonypick camera calibrate)")
+
+    def _plan(
+        self,
+        run_id: str,
+        request: RunRequest,
+        hover_joints: dict[str, float],
+        header: FrameHeader,
+        seg: SegmentReply,
+    ) -> None:
+        cam = self.camera_model(header)
+        base_t_cam = self.station.fk(hover_joints, self.cfg.camera_link)
+        if self.cfg.hand_eye:
+            base_t_cam = HandEyeCorrection.from_dict(self.cfg.hand_eye).apply(base_t_cam)
+        run = self.journal.run(run_id)
+        info = dict(run.camera_info or {})
+        info["base_t_camera"] = base_t_cam.tolist()
+        info["intrinsics"] = cam.to_intrinsics().model_dump(mode="json")
+        self.journal.set_capture(run_id, run.image_path or "", hover_joints, info)
+        dets: list[DetectionRecord] = []
+        cands: list[Candidate] = []
+        for c in seg.colonies:
+            target: list[float] | None = None
+            reason = c.reject_reason
+            try:
+                p = cam.backproject_to_height([[c.pick.u, c.pick.v]], base_t_cam, self.cfg.agar_z_m)
+                target = [float(v) for v in p[0]]
+            except GeometryError as exc:
+                reason = reason or f"no point on the agar: {exc}"
+            pickable = c.pickable and target is not None
+            dets.append(
+                DetectionRecord(
+                    colony_id=c.id, pick_u=c.pick.u, pick_v=c.pick.v, pickable=pickable,
+                    centroid_u=c.centroid.u, centroid_v=c.centroid.v, area_px=c.area_px,
+                    bbox=[float(b) for b in c.bbox], score=c.score,
+                    reason=None if pickable else (reason or "not pickable"), target=target,
+                )
+            )  # fmt: skip
+            cands.append(
+                Candidate(c.id, tuple(target) if target else None, pickable, reason)  # type: ignore[arg-type]
+            )
+        self.journal.add_detections(run_id, dets)
+        dest = self._destination(request)
+        start = self.cfg.plate_center_m
+        plan = plan_picks(cands, start, dest.points(), request.max_colonies)
+        self.journal.plan(run_id, plan.order)
+        self.emit(
+            "run.plan.completed", planned=len(plan.order), excluded=plan.excluded,
+            travel_m=plan.travel_m,
+        )  # fmt: skip
+
+    def _destination(self, request: RunRequest) -> DestinationConfig:
+        dest = self.cfg.destination
+        if request.destination is not None and request.destination != dest.kind:
+            dest = dest.model_copy(update={"kind": request.destination, "slots": None})
+        return dest
+
+    def _pick_all(self, run_id: str) -> None:
+        request = RunRequest.model_validate(self.journal.run(run_id).request)
+        slots = self._destination(request).points()
+        while True:
+            self._checkpoint()
+            pick = self.journal.next_pick(run_id)
+            if pick is None:
+                return
+            with self._lock:
+                self._colony = pick.colony_id
+            try:
+                self._pick_one(run_id, pick, slots)
+            except ColonyFailed as exc:
+                self._fail_colony(run_id, pick.colony_id, f"{exc.code}: {exc.message}")
+            except DeviceFault as exc:
+                reason = f"device_fault: {exc}"
+                self._fail_colony(run_id, pick.colony_id, reason)
+                self._fault_wait(run_id, reason, pick.colony_id)
+            except RunFault as exc:
+                self._fault_wait(run_id, str(exc), pick.colony_id)
+
+    def _pick_one(
+        self, run_id: str, pick: PickRecord, slots: list[tuple[float, float, float]]
+    ) -> None:
+        """APPROACH -> SAMPLE -> RETRACT -> DISPENSE for one colony, resumed at its phase."""
+        st = self.station
+        cid = pick.colony_id
+        try:
+            rec = self.journal.begin_pick(run_id, cid, n_slots=len(slots))
+        except JournalError as exc:
+            raise ColonyFailed("out_of_limits", str(exc)) from exc
+        assert rec.target is not None and rec.slot is not None
+        tx, ty, _tz = rec.target
+        agar = self.cfg.agar_z_m
+        above = (tx, ty, agar + self.cfg.approach_height_m)
+        sample = (tx, ty, agar - self.cfg.sample_depth_m)
+        sx, sy, sz = slots[rec.slot]
+        slot_above = (sx, sy, sz + self.cfg.approach_height_m)
+        slot_pt = (sx, sy, sz)
+        self.emit("pick.colony.started", colony=cid, slot=rec.slot, attempt=rec.attempts)
+
+        t0 = time.perf_counter()
+        sol = st.solve([above, sample, slot_above, slot_pt])
+        compute = time.perf_counter() - t0
+        self.journal.update_pick(run_id, cid, compute_s=compute, phase_time=("compute", compute))
+        q_above, q_sample, q_slot_above, q_slot = (s.joints for s in sol)
+
+        if rec.phase == "aspirate" and self._aspirated(rec):
+            # crashed between the aspirate command and its journal entry, and the syringe
+            # shows it happened: the colony is sampled, where the arm still is
+            reached = st.current_joints()
+            tip = st.fk(reached, self.cfg.tip_link)[:3, 3]
+            self.journal.update_pick(
+                run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
+                reached_point=[float(v) for v in tip],
+            )  # fmt: skip
+            self.emit("pick.sample.recovered", colony=cid, reached_point=[float(v) for v in tip])
+        elif rec.phase in ("pending", "approach", "aspirate"):
+            if rec.phase != "aspirate":
+                self.journal.update_pick(
+                    run_id, cid, phase="approach", joints_sent=arm_joints(q_sample),
+                    target=rec.target,
+                )  # fmt: skip
+            t0 = time.perf_counter()
+            self._set_state("APPROACH")
+            self._checkpoint()
+            st.move(q_above)
+            reached = st.move(q_sample)
+            self.journal.update_pick(run_id, cid, phase_time=("approach", time.perf_counter() - t0))
+            t0 = time.perf_counter()
+            self._set_state("SAMPLE")
+            held = st.held_ul()
+            self.journal.update_pick(
+                run_id, cid, phase="aspirate", held_before_ul=-1.0 if held is None else held
+            )
+            st.syringe("aspirate", self.cfg.aspirate_ul)
+            tip = st.fk(reached, self.cfg.tip_link)[:3, 3]
+            self.journal.update_pick(
+                run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
+                reached_point=[float(v) for v in tip],
+                phase_time=("sample", time.perf_counter() - t0),
+            )  # fmt: skip
+            self.emit("pick.sample.completed", colony=cid, reached_point=[float(v) for v in tip])
+        t0 = time.perf_counter()
+        self._set_state("RETRACT")
+        st.move(q_above)
+        self.journal.update_pick(run_id, cid, phase_time=("retract", time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        self._set_state("DISPENSE")
+        st.move(q_slot_above)
+        st.move(q_slot)
+        st.syringe("dispense", self.cfg.dispense_ul)
+        st.move(q_slot_above)
+        self.journal.update_pick(run_id, cid, phase_time=("dispense", time.perf_counter() - t0))
+        self.journal.finish_pick(run_id, cid, "picked")
+        self.emit("pick.colony.completed", colony=cid, slot=rec.slot)
+
+    def _aspirated(self, rec: PickRecord) -> bool:
+        """Whether the aspirate sent before a crash happened.
+
+        False when that cannot be told: then it is redone, as a pick that crashed before its
+        sample is.
+        """
+        done = self.station.stroke_done("aspirate", rec.held_before_ul, self.cfg.aspirate_ul)
+        if done is None:
+            logger.warning(
+                "colony %d: cannot tell whether its aspirate happened; redoing it", rec.colony_id
+            )
+        return bool(done)
+
+    def _fail_colony(self, run_id: str, colony_id: int, reason: str) -> None:
+        try:
+            self.journal.finish_pick(run_id, colony_id, "failed", reason)
+        except JournalError:
+            logger.exception("colony %d could not be marked failed", colony_id)
+        self.emit("pick.colony.failed", colony=colony_id, reason=reason)
+
+    # waiting --------------------------------------------------------------------------------------
+
+    def _fault_wait(self, run_id: str, reason: str, colony: int | None) -> None:
+        """FAULT until the operator resumes (the arm is homed first) or aborts."""
+        self._resume_fault.clear()
+        self._set_state("FAULT", reason)
+        self.journal.set_run_state(run_id, "fault", reason)
+        self.emit("run.fault.started", reason=reason, colony=colony)
+        self._wait_until(self._resume_fault.is_set)
+        self.journal.set_run_state(run_id, "running", f"resumed after: {reason}")
+        with self._lock:
+            self._set_state(self._resume_state)
+        self.station.home()
+        self.emit("run.fault.completed")
+
+    def _checkpoint(self) -> None:
+        """Honour abort, shutdown and operator pause between steps."""
+        if self._closing.is_set():
+            raise Closing()
+        if self._abort.is_set():
+            raise RunAborted()
+        if self._pause.is_set():
+            self.paused("paused by the operator", lambda: not self._pause.is_set())
+
+    def _wait_until(self, until: Callable[[], bool]) -> None:
+        """Block until `until()` holds; woken when a service comes or goes, or the operator acts."""
+        changed = self.station.changed
+        with changed:
+            while not until():
+                if self._closing.is_set():
+                    raise Closing()
+                if self._abort.is_set():
+                    raise RunAborted()
+                changed.wait(timeout=0.2)
+
+    def paused(self, reason: str, until: Callable[[], bool]) -> None:
+        """Stay PAUSED with `reason` until `until()` holds (abort and shutdown still work)."""
+        assert self._run_id is not None
+        self._set_state("PAUSED", reason)
+        self.journal.set_run_state(self._run_id, "paused", reason)
+        self.emit("run.pause.completed", reason=reason)
+        self._wait_until(until)
+        with self._lock:
+            self._set_state(self._resume_state)
+        self.journal.set_run_state(self._run_id, "running")
+        self.emit("run.resume.completed")
+
+    def need(self, services: Sequence[str]) -> None:
+        """Block (PAUSED) while one of `services` has no liveliness token."""
+        self._checkpoint()
+        missing = self.station.missing(services)
+        if missing:
+            self.paused(
+                f"waiting for {', '.join(missing)} (no liveliness token)",
+                lambda: not self.station.missing(services),
+            )
+
+    def sleep(self, seconds: float) -> None:
+        """Sleep `seconds` in steps, honouring abort, shutdown and pause."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self._checkpoint()
+            time.sleep(min(0.05, max(0.0, end - time.monotonic())))

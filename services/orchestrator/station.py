@@ -1,0 +1,494 @@
+"""The orchestrator's client of the station's other services: camera, vision, ik and arm.
+
+It knows which services are alive (their liveliness tokens), what the arm last reported
+(arm/state), and makes the typed calls. Every call goes through one path, `StationClient.request`,
+which holds the whole failure policy:
+
+- a service without its liveliness token, or a call that gets no reply: the run waits (PAUSED
+  with the reason, through `Waits`) and the call is sent again when the service is back;
+- `busy` / `not_ready` replies: sent again after `retry_wait_s` (PAUSED after a few);
+- any other typed error (and a reply that does not match its schema, as `internal`) is never
+  sent again: it becomes the failure its endpoint's policy names (`ColonyFailed`, `DeviceFault`,
+  `RunFault` or `Retake`) after a `<event>.failed` event.
+
+The per-endpoint methods (`move`, `syringe`, `home`, `solve`, `fk`, `capture`, `segment`) build
+the request, call `request` and read the reply.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
+
+import numpy as np
+from pydantic import BaseModel
+
+from colonypick.schemas.arm import (
+    ArmState,
+    HomeRequest,
+    JointsReply,
+    MoveReply,
+    MoveRequest,
+    SyringeReply,
+    SyringeRequest,
+)
+from colonypick.schemas.camera import CaptureRequest, FrameHeader
+from colonypick.schemas.common import ErrorReply, Point3
+from colonypick.schemas.ik import Approach, FKReply, FKRequest, IKSolution, SolveReply, SolveRequest
+from colonypick.schemas.keys import Keys, parse_alive
+from colonypick.schemas.vision import PickStrategy, SegmentReply, SegmentRequest
+from colonypick.services.common.bus import (
+    CallError,
+    CallTimeout,
+    Latest,
+    NoReply,
+    RemoteError,
+    call,
+    call_blob,
+)
+from colonypick.services.orchestrator.config import OrchestratorConfig
+
+logger = logging.getLogger(__name__)
+
+Rep = TypeVar("Rep", bound=BaseModel)
+
+PLUNGER_JOINTS = ("syringe_plunger",)
+RETRYABLE = ("busy", "not_ready")
+# transient failures in a row after which the run shows PAUSED while it waits to try again
+PAUSE_AFTER = 3
+
+
+class ColonyFailed(Exception):
+    """The colony cannot be picked; the run goes on. `code` is the error class."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class DeviceFault(Exception):
+    """The arm reported a device fault."""
+
+
+class RunFault(Exception):
+    """The run cannot go on without the operator (FAULT)."""
+
+
+class Retake(Exception):
+    """The frame cannot be used: capture again. `reason` is the fault after too many retakes."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def arm_joints(joints: dict[str, float]) -> dict[str, float]:
+    """The joints of a solution that the arm should move (the plunger is left alone)."""
+    return {k: v for k, v in joints.items() if k not in PLUNGER_JOINTS}
+
+
+class Waits(Protocol):
+    """How a call waits: the run's state machine, which honours pause, abort and shutdown."""
+
+    def need(self, services: Sequence[str]) -> None:
+        """Return once every one of `services` has its liveliness token (PAUSED meanwhile)."""
+
+    def paused(self, reason: str, until: Callable[[], bool]) -> None:
+        """Stay PAUSED with `reason` until `until()` holds."""
+
+    def sleep(self, seconds: float) -> None:
+        """Sleep `seconds`, still honouring abort and shutdown."""
+
+
+# A policy turns a typed error (code, message) into the failure to raise; None: the call's
+# caller goes on without a reply.
+Policy = Callable[[str, str], Exception | None]
+
+
+def colony_failure(where: str) -> Policy:
+    """Every error fails the colony: `ColonyFailed(code, "<where>: <message>")`."""
+    return lambda code, message: ColonyFailed(code, f"{where}: {message}")
+
+
+def arm_failure(where: str) -> Policy:
+    """A device fault is a `DeviceFault` (the run waits for the operator); else the colony fails."""
+
+    def policy(code: str, message: str) -> Exception:
+        if code == "device_fault":
+            return DeviceFault(f"{where}: {message}")
+        return ColonyFailed(code, f"{where}: {message}")
+
+    return policy
+
+
+def _camera_failure(code: str, message: str) -> Exception:
+    if code == "device_fault":
+        return RunFault(f"camera: {message}")
+    return Retake("camera frames do not decode")
+
+
+def _vision_failure(code: str, message: str) -> Exception:
+    if code == "invalid_request":  # the image: capture again
+        return Retake("vision cannot read the camera frames")
+    return RunFault(f"vision/segment: {code}: {message}")
+
+
+def _ignore(code: str, message: str) -> None:
+    return None
+
+
+@dataclass(frozen=True)
+class Endpoint(Generic[Rep]):
+    """One endpoint as the orchestrator calls it.
+
+    Attributes:
+        service: the service that serves it (its liveliness token is waited for).
+        key: the key expression.
+        reply: the reply model.
+        timeout_s: how long one call waits for its reply [s].
+        failure: what a typed error that is not transient becomes.
+        event: the `<event>.failed` published on such an error (None: no event).
+        blob: called with `call_blob` (the reply is `(model, bytes | None)`).
+    """
+
+    service: str
+    key: str
+    reply: type[Rep]
+    timeout_s: float
+    failure: Policy
+    event: str | None = None
+    blob: bool = False
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A captured frame that decodes at its header's size: its header, bytes and BGR image."""
+
+    header: FrameHeader
+    data: bytes
+    image: np.ndarray
+
+
+class StationClient:
+    """Liveness of, and typed calls to, the camera, vision, ik and arm of one station.
+
+    Args:
+        session: an open Zenoh session.
+        cfg: the orchestrator config (keys' station, timeouts, retry wait, IK tolerances).
+        waits: how calls wait (the state machine).
+        emit: the event emitter, `emit(name, **details)`.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        cfg: OrchestratorConfig,
+        waits: Waits,
+        emit: Callable[..., None],
+    ) -> None:
+        self.session = session
+        self.cfg = cfg
+        self.keys = keys = Keys(cfg.bus.station)
+        self._waits = waits
+        self._emit = emit
+        self._lock = threading.RLock()
+        # notified whenever a service comes or goes; waits on it are woken by `wake` too
+        self.changed = threading.Condition(self._lock)
+        self._alive: set[str] = set()
+        self._joints: dict[str, float] = {}
+        # the syringe volume the last stroke's reply gave, and when (monotonic); forgotten when
+        # the arm service goes or is homed (its firmware may have restarted)
+        self._last_held_ul: float | None = None
+        self._last_held_t = 0.0
+
+        arm_s = cfg.move_timeout_s + 5.0
+        call_s = cfg.call_timeout_s
+        # fmt: off
+        self.ep_move = Endpoint("arm", keys.arm_move, MoveReply, arm_s,
+                                arm_failure("arm/move"), "arm.move")
+        self.ep_syringe = {
+            action: Endpoint("arm", keys.arm_syringe, SyringeReply, arm_s,
+                             arm_failure("arm/syringe"), f"arm.{action}")
+            for action in ("aspirate", "dispense")
+        }
+        self.ep_home = Endpoint("arm", keys.arm_home, JointsReply, arm_s, _ignore, "arm.home")
+        self.ep_solve = Endpoint("ik", keys.ik_solve, SolveReply, call_s,
+                                 colony_failure("ik/solve"))
+        self.ep_fk = Endpoint("ik", keys.ik_fk, FKReply, call_s, colony_failure("ik/fk"))
+        self.ep_capture = Endpoint("camera", keys.camera_capture, FrameHeader, call_s,
+                                   _camera_failure, "camera.capture", blob=True)
+        self.ep_segment = Endpoint("vision", keys.vision_segment, SegmentReply,
+                                   cfg.segment_timeout_s, _vision_failure, "vision.segment",
+                                   blob=True)
+        # fmt: on
+
+        self._alive_sub = session.liveliness().declare_subscriber(
+            keys.alive_all, self._on_alive, history=True
+        )
+        self._arm_state = Latest(session, keys.arm_state, ArmState)
+        self._query_alive()
+
+    # liveliness -----------------------------------------------------------------------------------
+
+    def _on_alive(self, sample: Any) -> None:
+        parsed = parse_alive(str(sample.key_expr))
+        if parsed is None:
+            return
+        name = parsed[1]
+        gone = str(sample.kind).upper().endswith("DELETE")
+        with self._lock:
+            if gone:
+                self._alive.discard(name)
+                if name == "arm":
+                    self._last_held_ul = None
+            else:
+                self._alive.add(name)
+            self.changed.notify_all()
+        logger.info("service %s %s", name, "lost" if gone else "alive")
+
+    def _query_alive(self) -> None:
+        try:
+            for reply in self.session.liveliness().get(self.keys.alive_all, timeout=1.0):
+                if reply.ok is not None:
+                    parsed = parse_alive(str(reply.ok.key_expr))
+                    if parsed:
+                        with self._lock:
+                            self._alive.add(parsed[1])
+        except Exception:  # the subscriber's history covers it
+            logger.debug("liveliness query failed", exc_info=True)
+
+    def missing(self, services: Sequence[str]) -> list[str]:
+        """Those of `services` that have no liveliness token now."""
+        with self._lock:
+            return [s for s in services if s not in self._alive]
+
+    def wake(self) -> None:
+        """Wake whoever waits on `changed` (an operator's resume or abort)."""
+        with self._lock:
+            self.changed.notify_all()
+
+    def close(self) -> None:
+        """Undeclare the liveliness and arm/state subscribers."""
+        try:
+            self._alive_sub.undeclare()
+        except Exception:
+            logger.debug("liveliness subscriber already undeclared")
+        self._arm_state.close()
+
+    # the one call path ----------------------------------------------------------------------------
+
+    def request(
+        self,
+        ep: Endpoint[Rep],
+        request: BaseModel,
+        blob: bytes | None = None,
+        done: Callable[[], Any] | None = None,
+    ) -> Any:
+        """Call `ep` until it answers; a typed error becomes the failure `ep.failure` names.
+
+        Returns the reply (`(reply, bytes | None)` for a blob endpoint), or None where the policy
+        lets an error pass. `done`: for a command that must not run twice, asked after a call
+        went unanswered; a reply from it means the command took effect, and it is returned
+        instead of sending the command again.
+        """
+        try:
+            return self._answered(ep, request, blob, done)
+        except RemoteError as exc:
+            if ep.event is not None:
+                self._emit(f"{ep.event}.failed", code=exc.code, error=exc.error.message)
+            failure = ep.failure(exc.code, exc.error.message)
+            if failure is None:
+                return None
+            raise failure from exc
+
+    def _answered(
+        self,
+        ep: Endpoint[Rep],
+        request: BaseModel,
+        blob: bytes | None,
+        done: Callable[[], Any] | None,
+    ) -> Any:
+        """The reply of `ep`, sent again on transient failures; raises `RemoteError` otherwise."""
+        service = ep.service
+        transient = 0
+        while True:
+            self._waits.need([service])
+            try:
+                if ep.blob:
+                    return call_blob(self.session, ep.key, request, ep.reply, ep.timeout_s,
+                                     blob=blob)  # fmt: skip
+                return call(self.session, ep.key, request, ep.reply, ep.timeout_s)
+            except RemoteError as exc:
+                if exc.code not in RETRYABLE:
+                    raise
+                transient += 1
+                what = f"{service} answered {exc.code}: {exc.error.message}"
+            except (NoReply, CallTimeout) as exc:
+                if done is not None and (rep := done()) is not None:
+                    return rep
+                transient += 1
+                what = f"{service} did not answer: {exc}"
+            except CallError as exc:  # a reply that does not match the schema
+                bad = ErrorReply(code="internal", message=f"bad reply from {service}: {exc}")
+                raise RemoteError(ep.key, bad) from exc
+            self._emit(f"{service}.call.failed", key=ep.key, error=what, attempt=transient)
+            if transient >= PAUSE_AFTER:
+                until = time.monotonic() + self.cfg.retry_wait_s
+                self._waits.paused(what, lambda t=until: time.monotonic() >= t)  # type: ignore[misc]
+            else:
+                self._waits.sleep(self.cfg.retry_wait_s)
+
+    # the arm --------------------------------------------------------------------------------------
+
+    def move(self, joints: dict[str, float]) -> dict[str, float]:
+        """Move the arm (wait=true); returns the joints the firmware reached [rad]."""
+        target = arm_joints(joints)
+        req = MoveRequest(joints=target, wait=True, timeout_s=self.cfg.move_timeout_s)
+        self._emit("arm.move.started", joints=target)
+        rep: MoveReply = self.request(self.ep_move, req)
+        reached = dict(rep.reached or rep.commanded)
+        with self._lock:
+            self._joints.update(reached)
+        self._emit("arm.move.completed", reached=reached, elapsed_s=rep.elapsed_s)
+        return reached
+
+    def syringe(self, action: str, volume_ul: float) -> SyringeReply:
+        """Aspirate or dispense `volume_ul`; a stroke whose reply is lost is never sent twice."""
+        req = SyringeRequest(action=action, volume_ul=volume_ul, timeout_s=self.cfg.move_timeout_s)
+        self._emit(f"arm.{action}.started", volume_ul=volume_ul)
+        before = self.held_ul()
+
+        def done() -> SyringeReply | None:
+            # the reply was lost, not necessarily the stroke: never draw or push twice
+            if not self.stroke_done(action, before, volume_ul):
+                return None
+            latest = self._arm_state.get(max_age_s=2.0)
+            held = float(latest[0].held_ul) if latest is not None else 0.0
+            self._emit(f"arm.{action}.recovered", held_ul=held)
+            return SyringeReply(plunger_m=float("nan"), held_ul=held, elapsed_s=0.0)
+
+        rep: SyringeReply = self.request(self.ep_syringe[action], req, done=done)
+        with self._lock:
+            self._last_held_ul, self._last_held_t = rep.held_ul, time.monotonic()
+        self._emit(f"arm.{action}.completed", held_ul=rep.held_ul)
+        return rep
+
+    def home(self) -> None:
+        """Home the arm (after a fault); a failure is an `arm.home.failed` event, not raised."""
+        with self._lock:
+            self._last_held_ul = None
+        self.request(self.ep_home, HomeRequest(timeout_s=self.cfg.move_timeout_s))
+
+    def current_joints(self) -> dict[str, float]:
+        """The joints [rad] arm/state reports, else those the last move reached."""
+        latest = self._arm_state.get(max_age_s=2.0)
+        if latest is not None:
+            state: ArmState = latest[0]
+            return dict(state.joints)
+        with self._lock:
+            return dict(self._joints)
+
+    def held_ul(self) -> float | None:
+        """The syringe volume now [uL], None when it is not known.
+
+        As arm/state reports it, unless the last stroke's reply is newer than that report
+        (arm/state may still show the volume from before the stroke); a report that came later
+        wins, so a syringe moved by some other client since is seen.
+        """
+        latest = self._arm_state.get(max_age_s=2.0)
+        at = self._arm_state.received_at()
+        with self._lock:
+            last, last_t = self._last_held_ul, self._last_held_t
+        if last is not None and (latest is None or at is None or at <= last_t + 0.2):
+            return last
+        return None if latest is None else float(latest[0].held_ul)
+
+    def stroke_done(self, action: str, before_ul: float | None, volume_ul: float) -> bool | None:
+        """Whether a syringe stroke sent when it held `before_ul` has happened.
+
+        It has when the volume moved by half the stroke or more the right way, once the plunger
+        is at rest (it finishes a stroke begun before a crash). None when that cannot be told
+        (no volume stored, no fresh arm/state).
+        """
+        if before_ul is None or before_ul < 0:
+            return None
+        deadline = time.monotonic() + min(self.cfg.move_timeout_s, 10.0)
+        while True:
+            latest = self._arm_state.get(max_age_s=2.0)
+            if latest is not None and not latest[0].moving:
+                moved = (float(latest[0].held_ul) - before_ul) * (1 if action == "aspirate" else -1)
+                return moved >= 0.5 * volume_ul
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.1)
+
+    # ik -------------------------------------------------------------------------------------------
+
+    def solve(self, points: Sequence[Sequence[float]], tip: str | None = None) -> list[IKSolution]:
+        """IK for each point (x, y, z) [m, base], syringe pointing down, near the current joints.
+
+        A point without a solution fails the colony with the ik service's code for it.
+        """
+        req = SolveRequest(
+            targets=[Point3(x=p[0], y=p[1], z=p[2]) for p in points],
+            tip=tip,
+            tolerance_m=self.cfg.ik_tolerance_m,
+            approach=Approach(axis_down=True, tolerance_rad=self.cfg.axis_tolerance_rad),
+            near=arm_joints(self.current_joints()) or None,
+            allow_partial=True,
+        )
+        rep: SolveReply = self.request(self.ep_solve, req)
+        out: list[IKSolution] = []
+        for p, r in zip(points, rep.results, strict=True):
+            if r.solution is None:
+                msg = r.error.message if r.error else "no solution"
+                code = r.error.code if r.error else "unreachable"
+                raise ColonyFailed(code, f"({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m: {msg}")
+            out.append(r.solution)
+        return out
+
+    def fk(self, joints: dict[str, float], link: str) -> np.ndarray:
+        """Pose base_T_link (4, 4) at `joints` from ik/fk."""
+        rep: FKReply = self.request(self.ep_fk, FKRequest(joints=joints, links=[link]))
+        return np.asarray(rep.poses[link].matrix, dtype=float)
+
+    # camera and vision ----------------------------------------------------------------------------
+
+    def capture(self) -> Frame:
+        """A PNG frame from the camera that decodes at its header's size.
+
+        Raises `Retake` for a frame that does not decode (or any camera error but a device
+        fault, which is a `RunFault`). The caller saves it and publishes `camera.capture.completed`.
+        """
+        import cv2
+
+        self._emit("camera.capture.started")
+        header, image = self.request(self.ep_capture, CaptureRequest(encoding="image/png"))
+        data = image or b""
+        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+        if decoded is None or decoded.shape[:2] != (header.height, header.width):
+            self._emit(
+                "camera.capture.failed",
+                error="frame does not decode" if decoded is None else "frame size differs",
+                bytes=len(data),
+            )
+            raise Retake("camera frames do not decode")
+        return Frame(header, data, decoded)
+
+    def segment(self, image: bytes, strategy: PickStrategy) -> SegmentReply:
+        """The colonies vision finds in `image` (encoded bytes) with `strategy`.
+
+        Raises `Retake` when vision cannot read the image, `RunFault` for any other error.
+        """
+        self._emit("vision.segment.started")
+        seg, _mask = self.request(self.ep_segment, SegmentRequest(strategy=strategy), blob=image)
+        self._emit(
+            "vision.segment.completed", found=len(seg.colonies), pickable=seg.n_pickable,
+            model=seg.model, total_ms=seg.timing.total_ms,
+        )  # fmt: skip
+        return seg
