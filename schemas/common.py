@@ -19,7 +19,7 @@ ErrorCode = Literal[
     "device_fault",
     "internal",
 ]
-"""The typed failure of any endpoint (DESIGN.md, Messages)."""
+"""The typed failure of any endpoint (docs/architecture.md, Errors)."""
 
 ERROR_CODES: tuple[str, ...] = (
     "invalid_request",

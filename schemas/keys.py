@@ -1,7 +1,7 @@
 """Every Zenoh key expression of colonypick, built from a station name.
 
-Keys are `colonypick/<station>/<service>/<endpoint>` (DESIGN.md, Keys). Use `Keys(station)`; never
-write a key string by hand elsewhere.
+Keys are `colonypick/<station>/<service>/<endpoint>` (docs/architecture.md, Keys). Use
+`Keys(station)`; never write a key string by hand elsewhere.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Pinhole camera geometry with OpenCV lens distortion (the sim camera and the orchestrator).
 
-Frames (DESIGN.md): `base` is the arm's URDF root, `camera` is the OpenCV optical frame (z out of
-the lens, x right, y down), `image` is pixels with the origin at the top-left corner. Poses are 4x4
-homogeneous matrices `a_T_b` that map coordinates in frame b to frame a. Everything is in metres and
-radians; pixels are pixels.
+Frames (docs/architecture.md, Frames): `base` is the arm's URDF root, `camera` is the OpenCV
+optical frame (z out of the lens, x right, y down), `image` is pixels with the origin at the
+top-left corner. Poses are 4x4 homogeneous matrices `a_T_b` that map coordinates in frame b to
+frame a. Everything is in metres and radians; pixels are pixels.
 
 Only numpy and cv2 are used; cv2 is imported lazily so that importing this module stays cheap.
 

@@ -16,7 +16,7 @@ NAMES = ["base_yaw", "shoulder_pitch", "elbow_pitch", "wrist_pitch", "syringe_pl
 
 def test_the_default_map_matches_the_urdf_joints_channels_and_limits():
     jm = JointMap.load()
-    assert jm.names == NAMES  # servo channels 0-4 in DESIGN.md order
+    assert jm.names == NAMES  # servo channels 0-4 in the order of docs/architecture.md, Firmware
     root = ET.parse(URDF).getroot()
     for j in root.findall("joint"):
         name = j.get("name")

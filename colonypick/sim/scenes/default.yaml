@@ -1,5 +1,6 @@
-# The default simulated world (DESIGN.md, Simulation): base frame of robots/reference_arm.urdf,
-# metres and radians. Source dish at (0.180, 0.000) with the agar at z = 0.010 and the destination
+# The default simulated world (docs/architecture.md, Simulation): base frame of
+# robots/reference_arm.urdf, metres and radians.
+# Source dish at (0.180, 0.000) with the agar at z = 0.010 and the destination
 # dish at (0.090, 0.1559), as in robots/README.md. 12 well-isolated colonies (ids 8-19) and three
 # touching or merged groups (ids 1-7) that a picker should refuse.
 # Made with: colonypick.sim.scene.random_scene(1), renamed "default" (then saved with save_scene).
