@@ -5,8 +5,8 @@ service contributes (`vision`, `ik`, `arm`, `camera`) plus `up`, `run` and `demo
 orchestrator. Service modules are imported lazily so a machine with only some extras installed still
 runs the commands it has.
 
-Exit codes: `colonypick.exitcodes.ExitCode` (0 ok, 1 error reply, 2 no reply or timeout, 3 cannot
-connect).
+Exit codes: `colonypick.services.common.exitcodes.ExitCode` (0 ok, 1 error reply, 2 no reply or
+timeout, 3 cannot connect).
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from colonypick.exitcodes import ExitCode
 from colonypick.schemas.keys import PREFIX, SERVICES
 from colonypick.services.common.args import add_bus_flags, bus_config
+from colonypick.services.common.exitcodes import ExitCode
 
 log = logging.getLogger(__name__)
 

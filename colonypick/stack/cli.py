@@ -14,7 +14,7 @@ import json
 import logging
 import sys
 
-from colonypick.exitcodes import ExitCode
+from colonypick.services.common.exitcodes import ExitCode
 
 logger = logging.getLogger(__name__)
 

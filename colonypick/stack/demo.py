@@ -190,7 +190,7 @@ def run_demo(
     from colonypick.station import CallError, Station
 
     t0 = time.monotonic()
-    runs_dir = str(Path(runs_dir).resolve())  # the services run from the repository root
+    runs_dir = str(Path(runs_dir).resolve())  # absolute: it goes into the services' config
     scene = load_scene(scene_path)
     port = port or free_port()
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())

@@ -8,6 +8,7 @@ firmware as on the Uno behind a serial port, with measured pulse widths.
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import logging
 import os
 import shutil
@@ -57,16 +58,27 @@ def firmware_dir() -> Path:
     return Path(colonypick.firmware.__file__).resolve().parent
 
 
+def sources_digest(sources: Path) -> str:
+    """SHA-256 (first 12 hex digits) of the Makefile and every C source and header."""
+    h = hashlib.sha256()
+    for path in sorted([sources / "Makefile", *sources.rglob("*.c"), *sources.rglob("*.h")]):
+        if path.is_file() and "build" not in path.relative_to(sources).parts:
+            h.update(path.relative_to(sources).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def build_dir(sources: Path) -> Path:
     """Where make writes the firmware.
 
-    ``build/`` beside writable sources (a checkout), else a per-user cache: an installed package's
-    site-packages is no place for build outputs.
+    ``build/`` beside the sources of a checkout (a ``pyproject.toml`` above them, writable), else
+    a per-user cache named by the sources' digest: an installed package's folder is no place for
+    build outputs, and make compares only times, so two installs of different versions sharing one
+    cache folder could each run the other's firmware.
     """
-    if os.access(sources, os.W_OK) and not any(p.name == "site-packages" for p in sources.parents):
+    if (sources.parent / "pyproject.toml").is_file() and os.access(sources, os.W_OK):
         return sources / "build"
     cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return cache / "colonypick" / "firmware-build"
+    return cache / "colonypick" / f"firmware-{sources_digest(sources)}"
 
 
 class FirmwareError(RuntimeError):

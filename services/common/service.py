@@ -29,6 +29,7 @@ from colonypick.schemas.endpoints import lookup
 from colonypick.schemas.keys import Keys
 from colonypick.services.common import bus
 from colonypick.services.common.config import ServiceConfig
+from colonypick.services.common.exitcodes import ExitCode
 
 log = logging.getLogger(__name__)
 
@@ -131,8 +132,10 @@ class Service:
     ) -> threading.Thread:
         """Call `fn` every `period_s` seconds in a thread that stops when the service closes.
 
-        The rate is fixed (a slow call delays the next one, never the whole schedule). An exception
-        from `fn` is logged and the schedule goes on: a periodic job must not die on one bad tick.
+        The rate is fixed while `fn` keeps up; after a call that overran its period the next one
+        waits a whole period, so a slow job (a preview frame) never runs back to back and starves
+        the service's queries. An exception from `fn` is logged (the traceback once, then one line
+        each hundredth time) and the schedule goes on: a periodic job must not die on one bad tick.
 
         Args:
             period_s: seconds between calls (> 0).
@@ -146,12 +149,20 @@ class Service:
 
         def loop() -> None:
             nxt = time.monotonic() + (0.0 if first_now else period_s)
+            failures = 0
             while not stop.wait(max(0.0, nxt - time.monotonic())):
                 try:
                     fn()
-                except Exception:
-                    log.exception("%s: periodic job %s failed", self.name, name)
-                nxt = max(nxt + period_s, time.monotonic())
+                    failures = 0
+                except Exception as exc:
+                    if failures == 0:
+                        log.exception("%s: periodic job %s failed", self.name, name)
+                    elif failures % 100 == 0:
+                        log.error("%s: periodic job %s failed %d times in a row: %s",
+                                  self.name, name, failures + 1, exc)
+                    failures += 1
+                now = time.monotonic()
+                nxt = nxt + period_s if nxt + period_s > now else now + period_s
 
         thread = threading.Thread(target=loop, name=name, daemon=True)
 
@@ -293,7 +304,7 @@ def run_service(
             session = bus.open_session(config.bus)
         except bus.BusError as exc:
             log.error("%s", exc)
-            return 3
+            return ExitCode.NO_CONNECT
         with session:
             svc = Service(name, session, config.bus.station)
             try:
@@ -305,10 +316,10 @@ def run_service(
                     stop.wait(0.2)
             except Exception:
                 log.exception("%s failed", name)
-                return 1
+                return ExitCode.ERROR
             finally:
                 svc.close()
-        return 0
+        return ExitCode.OK
     finally:
         for s, h in previous.items():
             signal.signal(s, h)

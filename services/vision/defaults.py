@@ -17,7 +17,8 @@ RENDER_SIZE: tuple[int, int] = (640, 480)
 
 #: Training recipe defaults of `vision train` (model input size, square crop side [px]): the
 #: values stages 1-4 of the shipped weights were trained with (stages 5 and 6 passed
-#: `--input-size 640x480`, and stage 6 `--crop 224`; see weights/MODEL_CARD.md).
+#: `--input-size 640x480`, and stage 6 `--crop 224`; see weights/MODEL_CARD.md). Inference never
+#: uses them: it runs at the size the checkpoint records.
 RECIPE_INPUT_SIZE: tuple[int, int] = (480, 360)
 RECIPE_CROP_PX = 160
 
