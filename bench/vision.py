@@ -34,7 +34,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-TILES = Path("/work/shared/data/colony_v1i_yolov8")
+TILES = ROOT.parent / "shared" / "data" / "colony_v1i_yolov8"  # shared/ beside the checkout
 
 
 def latency(weights: Path | None, backend: str, threads: int, frames: list[bytes], n: int

@@ -19,6 +19,8 @@ from colonypick.schemas.keys import Keys
 from colonypick.services.common.bus import BusConfig, CallTimeout, NoReply, call, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
+# The real plate photos of others (each with its licence) lie in shared/ beside the checkout.
+SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
 def free_port() -> int:

@@ -21,9 +21,9 @@ from colonypick.services.camera.service import encode, scale_intrinsics, setup
 from colonypick.services.common import bus
 from colonypick.services.common.bus import ServiceError
 from colonypick.services.common.service import Service
-from tests.conftest import wait_for, wait_serving
+from tests.conftest import SHARED_DATA, wait_for, wait_serving
 
-DATA = Path("/work/shared/data/colony_v1i_yolov8/Original_img")
+DATA = SHARED_DATA / "colony_v1i_yolov8" / "Original_img"
 ROOT = Path(__file__).resolve().parents[2]
 HOVER = {"base_yaw": 0.0, "shoulder_pitch": 0.1950, "elbow_pitch": 0.0382, "wrist_pitch": 0.5522}
 

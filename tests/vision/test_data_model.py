@@ -32,8 +32,9 @@ from colonypick.services.vision.model import (
     load_checkpoint,
     save_checkpoint,
 )
+from tests.conftest import SHARED_DATA
 
-TILES = Path("/work/shared/data/colony_v1i_yolov8")
+TILES = SHARED_DATA / "colony_v1i_yolov8"
 
 
 def _labelme(tmp: Path, embed: bool) -> Path:

@@ -19,11 +19,11 @@ from colonypick.schemas.vision import SegmentReply, SegmentRequest
 from colonypick.services.common.bus import RemoteError, call, call_blob
 from colonypick.services.vision import service as vision_service
 from colonypick.services.vision.inference import DEFAULT_WEIGHTS
-from tests.conftest import Router, run_cli, wait_for, wait_serving
+from tests.conftest import SHARED_DATA, Router, run_cli, wait_for, wait_serving
 from tests.vision.drawn import draw_plate
 
 KEYS = Keys("local")
-PHOTO = Path("/work/shared/data/colony_v1i_yolov8/Original_img/05.E.coli.jpg")
+PHOTO = SHARED_DATA / "colony_v1i_yolov8" / "Original_img" / "05.E.coli.jpg"
 
 
 def _png(img_rgb: np.ndarray) -> bytes:
