@@ -12,7 +12,7 @@ DISPENSE) -> DONE, with PAUSED and FAULT from anywhere:
 
 Every step is written to the journal before and after its motion, so a restarted orchestrator
 resumes where the last one stopped (see `journal.py`). The calls to the other services, and what
-their failures become, are `station.py`'s; here a failed colony is recorded and the run goes on,
+their failures become, are `client.py`'s; here a failed colony is recorded and the run goes on,
 a device fault or `RunFault` waits in FAULT for the operator's resume (which homes the arm) or
 abort, and an operator's pause waits in PAUSED between steps.
 """
@@ -41,7 +41,7 @@ from colonypick.services.orchestrator.journal import (
     PickRecord,
 )
 from colonypick.services.orchestrator.planner import Candidate, plan_picks
-from colonypick.services.orchestrator.station import (
+from colonypick.services.orchestrator.client import (
     ColonyFailed,
     DeviceFault,
     Frame,

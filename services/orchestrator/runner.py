@@ -2,7 +2,7 @@
 
 The work is split by role:
 
-- `station.py`: the other services (camera, vision, ik, arm): which are alive, the typed calls,
+- `client.py`: the other services (camera, vision, ik, arm): which are alive, the typed calls,
   and the one retry and error policy;
 - `machine.py`: the state machine, IDLE -> HOVER -> CAPTURE -> SEGMENT -> PLAN -> per colony
   (APPROACH -> SAMPLE -> RETRACT -> DISPENSE) -> DONE, with PAUSED and FAULT, on its own thread;
@@ -35,7 +35,7 @@ from colonypick.services.common.geometry import PinholeCamera
 from colonypick.services.orchestrator.config import OrchestratorConfig
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.services.orchestrator.machine import END_MESSAGE, PickMachine, RunAborted
-from colonypick.services.orchestrator.station import (
+from colonypick.services.orchestrator.client import (
     PLUNGER_JOINTS,
     ColonyFailed,
     DeviceFault,

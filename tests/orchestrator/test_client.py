@@ -37,7 +37,7 @@ from colonypick.services.common.bus import ServiceError, open_session, serve, se
 from colonypick.services.orchestrator.config import OrchestratorConfig
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.services.orchestrator.runner import Orchestrator
-from colonypick.services.orchestrator.station import (
+from colonypick.services.orchestrator.client import (
     ColonyFailed,
     DeviceFault,
     Endpoint,
