@@ -24,38 +24,38 @@ logger = logging.getLogger(__name__)
 
 
 class OrchestratorHandlers:
-    """The orchestrator's endpoints around its state machine and the journal it writes.
+    """The orchestrator's endpoints around its `Orchestrator` and the journal it writes.
 
     Args:
-        machine: the state machine that runs the picks.
+        orchestrator: runs, control and status over the station's state machine.
         journal: the station's journal (closed with the handlers).
     """
 
-    def __init__(self, machine: Orchestrator, journal: Journal) -> None:
-        self.machine = machine
+    def __init__(self, orchestrator: Orchestrator, journal: Journal) -> None:
+        self.orchestrator = orchestrator
         self.journal = journal
 
     def run(self, req: RunRequest) -> RunReply:
         """orchestrator/run: start a run; answers at once with its id."""
-        return self.machine.start_run(req)
+        return self.orchestrator.start_run(req)
 
     def control(self, req: ControlRequest) -> StatusReply:
-        """orchestrator/control: pause, resume, abort or stop the run."""
-        return self.machine.control(req)
+        """orchestrator/control: pause, resume or abort the run."""
+        return self.orchestrator.control(req)
 
     def status(self, _req: Empty) -> StatusReply:
         """orchestrator/status: where the run is."""
-        return self.machine.status()
+        return self.orchestrator.status()
 
     def info(self) -> dict[str, Any]:
         """The `extra` of orchestrator/info: the journal, the state and the run."""
-        st = self.machine.status()
+        st = self.orchestrator.status()
         return {"journal": str(self.journal.path), "state": st.state, "run_id": st.run_id}
 
     def close(self) -> None:
         """Stop the state machine (the run stays unfinished in the journal), then the journal."""
         try:
-            self.machine.close()
+            self.orchestrator.close()
         finally:
             self.journal.close()
 
@@ -76,7 +76,7 @@ def setup(svc: Service, cfg: OrchestratorConfig) -> OrchestratorHandlers:
     svc.answer("status", handlers.status, workers=2)
     svc.info_extra = handlers.info
     if cfg.auto_resume:
-        handlers.machine.resume_unfinished()
+        handlers.orchestrator.resume_unfinished()
     return handlers
 
 

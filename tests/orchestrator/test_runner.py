@@ -45,7 +45,7 @@ class Harness:
     def start_orchestrator(self) -> None:
         self.orch_session = open_session(self.cfg.bus)
         self.svc = Service("orchestrator", self.orch_session, "local")
-        self.orch = setup(self.svc, self.cfg).machine
+        self.orch = setup(self.svc, self.cfg).orchestrator
         self.svc.start()
         wait_serving(self.session, "local", "orchestrator")
 
