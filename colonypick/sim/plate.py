@@ -13,7 +13,8 @@ Three stages, so the same code serves the synthetic dataset and the simulated ca
 3. `photometric` adds what a phone or USB camera adds: uneven light, glare, colour cast, blur,
    sensor noise and JPEG artefacts.
 
-Colours are RGB floats in [0, 1]. Nothing here imports a service package.
+Colours are RGB floats in [0, 1]. The only colonypick import is the framework's geometry
+(`colonypick.services.common.geometry`, the camera model); no service is imported.
 """
 
 # Matrix and image-size names (R, T, K, H, W) follow the maths and OpenCV.
