@@ -75,19 +75,6 @@ class Service:
         """Serve a JSON endpoint (see `colonypick.services.common.bus.serve`)."""
         self._served.append(bus.serve(self.session, key, request_type, handler, workers=workers))
 
-    def serve_blob(
-        self,
-        key: str,
-        request_type: type[Req],
-        handler: Callable[[Req, bytes], BaseModel | tuple[BaseModel, bytes]],
-        *,
-        workers: int = 1,
-    ) -> None:
-        """Serve an endpoint with raw bytes (see `colonypick.services.common.bus.serve_blob`)."""
-        self._served.append(
-            bus.serve_blob(self.session, key, request_type, handler, workers=workers)
-        )
-
     def answer(
         self,
         endpoint: str,

@@ -15,13 +15,11 @@ This module starts runs, passes the operator's pause / resume / abort on and rep
 from __future__ import annotations
 
 import logging
-import math
 import time
 import uuid
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from colonypick.schemas.camera import FrameHeader
 from colonypick.schemas.orchestrator import (
     ControlRequest,
     Counts,
@@ -31,7 +29,6 @@ from colonypick.schemas.orchestrator import (
     StatusReply,
 )
 from colonypick.services.common.bus import ServiceError
-from colonypick.services.common.geometry import PinholeCamera
 from colonypick.services.orchestrator.config import OrchestratorConfig
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.services.orchestrator.machine import END_MESSAGE, PickMachine, RunAborted
@@ -52,7 +49,6 @@ __all__ = [
     "Orchestrator",
     "RunAborted",
     "RunFault",
-    "angle_deg",
     "arm_joints",
     "new_run_id",
 ]
@@ -175,16 +171,3 @@ class Orchestrator:
     def wait(self, timeout_s: float | None = None) -> bool:
         """Wait for the run thread to end; True if it did."""
         return self.machine.wait(timeout_s)
-
-    def hover_joints(self) -> dict[str, float]:
-        """Joints [rad] that put the camera above the plate centre (see `PickMachine`)."""
-        return self.machine.hover_joints()
-
-    def camera_model(self, header: FrameHeader) -> PinholeCamera:
-        """The pinhole model of a frame: its header's intrinsics, else the configured ones."""
-        return self.machine.camera_model(header)
-
-
-def angle_deg(rad: float) -> float:
-    """Radians to degrees, for display."""
-    return rad * 180.0 / math.pi
