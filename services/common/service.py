@@ -89,7 +89,9 @@ class Service:
 
         The endpoint table gives the request model and whether the request carries bytes (then
         `handler(request, bytes)`, else `handler(request)`); a `(reply, bytes)` result is sent as
-        a blob reply.
+        a blob reply. A result that is not the table's reply model (or bytes on an endpoint whose
+        reply carries none) is logged and answered as an `internal` error, so a caller never gets
+        a reply that breaks the contract.
 
         Args:
             endpoint: the endpoint's name within this service (`move`, `segment`, ...).
@@ -105,14 +107,26 @@ class Service:
         if row.kind != "queryable" or row.request is None:
             raise ValueError(f"{row.path} is a publisher: use publish_every")
         k = key or self.keys.endpoint(self.name, endpoint)
+        reply_type = row.reply
+
+        def checked(*args: Any) -> BaseModel | tuple[BaseModel, bytes]:
+            out = handler(*args)
+            model = out[0] if isinstance(out, tuple) else out
+            wrong = None
+            if not isinstance(model, reply_type):
+                wrong = f"{type(model).__name__}, not its reply model {reply_type.__name__}"
+            elif isinstance(out, tuple) and not row.reply_bytes:
+                wrong = "bytes, which its reply does not carry"
+            if wrong is not None:
+                log.error("%s: the handler of %s answered %s", self.name, row.path, wrong)
+                raise bus.ServiceError("internal", f"{row.path} answered {wrong}")
+            return out
+
         if row.request_bytes:
-            self._served.append(
-                bus.serve_blob(self.session, k, row.request, handler, workers=workers)  # type: ignore[arg-type]
-            )
+            served = bus.serve_blob(self.session, k, row.request, checked, workers=workers)
         else:
-            self._served.append(
-                bus.serve(self.session, k, row.request, handler, workers=workers)  # type: ignore[arg-type]
-            )
+            served = bus.serve(self.session, k, row.request, checked, workers=workers)  # type: ignore[arg-type]
+        self._served.append(served)
 
     def every(
         self, period_s: float, fn: Callable[[], None], *, name: str, first_now: bool = True
