@@ -32,15 +32,6 @@ from colonypick.schemas.camera import CameraIntrinsics, FrameHeader
 from colonypick.schemas.orchestrator import Event, RunRequest, State
 from colonypick.schemas.vision import SegmentReply
 from colonypick.services.common.geometry import GeometryError, HandEyeCorrection, PinholeCamera
-from colonypick.services.orchestrator.config import DestinationConfig, OrchestratorConfig
-from colonypick.services.orchestrator.events import Emitter
-from colonypick.services.orchestrator.journal import (
-    DetectionRecord,
-    Journal,
-    JournalError,
-    PickRecord,
-)
-from colonypick.services.orchestrator.planner import Candidate, plan_picks
 from colonypick.services.orchestrator.client import (
     ColonyFailed,
     DeviceFault,
@@ -50,6 +41,15 @@ from colonypick.services.orchestrator.client import (
     StationClient,
     arm_joints,
 )
+from colonypick.services.orchestrator.config import DestinationConfig, OrchestratorConfig
+from colonypick.services.orchestrator.events import Emitter
+from colonypick.services.orchestrator.journal import (
+    DetectionRecord,
+    Journal,
+    JournalError,
+    PickRecord,
+)
+from colonypick.services.orchestrator.planner import Candidate, plan_picks
 
 logger = logging.getLogger(__name__)
 

@@ -29,9 +29,6 @@ from colonypick.schemas.orchestrator import (
     StatusReply,
 )
 from colonypick.services.common.bus import ServiceError
-from colonypick.services.orchestrator.config import OrchestratorConfig
-from colonypick.services.orchestrator.journal import Journal
-from colonypick.services.orchestrator.machine import END_MESSAGE, PickMachine, RunAborted
 from colonypick.services.orchestrator.client import (
     PLUNGER_JOINTS,
     ColonyFailed,
@@ -40,6 +37,9 @@ from colonypick.services.orchestrator.client import (
     StationClient,
     arm_joints,
 )
+from colonypick.services.orchestrator.config import OrchestratorConfig
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.machine import END_MESSAGE, PickMachine, RunAborted
 
 __all__ = [
     "END_MESSAGE",

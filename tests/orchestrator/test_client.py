@@ -34,9 +34,6 @@ from colonypick.schemas.ik import (
 from colonypick.schemas.orchestrator import ControlRequest, RunRequest
 from colonypick.schemas.vision import SegmentRequest
 from colonypick.services.common.bus import ServiceError, open_session, serve, serve_blob
-from colonypick.services.orchestrator.config import OrchestratorConfig
-from colonypick.services.orchestrator.journal import Journal
-from colonypick.services.orchestrator.runner import Orchestrator
 from colonypick.services.orchestrator.client import (
     ColonyFailed,
     DeviceFault,
@@ -47,6 +44,9 @@ from colonypick.services.orchestrator.client import (
     arm_failure,
     colony_failure,
 )
+from colonypick.services.orchestrator.config import OrchestratorConfig
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.runner import Orchestrator
 from tests.conftest import wait_for
 from tests.orchestrator.doubles import orchestrator_yaml
 
