@@ -12,7 +12,8 @@ which holds the whole failure policy:
   `RunFault` or `Retake`) after a `<event>.failed` event.
 
 The per-endpoint methods (`move`, `syringe`, `home`, `solve`, `fk`, `capture`, `segment`) build
-the request, call `request` and read the reply.
+the request, call `request` and read the reply. An endpoint's key, models and bytes are its row of
+the endpoint table (`colonypick.schemas.endpoints`); the client's `Endpoint` adds only its policy.
 """
 
 from __future__ import annotations
@@ -22,15 +23,15 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Generic, Protocol, TypeVar
+from typing import Any, Protocol
 
 import numpy as np
 from pydantic import BaseModel
 
+from colonypick.schemas import endpoints as contract
 from colonypick.schemas.arm import (
     ArmState,
     HomeRequest,
-    JointsReply,
     MoveReply,
     MoveRequest,
     SyringeReply,
@@ -40,6 +41,7 @@ from colonypick.schemas.camera import CaptureRequest, FrameHeader
 from colonypick.schemas.common import ErrorReply, Point3
 from colonypick.schemas.ik import Approach, FKReply, FKRequest, IKSolution, SolveReply, SolveRequest
 from colonypick.schemas.keys import Keys, parse_alive
+from colonypick.schemas.keys import key as key_expr
 from colonypick.schemas.vision import PickStrategy, SegmentReply, SegmentRequest
 from colonypick.services.common.bus import (
     CallError,
@@ -47,14 +49,12 @@ from colonypick.services.common.bus import (
     Latest,
     NoReply,
     RemoteError,
-    call,
     call_blob,
+    call_endpoint,
 )
 from colonypick.services.orchestrator.config import OrchestratorConfig
 
 logger = logging.getLogger(__name__)
-
-Rep = TypeVar("Rep", bound=BaseModel)
 
 PLUNGER_JOINTS = ("syringe_plunger",)
 RETRYABLE = ("busy", "not_ready")
@@ -143,26 +143,62 @@ def _ignore(code: str, message: str) -> None:
 
 
 @dataclass(frozen=True)
-class Endpoint(Generic[Rep]):
-    """One endpoint as the orchestrator calls it.
+class Endpoint:
+    """One endpoint as the orchestrator calls it: its row of the contract and the policy.
+
+    The key, the request and reply models and whether bytes travel are the endpoint table's
+    (`colonypick.schemas.endpoints`); only the timeout, the failure policy and the event are the
+    orchestrator's. Build one with `Endpoint.of`.
 
     Attributes:
-        service: the service that serves it (its liveliness token is waited for).
-        key: the key expression.
-        reply: the reply model.
+        row: the endpoint's row of the table.
+        station: the station whose service is called.
         timeout_s: how long one call waits for its reply [s].
         failure: what a typed error that is not transient becomes.
         event: the `<event>.failed` published on such an error (None: no event).
-        blob: called with `call_blob` (the reply is `(model, bytes | None)`).
     """
 
-    service: str
-    key: str
-    reply: type[Rep]
+    row: contract.Endpoint
+    station: str
     timeout_s: float
     failure: Policy
     event: str | None = None
-    blob: bool = False
+
+    @classmethod
+    def of(
+        cls, station: str, path: str, timeout_s: float, failure: Policy, event: str | None = None
+    ) -> Endpoint:
+        """The endpoint `path` (`<service>/<endpoint>`) of `station` with the orchestrator's policy.
+
+        Raises:
+            KeyError: `path` is not in the endpoint table.
+            ValueError: it is a publisher, which is not called.
+        """
+        service, _, name = path.partition("/")
+        row = contract.lookup(service, name)
+        if row.kind != "queryable":
+            raise ValueError(f"{path} is a publisher: subscribe to it")
+        return cls(row, station, timeout_s, failure, event)
+
+    @property
+    def service(self) -> str:
+        """The service that serves it (its liveliness token is waited for)."""
+        return self.row.service
+
+    @property
+    def key(self) -> str:
+        """The key expression on this station."""
+        return key_expr(self.station, self.row.service, self.row.name)
+
+    @property
+    def reply(self) -> type[BaseModel]:
+        """The reply model."""
+        return self.row.reply
+
+    @property
+    def blob(self) -> bool:
+        """Bytes travel one way or the other: called with `call_blob`, replies `(model, bytes)`."""
+        return self.row.request_bytes or self.row.reply_bytes
 
 
 @dataclass(frozen=True)
@@ -208,24 +244,21 @@ class StationClient:
 
         arm_s = cfg.move_timeout_s + 5.0
         call_s = cfg.call_timeout_s
-        # fmt: off
-        self.ep_move = Endpoint("arm", keys.arm_move, MoveReply, arm_s,
-                                arm_failure("arm/move"), "arm.move")
+
+        def ep(path: str, timeout_s: float, failure: Policy, event: str | None = None) -> Endpoint:
+            return Endpoint.of(keys.station, path, timeout_s, failure, event)
+
+        self.ep_move = ep("arm/move", arm_s, arm_failure("arm/move"), "arm.move")
         self.ep_syringe = {
-            action: Endpoint("arm", keys.arm_syringe, SyringeReply, arm_s,
-                             arm_failure("arm/syringe"), f"arm.{action}")
+            action: ep("arm/syringe", arm_s, arm_failure("arm/syringe"), f"arm.{action}")
             for action in ("aspirate", "dispense")
         }
-        self.ep_home = Endpoint("arm", keys.arm_home, JointsReply, arm_s, _ignore, "arm.home")
-        self.ep_solve = Endpoint("ik", keys.ik_solve, SolveReply, call_s,
-                                 colony_failure("ik/solve"))
-        self.ep_fk = Endpoint("ik", keys.ik_fk, FKReply, call_s, colony_failure("ik/fk"))
-        self.ep_capture = Endpoint("camera", keys.camera_capture, FrameHeader, call_s,
-                                   _camera_failure, "camera.capture", blob=True)
-        self.ep_segment = Endpoint("vision", keys.vision_segment, SegmentReply,
-                                   cfg.segment_timeout_s, _vision_failure, "vision.segment",
-                                   blob=True)
-        # fmt: on
+        self.ep_home = ep("arm/home", arm_s, _ignore, "arm.home")
+        self.ep_solve = ep("ik/solve", call_s, colony_failure("ik/solve"))
+        self.ep_fk = ep("ik/fk", call_s, colony_failure("ik/fk"))
+        self.ep_capture = ep("camera/capture", call_s, _camera_failure, "camera.capture")
+        self.ep_segment = ep("vision/segment", cfg.segment_timeout_s, _vision_failure,
+                             "vision.segment")  # fmt: skip
 
         self._alive_sub = session.liveliness().declare_subscriber(
             keys.alive_all, self._on_alive, history=True
@@ -284,7 +317,7 @@ class StationClient:
 
     def request(
         self,
-        ep: Endpoint[Rep],
+        ep: Endpoint,
         request: BaseModel,
         blob: bytes | None = None,
         done: Callable[[], Any] | None = None,
@@ -308,13 +341,17 @@ class StationClient:
 
     def _answered(
         self,
-        ep: Endpoint[Rep],
+        ep: Endpoint,
         request: BaseModel,
         blob: bytes | None,
         done: Callable[[], Any] | None,
     ) -> Any:
         """The reply of `ep`, sent again on transient failures; raises `RemoteError` otherwise."""
         service = ep.service
+        want = ep.row.request
+        if ep.blob and want is not None and not isinstance(request, want):
+            # `call_endpoint` refuses a wrong request on the JSON endpoints; the same here
+            raise TypeError(f"{ep.row.path} takes {want.__name__}, not {type(request).__name__}")
         transient = 0
         while True:
             self._waits.need([service])
@@ -322,7 +359,7 @@ class StationClient:
                 if ep.blob:
                     return call_blob(self.session, ep.key, request, ep.reply, ep.timeout_s,
                                      blob=blob)  # fmt: skip
-                return call(self.session, ep.key, request, ep.reply, ep.timeout_s)
+                return call_endpoint(self.session, ep.station, ep.row.path, request, ep.timeout_s)
             except RemoteError as exc:
                 if exc.code not in RETRYABLE:
                     raise

@@ -23,6 +23,7 @@ from colonypick.schemas.arm import (
 )
 from colonypick.schemas.camera import CaptureRequest, FrameHeader
 from colonypick.schemas.common import Empty, ErrorReply, Point3, Pose
+from colonypick.schemas.endpoints import lookup
 from colonypick.schemas.ik import (
     FKReply,
     FKRequest,
@@ -287,7 +288,7 @@ def test_an_unanswered_command_that_took_effect_is_not_sent_again(client) -> Non
         return SyringeReply(plunger_m=0.0, held_ul=2.0, elapsed_s=0.0)
 
     c.serve(c.client.keys.arm_syringe, SyringeRequest, slow)
-    ep = Endpoint("arm", c.client.keys.arm_syringe, SyringeReply, 0.3, arm_failure("arm/syringe"))
+    ep = Endpoint.of(c.cfg.bus.station, "arm/syringe", 0.3, arm_failure("arm/syringe"))
     took = SyringeReply(plunger_m=float("nan"), held_ul=2.0, elapsed_s=0.0)
     req = SyringeRequest(action="aspirate", volume_ul=2.0, timeout_s=1.0)
     try:
@@ -301,7 +302,8 @@ def test_an_unanswered_command_that_took_effect_is_not_sent_again(client) -> Non
 def test_an_unanswered_call_is_sent_again_when_nothing_says_it_took_effect(client) -> None:
     c = client()
     # no queryable on ik/fk at first: the call gets no reply and is sent again
-    ep = Endpoint("ik", fk_key := c.client.keys.ik_fk, FKReply, 0.3, colony_failure("ik/fk"))
+    ep = Endpoint.of(c.cfg.bus.station, "ik/fk", 0.3, colony_failure("ik/fk"))
+    fk_key = c.client.keys.ik_fk
     pose = Pose(position=(0.0, 0.0, 0.0), quaternion_xyzw=(0.0, 0.0, 0.0, 1.0),
                 matrix=np.eye(4).tolist())  # fmt: skip
     reply = FKReply(poses={"t": pose})
@@ -373,3 +375,31 @@ def test_a_missing_service_pauses_the_run_with_its_name(router, tmp_path) -> Non
         orch.close()
         journal.close()
         session.close()
+
+
+def test_the_client_calls_each_endpoint_as_its_row_of_the_table_says(client) -> None:
+    c = client()
+    k = c.client
+    eps = {"arm/move": k.ep_move, "arm/syringe": k.ep_syringe["aspirate"], "arm/home": k.ep_home,
+           "ik/solve": k.ep_solve, "ik/fk": k.ep_fk, "camera/capture": k.ep_capture,
+           "vision/segment": k.ep_segment}  # fmt: skip
+    for path, ep in eps.items():
+        row = lookup(*path.split("/"))
+        assert ep.row is row and ep.reply is row.reply and ep.service == row.service
+        assert ep.key == getattr(k.keys, row.attr)
+    assert [p for p, ep in eps.items() if ep.blob] == ["camera/capture", "vision/segment"]
+    with pytest.raises(ValueError, match="publisher"):
+        Endpoint.of("local", "arm/state", 1.0, colony_failure("arm/state"))
+    with pytest.raises(KeyError, match="teleport"):
+        Endpoint.of("local", "arm/teleport", 1.0, colony_failure("arm/teleport"))
+
+
+def test_a_request_of_another_model_is_never_sent(client) -> None:
+    c = client()
+    script = Script(MoveReply(accepted=True, commanded={}, servo_deg={}, elapsed_s=0.0))
+    c.serve(c.client.keys.arm_move, MoveRequest, script)
+    with pytest.raises(TypeError, match="takes MoveRequest, not HomeRequest"):
+        c.client.request(c.client.ep_move, HomeRequest())
+    with pytest.raises(TypeError, match="takes SegmentRequest, not HomeRequest"):
+        c.client.request(c.client.ep_segment, HomeRequest(), blob=_png())
+    assert script.calls == 0
