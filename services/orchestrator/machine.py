@@ -130,18 +130,25 @@ class PickMachine:
     # what the operator asks -----------------------------------------------------------------------
 
     def launch(self, run_id: str) -> None:
-        """Start (or resume, from the journal) run `run_id` on a new thread."""
-        self._pause.clear()
-        self._abort.clear()
-        self._resume_fault.clear()
+        """Start (or resume, from the journal) run `run_id` on a new thread.
+
+        Raises:
+            RuntimeError: a run thread is working; there is never a second one (callers check
+                `busy()` under `lock` first, as the check and the start must be one step).
+        """
         with self._lock:
+            if self.busy():
+                raise RuntimeError(f"run {self._run_id} is in progress; {run_id} not started")
+            self._pause.clear()
+            self._abort.clear()
+            self._resume_fault.clear()
             self._run_id = run_id
             self._colony = None
-        self._set_state("IDLE")
-        self._thread = threading.Thread(
-            target=self._run, args=(run_id,), name=f"run:{run_id}", daemon=True
-        )
-        self._thread.start()
+            self._set_state("IDLE")
+            self._thread = threading.Thread(
+                target=self._run, args=(run_id,), name=f"run:{run_id}", daemon=True
+            )
+            self._thread.start()
 
     def pause(self) -> None:
         """Pause at the next step."""

@@ -136,14 +136,21 @@ class Orchestrator:
             return RunReply(run_id=run_id, state=self.machine.snapshot()[1], resumed=False)
 
     def resume_unfinished(self) -> str | None:
-        """Resume the station's unfinished run from the journal (at start-up); its id or None."""
-        run = self.journal.unfinished_run(self.cfg.bus.station)
-        if run is None:
-            return None
-        logger.info("resuming run %s from the journal (state %s)", run.run_id, run.state)
+        """Resume the station's unfinished run from the journal; its id, or None.
+
+        None when there is no unfinished run, or a run thread is already working (an
+        orchestrator/run that came at the same time): the check and the start are one step under
+        the machine's lock, so two requests never start two threads on one run.
+        """
         with self.machine.lock:
+            if self.busy():
+                return None
+            run = self.journal.unfinished_run(self.cfg.bus.station)
+            if run is None:
+                return None
+            logger.info("resuming run %s from the journal (state %s)", run.run_id, run.state)
             self.machine.launch(run.run_id)
-        return run.run_id
+            return run.run_id
 
     def control(self, req: ControlRequest) -> StatusReply:
         """Pause, resume or abort the current run."""
@@ -154,8 +161,8 @@ class Orchestrator:
             self.machine.emit("run.pause.started")
         elif req.action == "resume":
             self.machine.resume()
-            if not self.busy() and self.journal.unfinished_run(self.cfg.bus.station) is not None:
-                self.resume_unfinished()
+            # with no run thread (auto_resume off, an internal fault) the journal's run starts again
+            self.resume_unfinished()
             self.machine.emit("run.resume.completed")
         else:
             if not self.busy():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -12,10 +13,17 @@ import zenoh
 
 from colonypick.schemas.common import Empty
 from colonypick.schemas.orchestrator import ControlRequest, Event, RunReply, RunRequest, StatusReply
-from colonypick.services.common.bus import RemoteError, call, decode_sample, open_session
+from colonypick.services.common.bus import (
+    RemoteError,
+    ServiceError,
+    call,
+    decode_sample,
+    open_session,
+)
 from colonypick.services.common.service import Service
 from colonypick.services.orchestrator.config import OrchestratorConfig
 from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.runner import Orchestrator
 from colonypick.services.orchestrator.service import setup
 from tests.conftest import wait_for, wait_serving
 from tests.orchestrator.doubles import Station, World, orchestrator_yaml
@@ -458,3 +466,59 @@ def test_a_device_fault_while_hovering_waits_then_the_run_starts_over(harness) -
     h.control("resume")
     st = h.wait_state("DONE")
     assert st.counts.picked == 5 and st.counts.failed == 0
+
+
+def _run_and_resume_at_once(orch: Orchestrator) -> dict[str, Any]:
+    """orchestrator/run and a resume released together; what each answered."""
+    barrier = threading.Barrier(2)
+    answers: dict[str, Any] = {}
+
+    def run() -> None:
+        barrier.wait()
+        try:
+            answers["run"] = orch.start_run(RunRequest())
+        except ServiceError as exc:  # the resume came first: a run is in progress
+            answers["run"] = exc.code
+
+    def resume() -> None:
+        barrier.wait()
+        answers["resume"] = orch.control(ControlRequest(action="resume")).state
+
+    both = [threading.Thread(target=run), threading.Thread(target=resume)]
+    for t in both:
+        t.start()
+    for t in both:
+        t.join(10)
+    return answers
+
+
+def test_a_run_and_a_resume_at_once_start_one_run_thread(router, tmp_path) -> None:
+    # orchestrator/run and orchestrator/control are served on threads of their own: a run and a
+    # resume that arrive together must not both start the journal's unfinished run
+    cfg = OrchestratorConfig.model_validate(orchestrator_yaml(tmp_path, router.endpoint))
+    session = open_session(cfg.bus)
+    journal = Journal(cfg.journal_file())
+    events: list[Event] = []
+    orch = Orchestrator(session, cfg, journal, events.append)
+    try:
+        for n in range(10):
+            run_id = f"race-{n}"
+            journal.create_run(run_id, "local", RunRequest().model_dump(mode="json"))
+            answers = _run_and_resume_at_once(orch)
+            assert set(answers) == {"run", "resume"}
+            # no service is up: the one run thread waits for them and stays alive
+            threads = [t for t in threading.enumerate() if t.name == f"run:{run_id}"]
+            assert len(threads) == 1, f"round {n}: {len(threads)} run threads"
+            started = [e for e in events if e.event == "run.start.started" and e.run_id == run_id]
+            assert len(started) == 1, f"round {n}: started {len(started)} times"
+            ran = answers["run"]
+            assert ran == "busy" or (ran.run_id == run_id and ran.resumed), ran
+            with pytest.raises(RuntimeError, match="in progress"):
+                orch.machine.launch(run_id)  # the machine itself never starts a second
+            orch.control(ControlRequest(action="abort"))
+            assert orch.wait(timeout_s=10)
+            assert journal.run(run_id).state == "aborted"
+    finally:
+        orch.close()
+        journal.close()
+        session.close()
