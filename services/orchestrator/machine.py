@@ -12,7 +12,7 @@ DISPENSE) -> DONE, with PAUSED and FAULT from anywhere:
 
 Every step is written to the journal before and after its motion, so a restarted orchestrator
 resumes where the last one stopped (see `journal.py`). The calls to the other services, and what
-their failures become, are `station.py`'s; here a failed colony is recorded and the run goes on,
+their failures become, are `client.py`'s; here a failed colony is recorded and the run goes on,
 a device fault or `RunFault` waits in FAULT for the operator's resume (which homes the arm) or
 abort, and an operator's pause waits in PAUSED between steps.
 """
@@ -32,6 +32,15 @@ from colonypick.schemas.camera import CameraIntrinsics, FrameHeader
 from colonypick.schemas.orchestrator import Event, RunRequest, State
 from colonypick.schemas.vision import SegmentReply
 from colonypick.services.common.geometry import GeometryError, HandEyeCorrection, PinholeCamera
+from colonypick.services.orchestrator.client import (
+    ColonyFailed,
+    DeviceFault,
+    Frame,
+    Retake,
+    RunFault,
+    StationClient,
+    arm_joints,
+)
 from colonypick.services.orchestrator.config import DestinationConfig, OrchestratorConfig
 from colonypick.services.orchestrator.events import Emitter
 from colonypick.services.orchestrator.journal import (
@@ -41,15 +50,6 @@ from colonypick.services.orchestrator.journal import (
     PickRecord,
 )
 from colonypick.services.orchestrator.planner import Candidate, plan_picks
-from colonypick.services.orchestrator.station import (
-    ColonyFailed,
-    DeviceFault,
-    Frame,
-    Retake,
-    RunFault,
-    StationClient,
-    arm_joints,
-)
 
 logger = logging.getLogger(__name__)
 
@@ -130,18 +130,25 @@ class PickMachine:
     # what the operator asks -----------------------------------------------------------------------
 
     def launch(self, run_id: str) -> None:
-        """Start (or resume, from the journal) run `run_id` on a new thread."""
-        self._pause.clear()
-        self._abort.clear()
-        self._resume_fault.clear()
+        """Start (or resume, from the journal) run `run_id` on a new thread.
+
+        Raises:
+            RuntimeError: a run thread is working; there is never a second one (callers check
+                `busy()` under `lock` first, as the check and the start must be one step).
+        """
         with self._lock:
+            if self.busy():
+                raise RuntimeError(f"run {self._run_id} is in progress; {run_id} not started")
+            self._pause.clear()
+            self._abort.clear()
+            self._resume_fault.clear()
             self._run_id = run_id
             self._colony = None
-        self._set_state("IDLE")
-        self._thread = threading.Thread(
-            target=self._run, args=(run_id,), name=f"run:{run_id}", daemon=True
-        )
-        self._thread.start()
+            self._set_state("IDLE")
+            self._thread = threading.Thread(
+                target=self._run, args=(run_id,), name=f"run:{run_id}", daemon=True
+            )
+            self._thread.start()
 
     def pause(self) -> None:
         """Pause at the next step."""

@@ -2,7 +2,7 @@
 
 The work is split by role:
 
-- `station.py`: the other services (camera, vision, ik, arm): which are alive, the typed calls,
+- `client.py`: the other services (camera, vision, ik, arm): which are alive, the typed calls,
   and the one retry and error policy;
 - `machine.py`: the state machine, IDLE -> HOVER -> CAPTURE -> SEGMENT -> PLAN -> per colony
   (APPROACH -> SAMPLE -> RETRACT -> DISPENSE) -> DONE, with PAUSED and FAULT, on its own thread;
@@ -15,13 +15,11 @@ This module starts runs, passes the operator's pause / resume / abort on and rep
 from __future__ import annotations
 
 import logging
-import math
 import time
 import uuid
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from colonypick.schemas.camera import FrameHeader
 from colonypick.schemas.orchestrator import (
     ControlRequest,
     Counts,
@@ -31,11 +29,7 @@ from colonypick.schemas.orchestrator import (
     StatusReply,
 )
 from colonypick.services.common.bus import ServiceError
-from colonypick.services.common.geometry import PinholeCamera
-from colonypick.services.orchestrator.config import OrchestratorConfig
-from colonypick.services.orchestrator.journal import Journal
-from colonypick.services.orchestrator.machine import END_MESSAGE, PickMachine, RunAborted
-from colonypick.services.orchestrator.station import (
+from colonypick.services.orchestrator.client import (
     PLUNGER_JOINTS,
     ColonyFailed,
     DeviceFault,
@@ -43,6 +37,9 @@ from colonypick.services.orchestrator.station import (
     StationClient,
     arm_joints,
 )
+from colonypick.services.orchestrator.config import OrchestratorConfig
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.machine import END_MESSAGE, PickMachine, RunAborted
 
 __all__ = [
     "END_MESSAGE",
@@ -52,7 +49,6 @@ __all__ = [
     "Orchestrator",
     "RunAborted",
     "RunFault",
-    "angle_deg",
     "arm_joints",
     "new_run_id",
 ]
@@ -140,14 +136,21 @@ class Orchestrator:
             return RunReply(run_id=run_id, state=self.machine.snapshot()[1], resumed=False)
 
     def resume_unfinished(self) -> str | None:
-        """Resume the station's unfinished run from the journal (at start-up); its id or None."""
-        run = self.journal.unfinished_run(self.cfg.bus.station)
-        if run is None:
-            return None
-        logger.info("resuming run %s from the journal (state %s)", run.run_id, run.state)
+        """Resume the station's unfinished run from the journal; its id, or None.
+
+        None when there is no unfinished run, or a run thread is already working (an
+        orchestrator/run that came at the same time): the check and the start are one step under
+        the machine's lock, so two requests never start two threads on one run.
+        """
         with self.machine.lock:
+            if self.busy():
+                return None
+            run = self.journal.unfinished_run(self.cfg.bus.station)
+            if run is None:
+                return None
+            logger.info("resuming run %s from the journal (state %s)", run.run_id, run.state)
             self.machine.launch(run.run_id)
-        return run.run_id
+            return run.run_id
 
     def control(self, req: ControlRequest) -> StatusReply:
         """Pause, resume or abort the current run."""
@@ -158,8 +161,8 @@ class Orchestrator:
             self.machine.emit("run.pause.started")
         elif req.action == "resume":
             self.machine.resume()
-            if not self.busy() and self.journal.unfinished_run(self.cfg.bus.station) is not None:
-                self.resume_unfinished()
+            # with no run thread (auto_resume off, an internal fault) the journal's run starts again
+            self.resume_unfinished()
             self.machine.emit("run.resume.completed")
         else:
             if not self.busy():
@@ -175,16 +178,3 @@ class Orchestrator:
     def wait(self, timeout_s: float | None = None) -> bool:
         """Wait for the run thread to end; True if it did."""
         return self.machine.wait(timeout_s)
-
-    def hover_joints(self) -> dict[str, float]:
-        """Joints [rad] that put the camera above the plate centre (see `PickMachine`)."""
-        return self.machine.hover_joints()
-
-    def camera_model(self, header: FrameHeader) -> PinholeCamera:
-        """The pinhole model of a frame: its header's intrinsics, else the configured ones."""
-        return self.machine.camera_model(header)
-
-
-def angle_deg(rad: float) -> float:
-    """Radians to degrees, for display."""
-    return rad * 180.0 / math.pi
