@@ -6,7 +6,7 @@ orchestrator. Service modules are imported lazily so a machine with only some ex
 runs the commands it has.
 
 Exit codes: `colonypick.services.common.exitcodes.ExitCode` (0 ok, 1 error reply, 2 no reply or
-timeout, 3 cannot connect).
+timeout (and a bad command line), 3 cannot connect, 130 Ctrl-C).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any
 
 from colonypick.schemas.keys import PREFIX, SERVICES
 from colonypick.services.common.args import add_bus_flags, bus_config
-from colonypick.services.common.exitcodes import ExitCode
+from colonypick.services.common.exitcodes import USAGE, ExitCode
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +201,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         return int(module.main(args))
     except ConfigError as exc:  # every service's config errors end the same way
         print(f"error: {exc}", file=sys.stderr)
-        return ExitCode.USAGE
+        return USAGE
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -275,11 +275,11 @@ def main(argv: list[str] | None = None) -> int:
     func = getattr(args, "func", None)
     if func is None:
         parser.print_help()
-        return ExitCode.USAGE
+        return USAGE
     try:
-        return int(func(args) or 0)
+        return int(func(args) or ExitCode.OK)
     except KeyboardInterrupt:
-        return 130
+        return ExitCode.INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import json
 import logging
 import sys
 
-from colonypick.services.common.exitcodes import ExitCode
+from colonypick.services.common.exitcodes import USAGE, ExitCode
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             print(
                 f"error: unknown services {unknown}; choose from {STACK_SERVICES}", file=sys.stderr
             )
-            return ExitCode.USAGE
+            return USAGE
     specs = stack_specs(
         args.port,
         station=args.station or "local",

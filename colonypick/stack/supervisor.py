@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import IO
 
 from colonypick.schemas.keys import SERVICES
+from colonypick.services.common.exitcodes import ExitCode
 
 logger = logging.getLogger(__name__)
 
@@ -234,7 +235,7 @@ class Supervisor:
                 signal.signal(s, h)
         if got:
             logger.info("stopped on signal %d", got[0])
-        return 0
+        return ExitCode.OK
 
     def __enter__(self) -> Supervisor:
         self.start()

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from colonypick.services.common.exitcodes import ExitCode
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``arm firmware build|sim``, ``arm calibrate`` and ``arm selftest``."""
@@ -53,7 +55,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         res = build(with_sim=not args.no_sim)
     except FirmwareError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
     print(f"firmware: {res.hex}")
     print(res.summary())
     if res.sim is not None:
@@ -69,7 +71,7 @@ def cmd_build(args: argparse.Namespace) -> int:
                 }
             )
         )
-    return 0
+    return ExitCode.OK
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -82,7 +84,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         res = build(with_sim=True)
     except FirmwareError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
     assert res.sim is not None
     cmd = [str(res.sim)]
     if args.pulses:
@@ -94,7 +96,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         # the harness goes when this process goes, even on SIGTERM or SIGKILL
         return subprocess.call(cmd, preexec_fn=die_with_parent)
     except KeyboardInterrupt:
-        return 0
+        return ExitCode.OK
 
 
 def _port(args: argparse.Namespace) -> str:
@@ -131,10 +133,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             drv.close()
     except CalibrationAborted as exc:
         print(f"calibration aborted: {exc}; nothing saved", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
     except LinkError as exc:
         print(f"error: {exc}{_busy_hint(exc)}", file=sys.stderr)
-        return 2
+        return ExitCode.NO_REPLY
     finally:
         if sim is not None:
             sim.stop()
@@ -146,7 +148,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"(or COLONYPICK_ARM__CALIBRATION={full}), then restart `colonypick serve arm`",
         file=sys.stderr,
     )
-    return 0
+    return ExitCode.OK
 
 
 def _busy_hint(exc: Exception) -> str:
@@ -179,4 +181,4 @@ def cmd_selftest(args: argparse.Namespace) -> int:
         print(f"error: {e}{_busy_hint(Exception(e))}", file=sys.stderr)
     if args.json:
         print(json.dumps(res))
-    return 0 if res["passed"] else 1
+    return ExitCode.OK if res["passed"] else ExitCode.ERROR

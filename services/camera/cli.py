@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from colonypick.services.common.exitcodes import ExitCode
+
 logger = logging.getLogger(__name__)
 
 
@@ -30,7 +32,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         res = calibrate_images(images, pattern, args.square_mm / 1000.0, min_views=args.min_views)
     except (CalibrationError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
     save_intrinsics(res.intrinsics, args.out)
     i = res.intrinsics
     figures = {
@@ -54,7 +56,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             f"fx={i.fx:.2f} fy={i.fy:.2f} cx={i.cx:.2f} cy={i.cy:.2f} "
             f"dist={[round(d, 5) for d in i.dist]} rms={res.rms_px:.3f} px -> {args.out}"
         )
-    return 0
+    return ExitCode.OK
 
 
 def _camera_pose_from_joints(args: argparse.Namespace, joints: dict[str, float]) -> Any:
@@ -115,10 +117,10 @@ def cmd_handeye(args: argparse.Namespace) -> int:
         res = hand_eye_from_board(cam, pose, gray, pattern, args.square_mm / 1000.0, board)
     except (CalibrationError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
     except bus.CallError as exc:
         print(f"error: ik/fk: {exc}", file=sys.stderr)
-        return 2
+        return ExitCode.NO_REPLY
     Path(args.out).write_text(json.dumps(res.correction.to_dict(), indent=2))
     figures = {
         "error_before_mm": res.error_before_m * 1000.0,
@@ -135,7 +137,7 @@ def cmd_handeye(args: argparse.Namespace) -> int:
             f"hand-eye: {res.corners} corners, error {res.error_before_m * 1000:.2f} mm -> "
             f"{res.error_after_m * 1000:.3f} mm after correction; written to {args.out}"
         )
-    return 0
+    return ExitCode.OK
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

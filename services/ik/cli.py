@@ -19,6 +19,8 @@ import logging
 import sys
 from typing import Any
 
+from colonypick.services.common.exitcodes import USAGE, ExitCode
+
 log = logging.getLogger(__name__)
 
 
@@ -103,10 +105,10 @@ def cmd_dataset(args: argparse.Namespace) -> int:
         ds = make_dataset(kin, args.n, seed=args.seed, device=args.device)
     except KinematicsError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return USAGE
     path = ds.save(args.out)
     print(f"wrote {len(ds)} samples of {kin.robot_name}/{kin.tip_link} ({kin.n} joints) to {path}")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -135,14 +137,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         )
     except KinematicsError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return USAGE
     print(
         f"trained {kin.robot_name}/{kin.tip_link} in {metrics['train_wall_s']:.1f} s: raw MDN "
         f"median error {metrics['raw_error_mm_median']:.2f} mm; wrote {args.out}"
     )
     if args.json:
         print(json.dumps(metrics))
-    return 0
+    return ExitCode.OK
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -158,7 +160,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         solver = IKSolver.load(model)
     except KinematicsError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return USAGE
     figures = evaluate(
         solver, n=args.n, seed=args.seed, options=SolveOptions(tolerance_m=args.tolerance)
     )
@@ -175,7 +177,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(f"{key:28s} {_fmt(value)}")
     if args.json:
         print(json.dumps(figures))
-    return 0
+    return ExitCode.OK
 
 
 def _fmt(v: Any) -> str:
@@ -201,7 +203,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         res = solver.solve(np.array([[args.x, args.y, args.z]]), opt)
     except (KinematicsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return USAGE
     kin = solver.kin
     answer: dict[str, Any] = {
         "ok": bool(res.ok[0]),
@@ -225,4 +227,4 @@ def cmd_solve(args: argparse.Namespace) -> int:
             f"{args.tolerance * 1e3:.3f} mm",
             file=sys.stderr,
         )
-    return 0 if answer["ok"] else 1
+    return ExitCode.OK if answer["ok"] else ExitCode.ERROR

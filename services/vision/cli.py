@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from colonypick.services.common.exitcodes import USAGE, ExitCode
 from colonypick.services.vision.defaults import (
     BACKENDS,
     INPUT_HEADROOM,
@@ -100,7 +101,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
         generate(Path(args.out), args.n, args.seed, args.size, workers=args.workers,
                  progress=progress)
     print(f"wrote {args.n} plates to {args.out}")
-    return 0
+    return ExitCode.OK
 
 
 def _pairs_from_args(folders: list[str] | None, yolo: list[str] | None,
@@ -140,7 +141,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if not pairs:
             print("error: no training data (give --data, --yolo, --labelme or --synth)",
                   file=sys.stderr)
-            return 2
+            return USAGE
         cfg = TrainConfig(
             train_pairs=pairs, val_pairs=val, out=Path(args.out), epochs=args.epochs,
             batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
@@ -165,7 +166,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(json.dumps({"val_iou": best["val_iou"], "val_dice": best["val_dice"],
                           "epoch": best["epoch"], "train_time_s": meta["train_time_s"],
                           "out": str(args.out)}))
-    return 0
+    return ExitCode.OK
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -186,7 +187,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         for k, v in res.items():
             print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_segment(args: argparse.Namespace) -> int:
@@ -201,12 +202,12 @@ def cmd_segment(args: argparse.Namespace) -> int:
         img = read_rgb(Path(args.image))
     except (OSError, ValueError) as exc:
         print(f"error: {args.image}: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
     try:
         out = seg.segment(img, _post_config(args), args.dish)
     except NoDishError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return ExitCode.ERROR
     cols = out.result.colonies
     if args.overlay:
         ov = overlay(img, out.result, out.dish)
@@ -222,7 +223,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
         for c in cols:
             print(f"  #{c.id:<4} pick ({c.pick[0]:.1f}, {c.pick[1]:.1f}) area {c.area_px:.0f} px "
                   f"circ {c.circularity:.2f} {'ok' if c.pickable else c.reject_reason}")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_quantize(args: argparse.Namespace) -> int:
@@ -237,7 +238,7 @@ def cmd_quantize(args: argparse.Namespace) -> int:
                    Path(args.out) if args.out else None, extra, args.n, args.seed)
     print(json.dumps(res) if args.json else
           f"wrote {res['out']} ({res['bytes'] / 1e6:.2f} MB; calibration: {res['calibration']})")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_average(args: argparse.Namespace) -> int:
@@ -248,12 +249,12 @@ def cmd_average(args: argparse.Namespace) -> int:
         model, meta = average_checkpoints([Path(p) for p in args.checkpoints], args.mix)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return USAGE
     meta["command"] = "colonypick vision " + " ".join(sys.argv[2:])
     save_checkpoint(Path(args.out), model, meta)
     print(f"wrote {args.out}: mean of {len(args.checkpoints)} checkpoints "
           f"({', '.join(f'{f:.2f}' for f in (args.mix or []))})")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_labelme(args: argparse.Namespace) -> int:
@@ -262,7 +263,7 @@ def cmd_labelme(args: argparse.Namespace) -> int:
 
     n = import_labelme(Path(args.src), Path(args.out))
     print(f"converted {n} Labelme files to {args.out}")
-    return 0
+    return ExitCode.OK
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
