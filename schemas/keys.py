@@ -8,6 +8,7 @@ Keys are `colonypick/<station>/<service>/<endpoint>` (docs/architecture.md, Keys
 from __future__ import annotations
 
 import re
+from typing import TYPE_CHECKING
 
 from colonypick.schemas.endpoints import SERVICES, TABLE
 
@@ -37,20 +38,48 @@ class Keys:
 
     Every endpoint of the table is an attribute `<service>_<endpoint>` (`keys.arm_move`,
     `keys.camera_preview`, ...); `alive_all` matches every liveliness token of the station.
+    The attributes are declared here so a type checker refuses a misspelt key; their values come
+    from the table, and tests/common/test_endpoints.py holds the two to the same names.
     """
 
+    station: str
+    alive_all: str
+
+    camera_capture: str
+    camera_preview: str
+    camera_info: str
+    vision_segment: str
+    vision_info: str
+    ik_solve: str
+    ik_fk: str
+    ik_info: str
+    arm_move: str
+    arm_syringe: str
+    arm_home: str
+    arm_stop: str
+    arm_state: str
+    arm_info: str
+    orchestrator_run: str
+    orchestrator_control: str
+    orchestrator_status: str
+    orchestrator_events: str
+    orchestrator_info: str
+
     def __init__(self, station: str = "local") -> None:
+        """The keys of `station` (a station name, or `*` for every station)."""
         self.station = check_station(station)
         for e in TABLE:
             setattr(self, e.attr, key(self.station, e.service, e.name))
         self.alive_all = f"{PREFIX}/{self.station}/alive/*"
 
-    def __getattr__(self, name: str) -> str:
-        """Only reached for a name that is not an endpoint: say which ones exist."""
-        if name.startswith("__"):
-            raise AttributeError(name)
-        known = ", ".join(e.attr for e in TABLE)
-        raise AttributeError(f"Keys has no endpoint {name!r}; the endpoints are: {known}")
+    if not TYPE_CHECKING:  # a type checker must not see it, or it would accept any name
+
+        def __getattr__(self, name: str) -> str:
+            """Only reached for a name that is not an endpoint: say which ones exist."""
+            if name.startswith("__"):
+                raise AttributeError(name)
+            known = ", ".join(e.attr for e in TABLE)
+            raise AttributeError(f"Keys has no endpoint {name!r}; the endpoints are: {known}")
 
     def alive(self, service: str) -> str:
         """Liveliness token key of a service: `colonypick/<station>/alive/<service>`."""

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import re
 import threading
 import time
-from pathlib import Path
 from typing import get_args
 
 import pytest
 import zenoh
+from pydantic import BaseModel
 
 from colonypick.schemas import keys as keys_module
 from colonypick.schemas.arm import (
@@ -29,7 +28,6 @@ from colonypick.services.common.bus import RemoteError, ServiceError
 from colonypick.services.common.service import Service
 from tests.conftest import wait_for
 
-ROOT = Path(__file__).resolve().parents[2]
 KEYS_METHODS = {"alive", "info", "endpoint", "station", "alive_all"}
 
 
@@ -43,6 +41,13 @@ def test_every_row_is_a_keys_attribute_with_its_key_and_nothing_else_is():
     assert endpoint_attrs == {e.attr for e in TABLE}
 
 
+def test_the_declared_keys_attributes_are_the_rows_of_the_table():
+    """The annotations a type checker reads name exactly the table's rows, in its order."""
+    declared = [a for a in Keys.__annotations__ if a not in KEYS_METHODS]
+    assert declared == [e.attr for e in TABLE]
+    assert set(Keys.__annotations__.values()) == {"str"}
+
+
 def test_the_keys_of_the_contract_stay_what_they_were():
     k = Keys("local")
     assert k.arm_move == "colonypick/local/arm/move"
@@ -54,38 +59,52 @@ def test_the_keys_of_the_contract_stay_what_they_were():
 
 def test_a_misspelt_key_names_the_real_ones():
     with pytest.raises(AttributeError, match="arm_move"):
-        _ = Keys("local").arm_mvoe
+        _ = Keys("local").arm_mvoe  # type: ignore[attr-defined]
 
 
-def test_every_keys_attribute_used_in_the_tree_is_an_endpoint():
-    """A static check in place of typed attributes: `keys.<name>` must name a row of the table."""
-    known = {e.attr for e in TABLE} | KEYS_METHODS
-    used: dict[str, str] = {}
-    for folder in ("colonypick", "services", "schemas", "tests", "bench"):
-        for path in (ROOT / folder).rglob("*.py"):
-            text = path.read_text()
-            # `K` is the tests' name for a station's Keys, where a file defines it so
-            pattern = r"(?:\bkeys|\bK)\." if "K = Keys(" in text else r"\bkeys\."
-            for m in re.finditer(pattern + r"([a-z_]+)\b", text):
-                used.setdefault(m.group(1), str(path.relative_to(ROOT)))
-    assert "arm_move" in used  # the scan sees the services' uses
-    unknown = {name: where for name, where in used.items() if name not in known}
-    assert not unknown, f"Keys attributes that are no endpoint: {unknown}"
+def _names(models: tuple[type[BaseModel] | None, type[BaseModel] | None]) -> tuple[str | None, ...]:
+    return tuple(None if m is None else m.__name__ for m in models)
 
 
-def test_the_registry_is_the_table():
-    assert {e.path: (e.request, e.reply) for e in TABLE} == ENDPOINTS
-    assert ENDPOINTS["arm/state"] == (None, ArmState)
+# The contract's endpoints with their (request, reply) models; a change here is a wire change.
+CONTRACT = {
+    "camera/capture": ("CaptureRequest", "FrameHeader"),
+    "camera/preview": (None, "FrameHeader"),
+    "camera/info": ("Empty", "ServiceInfo"),
+    "vision/segment": ("SegmentRequest", "SegmentReply"),
+    "vision/info": ("Empty", "ServiceInfo"),
+    "ik/solve": ("SolveRequest", "SolveReply"),
+    "ik/fk": ("FKRequest", "FKReply"),
+    "ik/info": ("Empty", "ServiceInfo"),
+    "arm/move": ("MoveRequest", "MoveReply"),
+    "arm/syringe": ("SyringeRequest", "SyringeReply"),
+    "arm/home": ("HomeRequest", "JointsReply"),
+    "arm/stop": ("StopRequest", "JointsReply"),
+    "arm/state": (None, "ArmState"),
+    "arm/info": ("Empty", "ServiceInfo"),
+    "orchestrator/run": ("RunRequest", "RunReply"),
+    "orchestrator/control": ("ControlRequest", "StatusReply"),
+    "orchestrator/status": ("Empty", "StatusReply"),
+    "orchestrator/events": (None, "Event"),
+    "orchestrator/info": ("Empty", "ServiceInfo"),
+}
+
+
+def test_the_table_and_the_registry_are_the_contract():
+    assert len(CONTRACT) == 19
+    assert [(e.path, _names((e.request, e.reply))) for e in TABLE] == list(CONTRACT.items())
+    assert list(ENDPOINTS) == list(CONTRACT)
+    assert {path: _names(models) for path, models in ENDPOINTS.items()} == CONTRACT
     assert ENDPOINTS["arm/home"] == (HomeRequest, JointsReply)
 
 
 def test_one_list_of_services_and_every_service_has_info():
-    assert keys_module.SERVICES is SERVICES
+    assert keys_module.SERVICES == ("camera", "vision", "ik", "arm", "orchestrator")
     assert SERVICES == ("camera", "vision", "ik", "arm", "orchestrator")
     for name in SERVICES:
         assert lookup(name, "info").kind == "queryable"
         assert of_service(name)[0].service == name
-    assert {e.service for e in TABLE} == set(SERVICES)
+    assert [e.path for e in of_service("ik")] == ["ik/solve", "ik/fk", "ik/info"]
 
 
 def test_paths_are_unique_and_publishers_have_no_request():
@@ -99,9 +118,13 @@ def test_paths_are_unique_and_publishers_have_no_request():
         lookup("arm", "teleport")
 
 
-def test_error_codes_are_the_error_code_literal():
-    assert get_args(ErrorCode) == ERROR_CODES
-    assert "out_of_limits" in ERROR_CODES and len(ERROR_CODES) == 7
+def test_the_error_codes_stay_what_they_were():
+    expected = (
+        "invalid_request", "unreachable", "out_of_limits", "busy", "not_ready", "device_fault",
+        "internal",
+    )
+    assert expected == ERROR_CODES
+    assert get_args(ErrorCode) == expected
 
 
 # ------------------------------------------------------------------------------------------
