@@ -27,6 +27,7 @@ if TYPE_CHECKING:
         CallTimeout,
         NoReply,
         RemoteError,
+        RunResult,
         RunTimeout,
         Station,
         StationError,
@@ -34,7 +35,8 @@ if TYPE_CHECKING:
 
 # The client opens Zenoh; `import colonypick` alone (e.g. for __version__) must stay cheap.
 _LAZY = {
-    "Station", "StationError", "RemoteError", "NoReply", "CallTimeout", "RunTimeout", "BusError"
+    "Station", "StationError", "RemoteError", "NoReply", "CallTimeout", "RunResult", "RunTimeout",
+    "BusError",
 }  # fmt: skip
 
 
@@ -52,6 +54,7 @@ __all__ = [
     "CallTimeout",
     "NoReply",
     "RemoteError",
+    "RunResult",
     "RunTimeout",
     "Station",
     "StationError",

@@ -18,17 +18,18 @@ Example (a stack running, e.g. `colonypick up --sim` in another terminal)::
 
     with Station(connect="tcp/127.0.0.1:7447") as station:
         print(station.status().state)
-        final = station.run(plate="plate-1", max_colonies=3, wait=True)
-        print(final.counts.picked, "picked")
+        result = station.run(plate="plate-1", max_colonies=3)
+        print(result.run_id, result.status.counts.picked, "picked")
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, TypeVar, overload
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from pydantic import BaseModel
 
@@ -57,8 +58,15 @@ from colonypick.services.common.bus import (
 )
 
 if TYPE_CHECKING:
+    from typing import TypeAlias
+
     import numpy as np
     import zenoh
+
+    Points: TypeAlias = (
+        Point3 | Sequence[Point3] | Sequence[float] | Sequence[Sequence[float]] | np.ndarray
+    )
+    """One target or many: a `Point3`, an (x, y, z) triple, a sequence of them, an (N, 3) array."""
 
 __all__ = [
     "BusError",
@@ -67,6 +75,7 @@ __all__ = [
     "Frame",
     "NoReply",
     "RemoteError",
+    "RunResult",
     "RunTimeout",
     "Station",
     "StationError",
@@ -79,6 +88,8 @@ StationError = CallError
 
 Rep = TypeVar("Rep", bound=BaseModel)
 
+logger = logging.getLogger(__name__)
+
 # A status query while the orchestrator restarts may hang until its timeout; short polls keep
 # `wait` responsive to the end of the run.
 _STATUS_POLL_TIMEOUT_S = 3.0
@@ -90,6 +101,22 @@ class RunTimeout(CallTimeout):
     def __init__(self, message: str, last: StatusReply | None) -> None:
         super().__init__(message)
         self.last = last
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What `Station.run` did: which run, whether it was resumed, and how it ended.
+
+    Attributes:
+        run_id: the journal id of the run.
+        resumed: the orchestrator resumed its unfinished run instead of starting the asked one
+            (the request's `plate`, `strategy`, `destination` and `max_colonies` were not applied).
+        status: the run's final `StatusReply` when `run` waited; None with `wait=False`.
+    """
+
+    run_id: str
+    resumed: bool
+    status: StatusReply | None = None
 
 
 @dataclass
@@ -165,6 +192,28 @@ def _image_bytes(image: bytes | str | Path | np.ndarray) -> bytes:
     return bytes(png.tobytes())
 
 
+def _targets(
+    points: Points,
+) -> list[Point3]:
+    """`points` as a list of `Point3`: one point or many, refused with a ValueError otherwise."""
+    import numpy as np
+
+    if isinstance(points, Point3):
+        return [points]
+    if isinstance(points, Sequence) and points and all(isinstance(p, Point3) for p in points):
+        return list(points)  # type: ignore[arg-type]
+    what = "points must be one (x, y, z) triple [m] or a sequence or (N, 3) array of them"
+    try:
+        rows = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what}: {exc}") from None
+    if rows.ndim != 2 or rows.shape[1] != 3 or rows.shape[0] == 0:
+        raise ValueError(f"{what}; got shape {np.shape(points)}")
+    if not np.isfinite(rows).all():
+        raise ValueError("points must be finite")
+    return [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in rows]
+
+
 class Station:
     """The client of one station: its services, called with the schema models.
 
@@ -182,7 +231,7 @@ class Station:
         from colonypick import Station
 
         with Station(connect="tcp/127.0.0.1:7447") as station:
-            run_id = station.run(plate="plate-1", wait=False)
+            run_id = station.run(plate="plate-1", wait=False).run_id
             station.pause()
             station.resume()
             final = station.wait(run_id, timeout_s=600)
@@ -260,27 +309,15 @@ class Station:
         `fields` are those of `RunRequest`: `plate`, `strategy`, `destination`, `max_colonies`.
         """
         request = RunRequest(**fields)
-        return self._call(self.keys.orchestrator_run, request, RunReply, timeout_s)
-
-    @overload
-    def run(
-        self,
-        *,
-        wait: Literal[False],
-        timeout_s: float | None = None,
-        on_status: Callable[[StatusReply], None] | None = None,
-        **fields: Any,
-    ) -> str: ...
-
-    @overload
-    def run(
-        self,
-        *,
-        wait: Literal[True] = True,
-        timeout_s: float | None = None,
-        on_status: Callable[[StatusReply], None] | None = None,
-        **fields: Any,
-    ) -> StatusReply: ...
+        reply = self._call(self.keys.orchestrator_run, request, RunReply, timeout_s)
+        if reply.resumed:
+            # the orchestrator finishes a crashed or stopped run before it starts another
+            logger.warning(
+                "the orchestrator resumed its unfinished run %s instead of starting a new one; "
+                "the request (%s) was not applied: wait for it or abort() it, then run again",
+                reply.run_id, request.model_dump_json(exclude={"schema_version"}),
+            )  # fmt: skip
+        return reply
 
     def run(
         self,
@@ -289,27 +326,38 @@ class Station:
         timeout_s: float | None = None,
         on_status: Callable[[StatusReply], None] | None = None,
         **fields: Any,
-    ) -> str | StatusReply:
+    ) -> RunResult:
         """Start a picking run; with `wait` (the default), wait for its end.
 
+        When the orchestrator holds an unfinished run (it crashed or was stopped mid-run), it
+        resumes that run instead of starting the asked one: the result says so (`resumed`), a
+        warning is logged, and the asked `fields` are not applied.
+
         Args:
-            wait: wait for the run to end and return its final `StatusReply`; False returns the
-                run's id at once.
-            timeout_s: with `wait`, give up after this long [s] (`RunTimeout`); None waits on.
+            wait: wait for the run to end (`RunResult.status` is its final status); False returns
+                as soon as the run has started.
+            timeout_s: with `wait`, give up after this long [s] (`RunTimeout`); None waits on
+                while the orchestrator answers (see `wait`).
             on_status: with `wait`, called with each new status of the run (a progress display).
             **fields: the `RunRequest` fields: `plate`, `strategy` ("inscribed" | "centroid"),
                 `destination` ("dish" | "well_plate_96" | None), `max_colonies`.
 
+        Raises:
+            RemoteError: the orchestrator refused (`busy`: a run is in progress).
+            RunTimeout: `timeout_s` passed first.
+            NoReply: the orchestrator does not answer (see `wait`).
+
         Example::
 
             with Station(connect="tcp/127.0.0.1:7447") as station:
-                final = station.run(plate="plate-1", wait=True, on_status=print)
-                assert final.state == "DONE"
+                result = station.run(plate="plate-1", on_status=print)
+                assert not result.resumed and result.status.state == "DONE"
         """
         reply = self.start_run(**fields)
         if not wait:
-            return reply.run_id
-        return self.wait(reply.run_id, timeout_s=timeout_s, on_status=on_status)
+            return RunResult(reply.run_id, reply.resumed)
+        final = self.wait(reply.run_id, timeout_s=timeout_s, on_status=on_status)
+        return RunResult(reply.run_id, reply.resumed, final)
 
     def wait(
         self,
@@ -317,24 +365,45 @@ class Station:
         timeout_s: float | None = None,
         on_status: Callable[[StatusReply], None] | None = None,
         poll_s: float = 0.25,
+        gone_s: float = 30.0,
     ) -> StatusReply:
         """Poll the orchestrator's status until run `run_id` ends; return its final status.
 
         A run ends DONE, FAULT, or IDLE with a reason (aborted). No status for a while is expected
         while the orchestrator restarts (it resumes from its journal), so failed status calls are
-        tolerated until `timeout_s` (None: no limit). `on_status` sees each changed status.
+        tolerated for `gone_s` in a row; longer, the orchestrator is taken to be gone, even
+        without a `timeout_s`. `on_status` sees each changed status.
+
+        Args:
+            run_id: the run to wait for (`RunResult.run_id`, `RunReply.run_id`).
+            timeout_s: give up after this long [s]; None: no limit while the orchestrator answers.
+            on_status: called with each changed status of the run.
+            poll_s: the pause between status calls [s].
+            gone_s: how long the status may go unanswered before `NoReply` [s].
 
         Raises:
             RunTimeout: `timeout_s` passed first; `.last` holds the newest status of the run.
+            NoReply: no status reply for `gone_s` (the orchestrator died or the link is down).
         """
+        if not gone_s > 0:
+            raise ValueError("gone_s must be > 0")
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         last: StatusReply | None = None
+        answered = time.monotonic()
         while deadline is None or time.monotonic() < deadline:
             try:
-                st = self.status(timeout_s=_STATUS_POLL_TIMEOUT_S)
-            except CallError:
+                st = self.status(timeout_s=min(_STATUS_POLL_TIMEOUT_S, gone_s))
+            except CallError as exc:
+                silent = time.monotonic() - answered
+                if silent > gone_s:
+                    state = f"; it was {last.state}" if last is not None else ""
+                    raise NoReply(
+                        f"the orchestrator has not answered status for {silent:.3g} s while "
+                        f"waiting for run {run_id}{state} ({exc}); is it running?"
+                    ) from exc
                 time.sleep(poll_s)
                 continue
+            answered = time.monotonic()
             if st.run_id == run_id:
                 if on_status is not None and st != last:
                     on_status(st)
@@ -435,17 +504,21 @@ class Station:
 
     def solve(
         self,
-        points: Sequence[Point3] | Sequence[Sequence[float]] | np.ndarray,
+        points: Points,
         timeout_s: float | None = None,
         **fields: Any,
     ) -> SolveReply:
         """Solve inverse kinematics for tip targets in the `base` frame [m].
 
         Args:
-            points: `Point3`s or (x, y, z) triples [m], or an (N, 3) array.
+            points: one target or many: a `Point3`, an (x, y, z) triple or a (3,) array, or a
+                sequence of `Point3`s or triples, or an (N, 3) array [m].
             timeout_s: reply timeout [s]; None uses the station's.
             **fields: the other `SolveRequest` fields (`tolerance_m`, `approach`, `near`,
                 `allow_partial`, `tip`).
+
+        Raises:
+            ValueError: `points` is not one or more finite (x, y, z) triples.
 
         Example::
 
@@ -453,9 +526,6 @@ class Station:
                 reply = station.solve([(0.15, 0.0, 0.05)], allow_partial=True)
                 print(reply.results[0].solution)
         """
-        targets = [
-            p if isinstance(p, Point3) else Point3(x=float(p[0]), y=float(p[1]), z=float(p[2]))
-            for p in points
-        ]
+        targets = _targets(points)
         request = SolveRequest(targets=targets, **fields)
         return self._call(self.keys.ik_solve, request, SolveReply, timeout_s)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import time
@@ -14,6 +15,7 @@ import pytest
 
 import colonypick
 from colonypick.schemas.arm import JointsReply, StopRequest
+from colonypick.schemas.common import Point3
 from colonypick.services.common.bus import open_session, serve
 from colonypick.station import (
     BusError,
@@ -23,7 +25,7 @@ from colonypick.station import (
     Station,
     StationError,
 )
-from tests.conftest import Router, colonypick_cmd, free_port
+from tests.conftest import ROOT, Router, colonypick_cmd, free_port
 from tests.orchestrator.doubles import Station as Doubles
 from tests.orchestrator.doubles import World
 from tests.orchestrator.test_runner import COLONIES, Harness
@@ -76,7 +78,9 @@ def test_the_client_is_the_package_api_and_its_errors_are_the_bus_errors() -> No
 def test_run_with_wait_picks_the_plate_and_returns_the_final_status(harness, station) -> None:
     h = harness()
     seen: list[Any] = []
-    final = station.run(plate="p1", wait=True, timeout_s=60, on_status=seen.append)
+    result = station.run(plate="p1", wait=True, timeout_s=60, on_status=seen.append)
+    final = result.status
+    assert final is not None and result.run_id == final.run_id and not result.resumed
     assert final.state == "DONE" and final.counts.picked == 5 and final.counts.failed == 0
     assert final.reason == "nothing found: all samples collected"
     assert h.journal().run(final.run_id).state == "done"
@@ -88,7 +92,9 @@ def test_run_with_wait_picks_the_plate_and_returns_the_final_status(harness, sta
 
 def test_pause_resume_and_abort_drive_the_run_and_busy_is_a_typed_error(harness, station) -> None:
     h = harness(World(colonies=list(COLONIES), move_s=0.15))
-    run_id = station.run(plate="p2", wait=False)
+    started = station.run(plate="p2", wait=False)
+    run_id = started.run_id
+    assert started.status is None and not started.resumed
     assert isinstance(run_id, str) and station.status().run_id == run_id
     h.wait_state("APPROACH", "SAMPLE", "RETRACT", "DISPENSE")
     station.pause()
@@ -115,6 +121,68 @@ def test_nobody_answering_raises_no_reply_and_wait_gives_up(station) -> None:
     with pytest.raises(RunTimeout) as exc:
         station.wait("no-such-run", timeout_s=0.5)
     assert exc.value.last is None and isinstance(exc.value, StationError)
+
+
+def test_an_unfinished_run_is_resumed_with_a_warning_not_the_asked_one(
+    harness, station, caplog
+) -> None:
+    h = harness(World(colonies=list(COLONIES), move_s=0.05), auto_resume=False)
+    first = station.run(plate="p1", wait=False)
+    deadline = time.monotonic() + 20
+    while station.status().counts.picked < 1:
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    h.stop_orchestrator()  # mid-run: the run stays unfinished in the journal
+    h.start_orchestrator()
+    with caplog.at_level(logging.WARNING, logger="colonypick.station"):
+        again = _answered(lambda: station.run(plate="p9", max_colonies=1, timeout_s=60))
+    assert again.resumed and again.run_id == first.run_id
+    assert again.status is not None and again.status.state == "DONE"
+    assert again.status.counts.picked == 5  # the asked max_colonies=1 was not applied
+    warned = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and first.run_id in warned[0].getMessage()
+    assert '"plate":"p9"' in warned[0].getMessage()
+    caplog.clear()
+    fresh = station.run(plate="p3", wait=False)  # nothing unfinished now: a new run, no warning
+    assert not fresh.resumed and fresh.run_id != first.run_id
+    assert not [r for r in caplog.records if r.levelno == logging.WARNING]
+    station.wait(fresh.run_id, timeout_s=60)
+
+
+def test_wait_without_a_timeout_notices_the_orchestrator_is_gone(harness, station) -> None:
+    h = harness(World(colonies=list(COLONIES), move_s=0.2))
+    run_id = station.run(plate="p1", wait=False).run_id
+    h.stop_orchestrator()  # it dies mid-run and nobody restarts it
+    t0 = time.monotonic()
+    with pytest.raises(NoReply, match="has not answered status") as exc:
+        station.wait(run_id, gone_s=1.0)
+    assert not isinstance(exc.value, RunTimeout)
+    assert time.monotonic() - t0 < 10
+    with pytest.raises(ValueError, match="gone_s"):
+        station.wait(run_id, gone_s=0)
+
+
+def test_solve_takes_one_point_or_many_and_refuses_other_shapes(
+    router: Router, station: Station
+) -> None:
+    with open_session(router.client_config()) as session:
+        doubles = Doubles(session, World(colonies=list(COLONIES)))
+        try:
+            one = _answered(lambda: station.solve(np.array([0.01, 0.02, 0.003])))
+            assert len(one.results) == 1 and one.results[0].solution is not None
+            assert len(station.solve((0.01, 0.02, 0.003)).results) == 1
+            assert len(station.solve(Point3(x=0.01, y=0.02, z=0.003)).results) == 1
+            many = station.solve(np.array([[0.01, 0.0, 0.0], [0.02, 0.0, 0.0]]))
+            assert len(many.results) == 2
+            mixed = station.solve([Point3(x=0.01, y=0.0, z=0.0), Point3(x=0.02, y=0.0, z=0.0)])
+            assert len(mixed.results) == 2
+        finally:
+            doubles.close()
+    # refused here, before anything is sent: no service needed for these
+    for bad in (np.zeros((2, 2)), [0.1, 0.2], np.zeros((1, 2, 3)), [], [[0.1, 0.2, 0.3], [0.1]],
+                [(0.1, float("nan"), 0.0)], "xyz"):
+        with pytest.raises(ValueError, match="points must be"):
+            station.solve(bad)
 
 
 def test_an_unreachable_router_is_a_bus_error() -> None:
@@ -162,12 +230,15 @@ def test_capture_segment_solve_and_stop_return_the_schema_models(
             doubles.close()
 
 
-PHOTO = Path("/work/shared/data/colony_v1i_yolov8/Original_img/05.E.coli.jpg")
+# the shared data folder sits beside the checkout (as in tests/vision/test_service.py)
+PHOTO = ROOT.parent / "shared" / "data" / "colony_v1i_yolov8" / "Original_img" / "05.E.coli.jpg"
 
 
 def test_segment_of_a_real_photo_by_the_real_vision_service(
     router: Router, station: Station, tmp_path: Path
 ) -> None:
+    if not PHOTO.exists():
+        pytest.skip(f"the shared photo {PHOTO} is not here")
     env = {**os.environ, "COLONYPICK_VISION__THREADS": "1"}
     log = tmp_path / "vision.log"
     with log.open("wb") as out:

@@ -95,7 +95,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Start a run (or resume the unfinished one) and wait for its end."""
     from colonypick.services.common.args import bus_config
     from colonypick.stack.progress import RunProgress
-    from colonypick.station import BusError, CallError, RemoteError, RunTimeout, Station
+    from colonypick.station import (
+        BusError,
+        CallError,
+        NoReply,
+        RemoteError,
+        RunTimeout,
+        Station,
+    )
 
     try:
         station = Station(connect=bus_config(args), timeout_s=10.0).open()
@@ -116,7 +123,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         except CallError as exc:
             print(f"error: the orchestrator does not answer: {exc}", file=sys.stderr)
             return ExitCode.NO_REPLY
-        print(f"run {rep.run_id} {'resumed' if rep.resumed else 'started'}", file=sys.stderr)
+        if rep.resumed:
+            print(
+                f"run {rep.run_id} resumed: the orchestrator finishes its unfinished run first; "
+                "this run's --plate/--strategy/--destination/--max-colonies were not applied "
+                "(`colonypick query orchestrator/control '{\"action\": \"abort\"}'` drops it)",
+                file=sys.stderr,
+            )
+        else:
+            print(f"run {rep.run_id} started", file=sys.stderr)
         if args.no_wait:
             if args.json:
                 print(rep.model_dump_json())
@@ -129,6 +144,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                 print("error: no status from the orchestrator", file=sys.stderr)
                 return ExitCode.NO_REPLY
             st = exc.last
+        except NoReply as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return ExitCode.NO_REPLY
     print(
         f"run {rep.run_id}: {st.state}: {st.reason or ''} (picked {st.counts.picked}, "
         f"failed {st.counts.failed} of {st.counts.pickable} pickable)",

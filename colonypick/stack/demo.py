@@ -159,9 +159,13 @@ def figures_of(
 def _wait_run(
     client: Station, run_id: str, timeout_s: float, progress: bool
 ) -> StatusReply | None:
-    """The run's final status, or its last one (None if none came) when `timeout_s` passes."""
+    """The run's final status, or its last one (None if none came) when `timeout_s` passes.
+
+    Raises:
+        DemoError: the orchestrator stopped answering (it died and was not restarted in time).
+    """
     from colonypick.stack.progress import RunProgress
-    from colonypick.station import RunTimeout
+    from colonypick.station import NoReply, RunTimeout
 
     try:
         if not progress:
@@ -170,6 +174,8 @@ def _wait_run(
             return client.wait(run_id, timeout_s=timeout_s, on_status=bar)
     except RunTimeout as exc:
         return exc.last
+    except NoReply as exc:
+        raise DemoError(str(exc)) from exc
 
 
 def run_demo(
