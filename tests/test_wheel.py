@@ -166,9 +166,19 @@ def test_the_command_and_a_torch_range_that_takes_jetpacks_build(wheel: Path) ->
             assert req.specifier.contains(version, prereleases=True), (req, version)
 
 
-def test_constraints_pin_the_torch_that_ci_installs() -> None:
-    pins = [ln.split("#")[0].strip() for ln in (ROOT / "constraints.txt").read_text().splitlines()]
-    assert "torch==2.13.0" in pins
+def test_the_pinned_torch_is_inside_the_range_and_every_install_uses_the_pin(wheel: Path) -> None:
+    pins = [Requirement(ln.split("#")[0]) for ln in (ROOT / "constraints.txt").read_text()
+            .splitlines() if ln.split("#")[0].strip()]  # fmt: skip
+    torch_pins = [str(s.version) for r in pins if r.name == "torch" for s in r.specifier]
+    assert len(torch_pins) == 1, pins
+    fields, _entry = _metadata(wheel)
+    for req in (Requirement(r) for r in fields["Requires-Dist"] if r.startswith("torch")):
+        # a pin outside an extra's range would make `pip install -c constraints.txt` fail
+        assert req.specifier.contains(torch_pins[0]), (req, torch_pins[0])
+    make = (ROOT / "Makefile").read_text()
+    assert re.search(r"pip install [^\n]*-c constraints\.txt", make), "make ignores the pin"
+    ci = (ROOT / ".ci" / "wheel-demo").read_text()
+    assert re.search(r'pip install [^\n]*-c "\$REPO/constraints\.txt"', ci), "CI ignores the pin"
 
 
 def test_the_image_builds_the_same_wheel_with_the_same_torch_pin() -> None:

@@ -12,8 +12,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from tests.conftest import ROOT
 
 # the folders that install under colonypick. (pyproject.toml's package-dir)
@@ -24,8 +22,8 @@ TARGET = "3.10"
 def _vermin(*paths: Path | str) -> subprocess.CompletedProcess[str]:
     exe = Path(sys.executable).parent / "vermin"
     found = str(exe) if exe.exists() else shutil.which("vermin")
-    if found is None:
-        pytest.skip("vermin is not installed (it is in the dev extra)")
+    # vermin is in the dev extra: without it the check would pass by not running
+    assert found is not None, "vermin is not installed: pip install -e '.[dev]'"
     return subprocess.run(
         [found, f"-t={TARGET}-", "--no-tips", "--violations", "--eval-annotations",
          *map(str, paths)],
