@@ -1,21 +1,24 @@
-"""The `colonypick arm` command group: firmware build/sim, calibrate, selftest."""
+"""The `colonypick arm` command group: firmware build/sim/flash, calibrate, selftest."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from colonypick.services.common.exitcodes import ExitCode
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``arm firmware build|sim``, ``arm calibrate`` and ``arm selftest``."""
+    """Add ``arm firmware build|sim|flash``, ``arm calibrate`` and ``arm selftest``."""
     arm = subparsers.add_parser("arm", help="the arm: firmware, calibration, self-test")
     sub = arm.add_subparsers(dest="arm_command", required=True)
 
-    fw = sub.add_parser("firmware", help="build the Uno firmware or run it in simavr")
+    fw = sub.add_parser("firmware", help="build the Uno firmware, run it in simavr, flash it")
     fws = fw.add_subparsers(dest="firmware_command", required=True)
     p = fws.add_parser("build", help="compile the firmware (and the simavr harness)")
     p.add_argument("--no-sim", action="store_true", help="skip the simavr harness")
@@ -25,6 +28,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--link", default=None, help="also point this symlink at the pty")
     p.add_argument("--pulses", action="store_true", help="print measured pulse widths")
     p.set_defaults(func=cmd_sim)
+    p = fws.add_parser(
+        "flash",
+        help="build the firmware and upload it to the Uno with avrdude",
+        description="Build the firmware (into the same cache `firmware build` uses) and upload it "
+        "with avrdude over the Uno's bootloader (115200 baud). Stop `colonypick serve arm` first: "
+        "it holds the port.",
+    )
+    p.add_argument("--port", required=True, help="the Uno's serial port, e.g. /dev/ttyACM0")
+    p.set_defaults(func=cmd_flash)
 
     p = sub.add_parser("calibrate", help="guided joint-by-joint calibration (reads stdin)")
     _port_flags(p)
@@ -74,10 +86,57 @@ def cmd_build(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
+class FlashError(RuntimeError):
+    """The firmware cannot be flashed from here (avrdude missing, the build failed)."""
+
+
+def flash(
+    port: str,
+    runner: Callable[[list[str]], int] = subprocess.call,
+    which: Callable[[str], str | None] = shutil.which,
+) -> int:
+    """Build the firmware and upload it to the Uno on `port`; return avrdude's exit status.
+
+    The firmware's own Makefile does the upload (`make flash`), pointed at the build folder that
+    `simavr.build` chose: an installed package keeps the sources in site-packages, where neither
+    `make -C firmware` nor a build folder beside them works. `runner` runs the argv (tests pass
+    their own so nothing is flashed), `which` finds avrdude.
+
+    Raises:
+        FlashError: avrdude is not installed, or the firmware does not build.
+    """
+    from colonypick.services.arm.simavr import FirmwareError, build, firmware_dir
+
+    if which("avrdude") is None:
+        raise FlashError("avrdude is not installed: sudo apt-get install avrdude")
+    try:
+        res = build(with_sim=False)
+    except FirmwareError as exc:
+        raise FlashError(str(exc)) from exc
+    argv = ["make", "-C", str(firmware_dir()), f"BUILD={res.hex.parent}", "flash", f"PORT={port}"]
+    return runner(argv)
+
+
+def cmd_flash(args: argparse.Namespace) -> int:
+    """Build the firmware and flash it to the Uno on ``--port``."""
+    try:
+        code = flash(args.port)
+    except FlashError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return ExitCode.ERROR
+    if code != 0:
+        print(
+            f"error: avrdude could not flash {args.port} (make exited {code}); is the Uno on "
+            "that port, and no `colonypick serve arm` holding it?",
+            file=sys.stderr,
+        )
+        return ExitCode.ERROR
+    print(f"firmware flashed to {args.port}")
+    return ExitCode.OK
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     """Run the harness in the foreground (it prints ``pty PATH``); Ctrl-C stops it."""
-    import subprocess
-
     from colonypick.services.arm.simavr import FirmwareError, build, die_with_parent
 
     try:

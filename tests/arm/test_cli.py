@@ -121,3 +121,48 @@ def test_a_killed_cli_leaves_no_simulator_behind(built, router, how):
             if "armsim" in _cmdline(pid):
                 with contextlib.suppress(OSError):
                     os.kill(pid, signal.SIGKILL)
+
+
+def test_firmware_flash_runs_the_makefiles_upload_on_the_cached_build(built):
+    from colonypick.services.arm.cli import flash
+    from colonypick.services.arm.simavr import firmware_dir
+
+    ran: list[list[str]] = []
+
+    def dry_run(argv: list[str]) -> int:
+        ran.append(argv)
+        # `make -n` prints what the real upload would run, without running it
+        out = subprocess.run([*argv, "-n"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        ran.append([w for ln in out.stdout.splitlines() if not ln.startswith("make")
+                    for w in ln.split()])
+        return 0
+
+    assert flash("/dev/ttyACM7", runner=dry_run, which=lambda _name: "/usr/bin/avrdude") == 0
+    argv, upload = ran
+    assert argv == ["make", "-C", str(firmware_dir()), f"BUILD={built.hex.parent}", "flash",
+                    "PORT=/dev/ttyACM7"]
+    # the hex `firmware build` made is the one uploaded, and nothing is compiled again
+    assert upload[0] == "avrdude" and "avr-gcc" not in upload
+    assert ["-P", "/dev/ttyACM7"] == upload[upload.index("-P"):upload.index("-P") + 2]
+    assert f"flash:w:{built.hex}:i" in upload
+
+
+def test_firmware_flash_without_avrdude_says_how_to_install_it(built):
+    from colonypick.services.arm.cli import FlashError, flash
+
+    ran: list[list[str]] = []
+    with pytest.raises(FlashError, match="apt-get install avrdude"):
+        flash("/dev/ttyACM0", runner=lambda argv: ran.append(argv) or 0, which=lambda _n: None)
+    assert ran == []
+
+
+def test_firmware_flash_command_needs_a_port_and_reports_a_missing_avrdude(built, tmp_path):
+    res = run_cli("arm", "firmware", "flash")
+    assert res.returncode == 2 and "--port" in res.stderr
+    # a PATH without avrdude, as on a fresh machine (make and the compiler found by full path)
+    env = {**os.environ, "PATH": str(tmp_path)}
+    res = subprocess.run([*colonypick_cmd("arm", "firmware", "flash", "--port", "/dev/null")],
+                         capture_output=True, text=True, env=env, timeout=60)
+    assert res.returncode == 1, res.stderr
+    assert "apt-get install avrdude" in res.stderr
