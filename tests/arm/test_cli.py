@@ -144,7 +144,7 @@ def test_firmware_flash_runs_the_makefiles_upload_on_the_cached_build(built):
                     "PORT=/dev/ttyACM7"]
     # the hex `firmware build` made is the one uploaded, and nothing is compiled again
     assert upload[0] == "avrdude" and "avr-gcc" not in upload
-    assert ["-P", "/dev/ttyACM7"] == upload[upload.index("-P"):upload.index("-P") + 2]
+    assert upload[upload.index("-P"):upload.index("-P") + 2] == ["-P", "/dev/ttyACM7"]
     assert f"flash:w:{built.hex}:i" in upload
 
 

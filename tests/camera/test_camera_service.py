@@ -23,8 +23,9 @@ from colonypick.services.common.bus import ServiceError
 from colonypick.services.common.service import Service
 from tests.conftest import wait_for, wait_serving
 
-DATA = Path("/work/shared/data/colony_v1i_yolov8/Original_img")
 ROOT = Path(__file__).resolve().parents[2]
+# the shared data folder sits beside the checkout
+DATA = ROOT.parent / "shared" / "data" / "colony_v1i_yolov8" / "Original_img"
 HOVER = {"base_yaw": 0.0, "shoulder_pitch": 0.1950, "elbow_pitch": 0.0382, "wrist_pitch": 0.5522}
 
 
@@ -113,6 +114,7 @@ def test_a_device_that_stops_delivering_frames_is_a_device_fault(bus_config, cli
         stop(svc, sess)
 
 
+@pytest.mark.skipif(not DATA.exists(), reason=f"the shared photos {DATA} are not here")
 def test_replay_cycles_the_folder_and_skips_undecodable_files(bus_config, client, tmp_path):
     names = sorted(p.name for p in DATA.iterdir())[:2]
     for n in names:

@@ -20,7 +20,7 @@ def _cli_modules() -> list[Path]:
 
 
 def _int_literals(node: ast.expr | None) -> list[ast.Constant]:
-    """The int literals an exit value can be: the expression itself or a branch of `a if c else b`."""
+    """The int literals an exit value can be: the value itself, or a branch of `if`/`or`."""
     if node is None:
         return []
     if isinstance(node, ast.IfExp):

@@ -32,8 +32,11 @@ from colonypick.services.vision.model import (
     load_checkpoint,
     save_checkpoint,
 )
+from tests.conftest import ROOT
 
-TILES = Path("/work/shared/data/colony_v1i_yolov8")
+# the shared data folder sits beside the checkout
+TILES = ROOT.parent / "shared" / "data" / "colony_v1i_yolov8"
+needs_tiles = pytest.mark.skipif(not TILES.exists(), reason=f"the shared tiles {TILES} are absent")
 
 
 def _labelme(tmp: Path, embed: bool) -> Path:
@@ -82,6 +85,7 @@ def test_mask_folder_needs_a_mask_per_image(tmp_path: Path) -> None:
         mask_folder_pairs(tmp_path / "images", tmp_path / "masks")
 
 
+@needs_tiles
 def test_yolo_boxes_should_become_ellipses() -> None:
     pairs = yolo_pairs(TILES / "test" / "images", TILES / "test" / "labels")
     assert len(pairs) == 138
@@ -185,6 +189,8 @@ def test_dataset_expands_x16_with_the_original_first(tmp_path: Path) -> None:
     crop = SegDataset(pairs, (160, 120), factor=2, crop=(64, 64))
     assert crop[3][0].shape == (3, 64, 64)
     # a 100x100 image scaled to fit 160x120 becomes 120x120 (aspect kept)
+    if not TILES.exists():
+        pytest.skip(f"the shared tiles {TILES} are absent (the rest of the test passed)")
     p = Pair(TILES / "test" / "images" / sorted((TILES / "test" / "images").iterdir())[0].name,
              TILES / "test" / "labels" / (sorted((TILES / "test" / "images").iterdir())[0].stem
                                           + ".txt"), "yolo")

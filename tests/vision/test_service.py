@@ -19,11 +19,13 @@ from colonypick.schemas.vision import SegmentReply, SegmentRequest
 from colonypick.services.common.bus import RemoteError, call, call_blob
 from colonypick.services.vision import service as vision_service
 from colonypick.services.vision.inference import DEFAULT_WEIGHTS
-from tests.conftest import Router, run_cli, wait_for, wait_serving
+from tests.conftest import ROOT, Router, run_cli, wait_for, wait_serving
 from tests.vision.drawn import draw_plate
 
 KEYS = Keys("local")
-PHOTO = Path("/work/shared/data/colony_v1i_yolov8/Original_img/05.E.coli.jpg")
+# the shared data folder sits beside the checkout
+PHOTO = ROOT.parent / "shared" / "data" / "colony_v1i_yolov8" / "Original_img" / "05.E.coli.jpg"
+needs_photo = pytest.mark.skipif(not PHOTO.exists(), reason=f"the shared photo {PHOTO} is not here")
 
 
 def _png(img_rgb: np.ndarray) -> bytes:
@@ -136,6 +138,7 @@ def test_info_names_the_model(tiny_vision: None, session: zenoh.Session, tiny_ck
     assert "val_iou" in info.extra["training_metrics"]
 
 
+@needs_photo
 def test_default_weights_find_colonies_on_a_real_photo_with_mask(
         default_vision: None, session: zenoh.Session) -> None:
     blob = PHOTO.read_bytes()
@@ -156,6 +159,7 @@ def test_default_weights_find_colonies_on_a_real_photo_with_mask(
             assert c.nearest_neighbour_px is None or c.nearest_neighbour_px >= 6.0
 
 
+@needs_photo
 def test_colonypick_query_with_a_real_photo_returns_pick_points(
         default_vision: None, router: Router) -> None:
     r = run_cli("query", "vision/segment", '{"strategy": "inscribed"}', "--file", str(PHOTO),
