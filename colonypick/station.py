@@ -208,7 +208,7 @@ def _targets(
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{what}: {exc}") from None
     if rows.ndim != 2 or rows.shape[1] != 3 or rows.shape[0] == 0:
-        raise ValueError(f"{what}; got shape {np.shape(points)}")
+        raise ValueError(f"{what}; got shape {np.asarray(points).shape}")
     if not np.isfinite(rows).all():
         raise ValueError("points must be finite")
     return [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in rows]
