@@ -20,8 +20,8 @@ FROM python:3.11-slim-bookworm
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 ARG EXTRAS=all
 
-# The AVR toolchain and simavr build and run the real firmware for the `sim` profile; libgl and
-# glib are what OpenCV headless still links against.
+# The AVR toolchain and simavr build and run the real firmware for the `sim` profile; glib is
+# what OpenCV headless still links against.
 RUN apt-get update \
     && apt-get install -y --no-install-recommends \
         gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev pkg-config gcc libc6-dev make \

@@ -14,6 +14,7 @@ import json
 import logging
 import sys
 
+from colonypick.schemas.keys import SERVICES
 from colonypick.services.common.exitcodes import USAGE, ExitCode
 
 logger = logging.getLogger(__name__)
@@ -28,7 +29,7 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--services",
         default=None,
-        help="comma-separated subset of camera,vision,ik,arm,orchestrator (default: all)",
+        help=f"comma-separated subset of {','.join(SERVICES)} (default: all)",
     )
     p.set_defaults(func=cmd_up)
 

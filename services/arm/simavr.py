@@ -1,6 +1,7 @@
 """Build the Uno firmware and the simavr harness (``make`` in ``firmware/``), and run the sim.
 
-`build()` compiles both (cached by make in ``firmware/build/``) and reports flash and RAM use;
+`build()` compiles both (into ``firmware/build/`` in a checkout, else a per-user cache per source
+digest: see `build_dir`) and reports flash and RAM use;
 `SimArm` starts ``armsim`` on the compiled ELF and gives the pseudo-terminal it serves, the same
 firmware as on the Uno behind a serial port, with measured pulse widths.
 """

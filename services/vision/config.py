@@ -17,8 +17,9 @@ class VisionConfig(ServiceConfig):
     backend: Backend = Field(
         default="auto",
         description="Inference engine: int8 (ONNX Runtime on the int8 copy of the weights, "
-        "fastest on CPU), onnx (float32), torch; auto takes the first available of those, in "
-        "that order (the fastest first).",
+        "fastest on CPU), onnx (float32), torch. auto on the CPU: int8 when a copy made from "
+        "these weights exists and ONNX Runtime is installed, else onnx, else torch; on CUDA, "
+        "torch.",
     )
     device: str = Field(default="cpu", description="torch device (cpu or cuda).")
     threads: int = Field(default=2, ge=1, description="CPU threads for the network.")
