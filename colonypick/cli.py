@@ -1,12 +1,16 @@
 """The `colonypick` command.
 
 Top-level commands: `router`, `query`, `status`, `schemas`, `serve NAME`, and the groups each
-service contributes (`vision`, `ik`, `arm`, `camera`) plus `up`, `run` and `demo` from the
-orchestrator. Service modules are imported lazily so a machine with only some extras installed still
-runs the commands it has.
+service contributes (`vision`, `ik`, `arm`, `camera`) plus `up`, `run`, `demo`, `pause`, `resume`,
+`abort` and `stop` from `colonypick.stack.cli`. Service modules are imported lazily so a machine
+with only some extras installed still runs the commands it has.
+
+Conventions, kept in one place for the whole tree: every parser is a `CliParser` (defaults shown in
+`--help`, usage errors exit 64); `--version`; a command given `--json` writes only its JSON object
+to stdout (`colonypick.services.common.output`), its progress and logs to stderr.
 
 Exit codes: `colonypick.services.common.exitcodes.ExitCode` (0 ok, 1 error reply, 2 no reply or
-timeout (and a bad command line), 3 cannot connect, 130 Ctrl-C).
+timeout, 3 cannot connect, 64 bad command line or configuration, 130 Ctrl-C).
 """
 
 from __future__ import annotations
@@ -20,11 +24,13 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
+from colonypick import __version__
 from colonypick.schemas.keys import PREFIX, SERVICES
 from colonypick.services.common.args import add_bus_flags, bus_config
 from colonypick.services.common.exitcodes import USAGE, ExitCode
+from colonypick.services.common.output import json_only, print_json
 
 log = logging.getLogger(__name__)
 
@@ -151,7 +157,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     with station:
         services = station.services(args.timeout)
     if args.json:
-        print(json.dumps({"station": station.station, "services": services}))
+        print_json({"station": station.station, "services": services})
         return ExitCode.OK
     if not services:
         print(f"station {station.station}: no live services")
@@ -204,12 +210,46 @@ def cmd_serve(args: argparse.Namespace) -> int:
         return USAGE
 
 
+class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """`ArgumentDefaultsHelpFormatter` that leaves out the defaults that say nothing.
+
+    A flag's `False` and an unset `None` are not shown; every other default is, even on an option
+    without a help text (`_add_flags_recursive` gives it one).
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False or action.nargs == 0:
+            return action.help
+        return super()._get_help_string(action)
+
+
+class CliParser(argparse.ArgumentParser):
+    """The parser class of the whole tree: defaults in `--help`, usage errors exit 64.
+
+    `add_subparsers` makes its sub-parsers of the parent's class, so every command and group
+    (the services' too) is a `CliParser`; `build_parser` checks it.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        """An `ArgumentParser` with the `DefaultsFormatter` unless told otherwise."""
+        kwargs.setdefault("formatter_class", DefaultsFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> NoReturn:
+        """Print the usage and the error on stderr; exit `ExitCode.USAGE` (64), never 2."""
+        self.print_usage(sys.stderr)
+        self.exit(ExitCode.USAGE, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The whole command tree."""
-    parser = argparse.ArgumentParser(
+    parser = CliParser(
         prog="colonypick",
         description="Colony picker: a hobby arm, a USB camera and a syringe, as Zenoh services.",
+        epilog="exit codes: 0 ok, 1 error reply or failed run, 2 no reply, 3 cannot connect, "
+        "64 bad command line or configuration, 130 interrupted",
     )
+    parser.add_argument("--version", action="version", version=f"colonypick {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -257,6 +297,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_flags_recursive(parser: argparse.ArgumentParser) -> None:
+    """Bus flags on every leaf command; every parser of the tree held to `CliParser`'s ways."""
+    if not isinstance(parser, CliParser):
+        raise TypeError(f"{parser.prog}: a command parser must be a CliParser")
+    if parser.formatter_class is argparse.HelpFormatter:
+        parser.formatter_class = DefaultsFormatter
+    for action in parser._actions:
+        if action.help is None and action.option_strings and action.default not in (None, False):
+            action.help = "default: %(default)s"  # an option without help still shows it
     children = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     if not children:
         add_bus_flags(parser)
@@ -264,6 +312,16 @@ def _add_flags_recursive(parser: argparse.ArgumentParser) -> None:
     for group in children:
         for child in group.choices.values():
             _add_flags_recursive(child)
+
+
+def walk_parsers(parser: argparse.ArgumentParser) -> list[argparse.ArgumentParser]:
+    """`parser` and every sub-parser under it, depth first."""
+    found = [parser]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                found += walk_parsers(child)
+    return found
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -277,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return USAGE
     try:
+        if getattr(args, "json", None) is True:  # `query`'s positional `json` is its request
+            with json_only():
+                return int(func(args) or ExitCode.OK)
         return int(func(args) or ExitCode.OK)
     except KeyboardInterrupt:
         return ExitCode.INTERRUPTED

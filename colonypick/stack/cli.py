@@ -2,7 +2,10 @@
 
 - `up [--sim]`: the router and every service as child processes (`colonypick.stack.supervisor`),
   logs prefixed by service, restarts with backoff, all stopped on Ctrl-C / SIGTERM.
-- `run`: start a picking run on a live stack, show a progress bar, wait for the end.
+- `run`: start a picking run on a live stack, show a progress bar, wait for the end; Ctrl-C pauses
+  the run (the orchestrator stops before its next call to a service) and asks resume or abort.
+- `pause`, `resume`, `abort`: control the station's run (`orchestrator/control`); `stop` halts the
+  arm at once (`arm/stop`). Each prints the resulting state (`--json`: the status as JSON).
 - `demo [--json]`: `up --sim`, the default scene's plate picked, a report in `runs/<id>/`,
   everything stopped; with `--json` the last stdout line is the figures as one JSON object.
 """
@@ -10,16 +13,23 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
+import time
+from typing import TYPE_CHECKING, Any
 
 from colonypick.schemas.keys import SERVICES
 from colonypick.services.common.exitcodes import USAGE, ExitCode
+from colonypick.services.common.output import print_json
+
+if TYPE_CHECKING:
+    from colonypick.schemas.orchestrator import StatusReply
+    from colonypick.station import Station
 
 logger = logging.getLogger(__name__)
 
-
+# How long `pause`/`abort` (and Ctrl-C in `run`) wait for the orchestrator to reach the state.
+SETTLE_TIMEOUT_S = 60.0
 
 def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     """Add the `up`, `run` and `demo` commands to the main CLI."""
@@ -42,6 +52,22 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=3600.0, help="give up waiting after [s]")
     p.add_argument("--json", action="store_true", help="print the final status as JSON last")
     p.set_defaults(func=cmd_run)
+
+    for action, what in (
+        ("pause", "pause the station's run before its next step; print the state"),
+        ("resume", "resume the paused (or faulted) run; print the state"),
+        ("abort", "abort the station's run (the colonies left are skipped); print the state"),
+    ):
+        p = subparsers.add_parser(action, help=what)
+        p.add_argument("--json", action="store_true", help="print the status as JSON")
+        p.add_argument("--timeout", type=float, default=SETTLE_TIMEOUT_S,
+                       help="wait this long for the run to reach the state [s]")
+        p.set_defaults(func=cmd_control, action=action)
+
+    p = subparsers.add_parser("stop", help="halt the arm at once (arm/stop): every servo holds")
+    p.add_argument("--json", action="store_true", help="print the joints as JSON")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the arm")
+    p.set_defaults(func=cmd_stop)
 
     p = subparsers.add_parser("demo", help="pick a full simulated plate end to end, with a report")
     p.add_argument("--json", action="store_true", help="print the figures as JSON last")
@@ -95,13 +121,10 @@ def cmd_up(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     """Start a run (or resume the unfinished one) and wait for its end."""
     from colonypick.services.common.args import bus_config
-    from colonypick.stack.progress import RunProgress
     from colonypick.station import (
         BusError,
         CallError,
-        NoReply,
         RemoteError,
-        RunTimeout,
         Station,
     )
 
@@ -128,34 +151,226 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(
                 f"run {rep.run_id} resumed: the orchestrator finishes its unfinished run first; "
                 "this run's --plate/--strategy/--destination/--max-colonies were not applied "
-                "(`colonypick query orchestrator/control '{\"action\": \"abort\"}'` drops it)",
+                "(`colonypick abort` drops it)",
                 file=sys.stderr,
             )
         else:
             print(f"run {rep.run_id} started", file=sys.stderr)
         if args.no_wait:
             if args.json:
-                print(rep.model_dump_json())
+                print_json(rep.model_dump_json())
             return ExitCode.OK
-        try:
-            with RunProgress() as bar:
-                st = station.wait(rep.run_id, timeout_s=args.timeout, on_status=bar)
-        except RunTimeout as exc:
-            if exc.last is None:
-                print("error: no status from the orchestrator", file=sys.stderr)
-                return ExitCode.NO_REPLY
-            st = exc.last
-        except NoReply as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return ExitCode.NO_REPLY
+        code, st = _wait_run(station, rep.run_id, args.timeout)
+        if st is None:
+            return code
     print(
         f"run {rep.run_id}: {st.state}: {st.reason or ''} (picked {st.counts.picked}, "
         f"failed {st.counts.failed} of {st.counts.pickable} pickable)",
         file=sys.stderr,
     )
     if args.json:
-        print(st.model_dump_json())
-    return ExitCode.OK if st.state == "DONE" else ExitCode.ERROR
+        print_json(run_json(st, rep.resumed))
+    return code
+
+
+def run_json(st: StatusReply, resumed: bool = False) -> dict[str, Any]:
+    """`colonypick run --json`: the status with `picked` and `resumed` on top."""
+    return {**st.model_dump(mode="json"), "picked": st.counts.picked, "resumed": resumed}
+
+
+def _wait_run(station: Station, run_id: str, timeout_s: float) -> tuple[int, StatusReply | None]:
+    """Wait for the run's end with a progress bar; Ctrl-C pauses it and asks resume / abort.
+
+    Returns the exit code and the last status (None when there is none to print).
+    """
+    from colonypick.stack.progress import RunProgress
+    from colonypick.station import NoReply, RunTimeout
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with RunProgress() as bar:
+                st = station.wait(
+                    run_id, timeout_s=max(0.0, deadline - time.monotonic()), on_status=bar
+                )
+            return (ExitCode.OK if st.state == "DONE" else ExitCode.ERROR), st
+        except RunTimeout as exc:
+            if exc.last is None:
+                print("error: no status from the orchestrator", file=sys.stderr)
+                return ExitCode.NO_REPLY, None
+            return ExitCode.ERROR, exc.last
+        except NoReply as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return ExitCode.NO_REPLY, None
+        except KeyboardInterrupt:
+            pass
+        verdict, st = _interrupted(station, run_id)
+        if verdict != "resume":
+            return ExitCode.INTERRUPTED, st
+
+
+def _interrupted(station: Station, run_id: str) -> tuple[str, StatusReply | None]:
+    """Ctrl-C in `run`: pause, then ask resume or abort (a second Ctrl-C aborts).
+
+    Returns "resume", "abort" or "paused" (no terminal to ask: the run is left paused) and the
+    status to print.
+    """
+    from colonypick.station import CallError, run_ended
+
+    print(
+        f"\ninterrupted: pausing run {run_id}; the orchestrator stops before its next step "
+        "(its next call to a service); Ctrl-C again aborts",
+        file=sys.stderr, flush=True,
+    )  # fmt: skip
+    try:
+        try:
+            station.pause()
+        except CallError as exc:
+            print(f"error: cannot pause: {exc}", file=sys.stderr)
+        st = settle(station, run_id, lambda s: s.state == "PAUSED")
+        if st is not None and run_ended(st):
+            print(f"run {run_id} ended meanwhile: {st.state}", file=sys.stderr)
+            return "ended", st
+        where = f"picked {st.counts.picked} of {st.counts.pickable}" if st else "no status"
+        print(f"run {run_id} is {st.state if st else 'not paused'} ({where})", file=sys.stderr)
+        if not sys.stdin.isatty():
+            print(
+                f"run {run_id} stays paused: `colonypick resume` goes on, `colonypick abort` "
+                "ends it",
+                file=sys.stderr,
+            )
+            return "paused", st
+        while True:
+            print("resume or abort? [r/a] ", end="", file=sys.stderr, flush=True)
+            answer = sys.stdin.readline()
+            if not answer:  # end of input: leave it paused
+                print(f"\nrun {run_id} stays paused (`colonypick resume` / `abort`)",
+                      file=sys.stderr)  # fmt: skip
+                return "paused", st
+            choice = answer.strip().lower()
+            if choice in ("r", "resume"):
+                station.resume()
+                print(f"run {run_id} resumed", file=sys.stderr)
+                return "resume", st
+            if choice in ("a", "abort"):
+                break
+    except KeyboardInterrupt:
+        print("\nCtrl-C again: aborting", file=sys.stderr)
+    return "abort", _abort(station, run_id)
+
+
+def _abort(station: Station, run_id: str) -> StatusReply | None:
+    """Abort the run and wait until it has ended."""
+    from colonypick.station import CallError, run_ended
+
+    try:
+        station.abort()
+    except CallError as exc:
+        print(f"error: cannot abort: {exc}", file=sys.stderr)
+    st = settle(station, run_id, run_ended)
+    print(f"run {run_id} aborted" if st and run_ended(st) else f"run {run_id}: abort sent",
+          file=sys.stderr)  # fmt: skip
+    return st
+
+
+def settle(
+    station: Station,
+    run_id: str | None,
+    reached: Any,
+    timeout_s: float = SETTLE_TIMEOUT_S,
+) -> StatusReply | None:
+    """Poll the status until `reached(status)` or the run ends; the last status (None: none).
+
+    `run_id` None follows whatever run the orchestrator reports.
+    """
+    from colonypick.station import CallError, run_ended
+
+    end = time.monotonic() + timeout_s
+    last: StatusReply | None = None
+    while True:
+        try:
+            st = station.status(timeout_s=3.0)
+            if run_id is None or st.run_id == run_id:
+                last = st
+                if reached(st) or run_ended(st):
+                    return st
+        except CallError:
+            pass
+        if time.monotonic() >= end:
+            return last
+        time.sleep(0.1)
+
+
+# pause / resume / abort / stop --------------------------------------------------------------------
+
+
+def _open_station(args: argparse.Namespace) -> Station:
+    from colonypick.services.common.args import bus_config
+    from colonypick.station import Station
+
+    return Station(connect=bus_config(args), timeout_s=min(10.0, args.timeout)).open()
+
+
+def cmd_control(args: argparse.Namespace) -> int:
+    """`colonypick pause | resume | abort`: send it, wait for the state, print it."""
+    from colonypick.station import CallError, RemoteError, run_ended
+
+    try:
+        station = _open_station(args)
+    except Exception as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return ExitCode.NO_CONNECT
+    with station:
+        try:
+            st = getattr(station, args.action)()
+        except RemoteError as exc:
+            print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
+            return ExitCode.ERROR
+        except CallError as exc:
+            print(f"error: the orchestrator does not answer: {exc}", file=sys.stderr)
+            return ExitCode.NO_REPLY
+        wanted = {
+            "pause": lambda s: s.state == "PAUSED",
+            "abort": run_ended,
+            "resume": lambda s: s.state != "PAUSED",
+        }[args.action]
+        now = settle(station, st.run_id, wanted, timeout_s=args.timeout) or st
+    ok = wanted(now) or (args.action == "pause" and run_ended(now))
+    if args.json:
+        print_json(now.model_dump_json())
+    else:
+        counts = f"picked {now.counts.picked}, failed {now.counts.failed} of {now.counts.pickable}"
+        print(f"run {now.run_id}: {now.state}{f': {now.reason}' if now.reason else ''} ({counts})")
+    if not ok:
+        print(f"error: {args.action}: the run is still {now.state} after {args.timeout:g} s",
+              file=sys.stderr)  # fmt: skip
+    return ExitCode.OK if ok else ExitCode.ERROR
+
+
+def cmd_stop(args: argparse.Namespace) -> int:
+    """`colonypick stop`: halt the arm at once; print the joints it holds."""
+    from colonypick.station import CallError, RemoteError
+
+    try:
+        station = _open_station(args)
+    except Exception as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return ExitCode.NO_CONNECT
+    with station:
+        try:
+            rep = station.stop(timeout_s=args.timeout)
+        except RemoteError as exc:
+            print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
+            return ExitCode.ERROR
+        except CallError as exc:
+            print(f"error: the arm does not answer: {exc}", file=sys.stderr)
+            return ExitCode.NO_REPLY
+    if args.json:
+        print_json(rep.model_dump_json())
+    else:
+        joints = ", ".join(f"{k} {v:+.4f}" for k, v in rep.joints.items())
+        print(f"arm stopped, holding: {joints} [rad]")
+    return ExitCode.OK
 
 
 # demo ---------------------------------------------------------------------------------------------
@@ -178,7 +393,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except DemoError as exc:
         print(f"error: {exc}", file=sys.stderr)
         if args.json:
-            print(json.dumps({"error": str(exc)}))
+            print_json({"error": str(exc)})
         return ExitCode.ERROR
     ok = figures["pickable"] > 0 and figures["picked"] == figures["pickable"]
     print(
@@ -190,5 +405,5 @@ def cmd_demo(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     if args.json:
-        print(json.dumps(figures))
+        print_json(figures)
     return ExitCode.OK if ok else ExitCode.ERROR

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import subprocess
 import sys
@@ -11,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from colonypick.services.common.exitcodes import ExitCode
+from colonypick.services.common.output import print_json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -73,15 +73,13 @@ def cmd_build(args: argparse.Namespace) -> int:
     if res.sim is not None:
         print(f"simavr harness: {res.sim}")
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "firmware_flash_bytes": res.flash_bytes,
-                    "firmware_ram_bytes": res.ram_bytes,
-                    "flash_fraction": round(res.flash_bytes / FLASH_BYTES, 4),
-                    "ram_fraction": round(res.ram_bytes / RAM_BYTES, 4),
-                }
-            )
+        print_json(
+            {
+                "firmware_flash_bytes": res.flash_bytes,
+                "firmware_ram_bytes": res.ram_bytes,
+                "flash_fraction": round(res.flash_bytes / FLASH_BYTES, 4),
+                "ram_fraction": round(res.ram_bytes / RAM_BYTES, 4),
+            }
         )
     return ExitCode.OK
 
@@ -239,5 +237,5 @@ def cmd_selftest(args: argparse.Namespace) -> int:
     for e in res["errors"]:
         print(f"error: {e}{_busy_hint(Exception(e))}", file=sys.stderr)
     if args.json:
-        print(json.dumps(res))
+        print_json(res)
     return ExitCode.OK if res["passed"] else ExitCode.ERROR

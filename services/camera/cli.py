@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from colonypick.services.common.exitcodes import ExitCode
+from colonypick.services.common.output import print_json
 
 logger = logging.getLogger(__name__)
 
@@ -49,7 +50,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         "out": str(args.out),
     }
     if args.json:
-        print(json.dumps(figures))
+        print_json(figures)
     else:
         print(
             f"calibrated from {len(res.used)} views ({len(res.rejected)} without a board): "
@@ -131,7 +132,7 @@ def cmd_handeye(args: argparse.Namespace) -> int:
         "out": str(args.out),
     }
     if args.json:
-        print(json.dumps(figures))
+        print_json(figures)
     else:
         print(
             f"hand-eye: {res.corners} corners, error {res.error_before_m * 1000:.2f} mm -> "

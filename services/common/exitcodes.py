@@ -1,7 +1,8 @@
 """The exit codes of every `colonypick` command, in one table.
 
 Scripts and CI read these numbers: `query`, `status`, `run`, `demo` and the service groups return
-them. They are part of the command line's contract, so a number never changes meaning silently.
+them (`colonypick --help` lists them too). They are part of the command line's contract, so a
+number never changes meaning silently.
 """
 
 from __future__ import annotations
@@ -28,13 +29,12 @@ class ExitCode(IntEnum):
     NO_CONNECT = 3
     """No Zenoh session could be opened: the router is unreachable or the bus config is invalid."""
 
+    USAGE = 64
+    """A bad command line or configuration (BSD sysexits' EX_USAGE); argparse's own errors too."""
+
     INTERRUPTED = 130
     """Stopped by Ctrl-C (SIGINT), the shell's 128 + 2."""
 
 
-USAGE: Final = ExitCode.NO_REPLY
-"""A bad command line or configuration (argparse's own code, 2).
-
-It shares 2 with NO_REPLY until usage errors get their own code; a module constant rather than an
-enum alias, so `ExitCode` lists each number once.
-"""
+USAGE: Final = ExitCode.USAGE
+"""`ExitCode.USAGE` (64): a bad command line or configuration, never 2 (`NO_REPLY`)."""

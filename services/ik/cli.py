@@ -20,6 +20,7 @@ import sys
 from typing import Any
 
 from colonypick.services.common.exitcodes import USAGE, ExitCode
+from colonypick.services.common.output import print_json
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +144,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"median error {metrics['raw_error_mm_median']:.2f} mm; wrote {args.out}"
     )
     if args.json:
-        print(json.dumps(metrics))
+        print_json(metrics)
     return ExitCode.OK
 
 
@@ -176,7 +177,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for key, value in figures.items():
         print(f"{key:28s} {_fmt(value)}")
     if args.json:
-        print(json.dumps(figures))
+        print_json(figures)
     return ExitCode.OK
 
 
@@ -216,7 +217,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
     if res.approach_error_rad is not None:
         answer["approach_error_rad"] = float(res.approach_error_rad[0])
     if args.json:
-        print(json.dumps(answer))
+        print_json(answer)
     elif answer["ok"]:
         for n, v in answer["joints"].items():
             print(f"{n:20s} {v:+.5f} rad  ({np.degrees(v):+7.2f} deg)")

@@ -7,13 +7,13 @@ stays fast.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
 from typing import Any
 
 from colonypick.services.common.exitcodes import USAGE, ExitCode
+from colonypick.services.common.output import print_json
 from colonypick.services.vision.defaults import (
     BACKENDS,
     INPUT_HEADROOM,
@@ -163,9 +163,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"best epoch {best['epoch']}: val IoU {best['val_iou']:.4f} Dice "
           f"{best['val_dice']:.4f}; saved {args.out}")
     if args.json:
-        print(json.dumps({"val_iou": best["val_iou"], "val_dice": best["val_dice"],
-                          "epoch": best["epoch"], "train_time_s": meta["train_time_s"],
-                          "out": str(args.out)}))
+        print_json({"val_iou": best["val_iou"], "val_dice": best["val_dice"],
+                    "epoch": best["epoch"], "train_time_s": meta["train_time_s"],
+                    "out": str(args.out)})
     return ExitCode.OK
 
 
@@ -183,7 +183,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                    min_gt_area_px=args.min_gt_area, box_tol_px=args.box_tol,
                    limit=args.limit, progress=not args.json)
     if args.json:
-        print(json.dumps(res))
+        print_json(res)
     else:
         for k, v in res.items():
             print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
@@ -216,7 +216,7 @@ def cmd_segment(args: argparse.Namespace) -> int:
         from colonypick.services.vision.service import to_reply
 
         reply = to_reply(out, img.shape[1], img.shape[0], seg.name, 0.0)
-        print(reply.model_dump_json())
+        print_json(reply.model_dump_json())
     else:
         print(f"{len(cols)} colonies, {sum(c.pickable for c in cols)} pickable "
               f"({out.model_ms + out.post_ms:.1f} ms)")
@@ -236,8 +236,11 @@ def cmd_quantize(args: argparse.Namespace) -> int:
     extra = [read_rgb(f) for d in args.images or [] for f in list_images(Path(d))]
     res = quantize(Path(args.weights) if args.weights else DEFAULT_WEIGHTS,
                    Path(args.out) if args.out else None, extra, args.n, args.seed)
-    print(json.dumps(res) if args.json else
-          f"wrote {res['out']} ({res['bytes'] / 1e6:.2f} MB; calibration: {res['calibration']})")
+    if args.json:
+        print_json(res)
+    else:
+        mb = res["bytes"] / 1e6
+        print(f"wrote {res['out']} ({mb:.2f} MB; calibration: {res['calibration']})")
     return ExitCode.OK
 
 

@@ -159,7 +159,7 @@ def test_firmware_flash_without_avrdude_says_how_to_install_it(built):
 
 def test_firmware_flash_command_needs_a_port_and_reports_a_missing_avrdude(built, tmp_path):
     res = run_cli("arm", "firmware", "flash")
-    assert res.returncode == 2 and "--port" in res.stderr
+    assert res.returncode == 64 and "--port" in res.stderr
     # a PATH without avrdude, as on a fresh machine (make and the compiler found by full path)
     env = {**os.environ, "PATH": str(tmp_path)}
     res = subprocess.run([*colonypick_cmd("arm", "firmware", "flash", "--port", "/dev/null")],

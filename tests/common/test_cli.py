@@ -135,9 +135,9 @@ def test_schemas_export_every_model_as_valid_json_schema(tmp_path):
     assert endpoints["ik/solve"] == {"request": "SolveRequest", "reply": "SolveReply"}
 
 
-def test_serve_with_a_bad_config_exits_2_naming_the_field(tmp_path):
+def test_serve_with_a_bad_config_exits_64_naming_the_field(tmp_path):
     bad = tmp_path / "station.yaml"
     bad.write_text("camera:\n  backnd: sim\n")
     r = run_cli("serve", "camera", "--config", str(bad))
-    assert r.returncode == 2
+    assert r.returncode == 64
     assert "backnd" in r.stderr

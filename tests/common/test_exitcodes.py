@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import ast
 from pathlib import Path
 
@@ -93,10 +94,74 @@ def test_the_scan_leaves_named_codes_and_other_values_alone():
 
 def test_the_numbers_stay_what_scripts_read():
     assert [(c.name, int(c)) for c in ExitCode] == [
-        ("OK", 0), ("ERROR", 1), ("NO_REPLY", 2), ("NO_CONNECT", 3), ("INTERRUPTED", 130)
-    ]
-    assert USAGE == 2 and USAGE is ExitCode.NO_REPLY
+        ("OK", 0), ("ERROR", 1), ("NO_REPLY", 2), ("NO_CONNECT", 3), ("USAGE", 64),
+        ("INTERRUPTED", 130),
+    ]  # fmt: skip
+    assert USAGE == 64 and USAGE is ExitCode.USAGE and USAGE is not ExitCode.NO_REPLY
     assert repr(ExitCode(2)) == "<ExitCode.NO_REPLY: 2>"
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--bogus"],  # the top parser
+        ["run", "--max-colonies", "many"],  # a top-level command's type check
+        ["arm"],  # a group without its required sub-command
+        ["arm", "firmware", "flash", "--nope"],  # two levels down, in a service's group
+        ["vision", "segment"],  # a missing positional
+        ["serve", "nothing"],  # a bad choice
+    ],
+)
+def test_argparse_errors_exit_64_not_2(argv, capsys):
+    from colonypick import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == ExitCode.USAGE == 64
+    err = capsys.readouterr().err
+    assert "usage:" in err and "error:" in err
+
+
+def test_no_command_prints_the_help_and_exits_64(capsys):
+    from colonypick import cli
+
+    assert cli.main([]) == 64
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_every_parser_of_the_tree_shows_defaults_and_exits_64():
+    from colonypick import cli
+
+    parsers = cli.walk_parsers(cli.build_parser())
+    assert len(parsers) > 30  # the service groups are in the tree
+    progs = {p.prog for p in parsers}
+    assert {"colonypick run", "colonypick arm firmware build", "colonypick ik eval",
+            "colonypick vision segment", "colonypick pause", "colonypick stop"} <= progs
+    for p in parsers:
+        assert isinstance(p, cli.CliParser), p.prog
+        assert issubclass(p.formatter_class, argparse.ArgumentDefaultsHelpFormatter), p.prog
+
+
+def test_help_shows_the_defaults(capsys):
+    from colonypick import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["run", "--help"])
+    assert exc.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "(default: 3600.0)" in out and "(default: plate)" in out
+    assert "default: inscribed" in out  # an option without a help text
+    assert "(default: None)" not in out and "(default: False)" not in out
+
+
+def test_version_prints_the_package_version(capsys):
+    import colonypick
+    from colonypick import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"colonypick {colonypick.__version__}"
 
 
 def test_ctrl_c_exits_130(monkeypatch):

@@ -51,14 +51,14 @@ def test_train_refuses_a_dataset_of_another_robot(tmp_path: Path) -> None:
                    "syringe_tip", "--n", "100", "--out", str(data)).returncode == 0
     r = run_cli("ik", "train", "--urdf", str(ROBOTS / "reference_arm.urdf"), "--tip",
                 "syringe_tip", "--dataset", str(data), "--out", str(tmp_path / "m"))
-    assert r.returncode == 2 and "another URDF" in r.stderr
+    assert r.returncode == 64 and "another URDF" in r.stderr
 
 
 def test_bad_urdf_on_the_command_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot")
     r = run_cli("ik", "dataset", "--urdf", str(bad), "--tip", "x", "--out", str(tmp_path / "d"))
-    assert r.returncode == 2 and "does not parse" in r.stderr
+    assert r.returncode == 64 and "does not parse" in r.stderr
     r = run_cli("ik", "dataset", "--urdf", str(ROBOTS / "gantry.urdf"), "--tip", "elbow",
                 "--out", str(tmp_path / "d"))
-    assert r.returncode == 2 and "no link named 'elbow'" in r.stderr
+    assert r.returncode == 64 and "no link named 'elbow'" in r.stderr

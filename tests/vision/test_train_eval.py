@@ -84,7 +84,7 @@ def test_the_cli_refuses_a_headroom_below_one_with_a_usage_error(tmp_path: Path)
     cv2.imwrite(str(img), np.zeros((48, 64, 3), np.uint8))
     for bad in ("0.5", "nan", "x"):
         r = run_cli("vision", "segment", str(img), "--headroom", bad, timeout=120)
-        assert r.returncode == 2 and "headroom" in r.stderr and "Traceback" not in r.stderr
+        assert r.returncode == 64 and "headroom" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_segmenter_runs_the_network_at_the_size_its_headroom_gives(tiny_ckpt: Path) -> None:
