@@ -22,11 +22,19 @@ import pytest
 from colonypick.schemas.arm import MoveReply, MoveRequest
 from colonypick.services.common.bus import call
 from colonypick.stack.supervisor import colonypick_argv
-from tests.arm.conftest import built, needs_toolchain  # noqa: F401  (fixtures)
-from tests.arm.test_service import K, Running, arm, states  # noqa: F401  (fixtures)
+from tests.arm import conftest as arm_conftest
+from tests.arm import test_service as arm_tests
+from tests.arm.conftest import needs_toolchain
+from tests.arm.test_service import K, states
 from tests.conftest import run_cli, wait_for
+from tests.orchestrator import test_runner as runner_tests
 from tests.orchestrator.doubles import World
-from tests.orchestrator.test_runner import COLONIES, Harness, harness  # noqa: F401  (fixture)
+from tests.orchestrator.test_runner import COLONIES, Harness
+
+# the fixtures of the runner's and the arm service's tests (the harness; the firmware in simavr)
+harness = runner_tests.harness
+built = arm_conftest.built
+arm = arm_tests.arm
 
 PICKING = ("APPROACH", "SAMPLE", "RETRACT", "DISPENSE")
 
@@ -214,7 +222,7 @@ def test_json_stdout_is_the_json_object_alone(router, tmp_path: Path):
 
 
 @needs_toolchain
-def test_arm_selftest_json_stdout_is_the_json_object_alone(built):  # noqa: F811
+def test_arm_selftest_json_stdout_is_the_json_object_alone(built):
     r = run_cli("arm", "selftest", "--sim", "--json", timeout=180)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["passed"] is True

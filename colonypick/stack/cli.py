@@ -204,16 +204,18 @@ def _wait_run(station: Station, run_id: str, timeout_s: float) -> tuple[int, Sta
             return ExitCode.NO_REPLY, None
         except KeyboardInterrupt:
             pass
-        verdict, st = _interrupted(station, run_id)
+        verdict, now = _interrupted(station, run_id)
+        if verdict == "ended" and now is not None:  # it ended before the pause took
+            return (ExitCode.OK if now.state == "DONE" else ExitCode.ERROR), now
         if verdict != "resume":
-            return ExitCode.INTERRUPTED, st
+            return ExitCode.INTERRUPTED, now
 
 
 def _interrupted(station: Station, run_id: str) -> tuple[str, StatusReply | None]:
     """Ctrl-C in `run`: pause, then ask resume or abort (a second Ctrl-C aborts).
 
-    Returns "resume", "abort" or "paused" (no terminal to ask: the run is left paused) and the
-    status to print.
+    Returns "resume", "abort", "paused" (no terminal to ask, or end of input: the run is left
+    paused) or "ended" (it ended before the pause took) and the status to print.
     """
     from colonypick.station import CallError, run_ended
 

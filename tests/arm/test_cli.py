@@ -22,10 +22,12 @@ pytestmark = needs_toolchain
 def test_firmware_build_prints_flash_and_ram(built):
     res = run_cli("arm", "firmware", "build", "--json")
     assert res.returncode == 0, res.stderr
-    figures = json.loads(res.stdout.strip().splitlines()[-1])
+    figures = json.loads(res.stdout)  # with --json, stdout is the JSON object alone
     assert figures["firmware_flash_bytes"] == built.flash_bytes
     assert figures["firmware_ram_bytes"] == built.ram_bytes
-    assert "flash" in res.stdout and "RAM" in res.stdout
+    assert "flash" in res.stderr and "RAM" in res.stderr
+    text = run_cli("arm", "firmware", "build")
+    assert "flash" in text.stdout and "RAM" in text.stdout
 
 
 def test_selftest_sim_passes_and_prints_its_figures_last(built):
