@@ -229,7 +229,7 @@ def _interrupted(station: Station, run_id: str) -> tuple[str, StatusReply | None
             station.pause()
         except CallError as exc:
             print(f"error: cannot pause: {exc}", file=sys.stderr)
-        st = settle(station, run_id, lambda s: s.state == "PAUSED")
+        st = settle(station, run_id, _halted)
         if st is not None and run_ended(st):
             print(f"run {run_id} ended meanwhile: {st.state}", file=sys.stderr)
             return "ended", st
@@ -303,6 +303,14 @@ def settle(
         time.sleep(0.1)
 
 
+OPERATOR_PAUSE = "paused by the operator"  # the orchestrator's reason for an operator's pause
+
+
+def _halted(st: StatusReply) -> bool:
+    """The run waits for the operator: PAUSED, or FAULT (which waits for resume or abort)."""
+    return st.state in ("PAUSED", "FAULT")
+
+
 # pause / resume / abort / stop --------------------------------------------------------------------
 
 
@@ -332,9 +340,10 @@ def cmd_control(args: argparse.Namespace) -> int:
             print(f"error: the orchestrator does not answer: {exc}", file=sys.stderr)
             return ExitCode.NO_REPLY
         wanted = {
-            "pause": lambda s: s.state == "PAUSED",
+            "pause": _halted,
             "abort": run_ended,
-            "resume": lambda s: s.state != "PAUSED",
+            # still PAUSED for another reason (a service is gone) is resumed as far as it goes
+            "resume": lambda s: s.state != "PAUSED" or s.reason != OPERATOR_PAUSE,
         }[args.action]
         now = settle(station, st.run_id, wanted, timeout_s=args.timeout) or st
     ok = wanted(now) or (args.action == "pause" and run_ended(now))
