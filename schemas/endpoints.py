@@ -97,6 +97,8 @@ TABLE: tuple[Endpoint, ...] = (
     _q("orchestrator", "run", orchestrator.RunRequest, orchestrator.RunReply),
     _q("orchestrator", "control", orchestrator.ControlRequest, orchestrator.StatusReply),
     _q("orchestrator", "status", Empty, orchestrator.StatusReply),
+    _q("orchestrator", "destinations", orchestrator.DestinationsRequest,
+       orchestrator.DestinationsReply),
     _pub("orchestrator", "events", orchestrator.Event),
     _info("orchestrator"),
 )

@@ -62,6 +62,7 @@ class Keys:
     orchestrator_run: str
     orchestrator_control: str
     orchestrator_status: str
+    orchestrator_destinations: str
     orchestrator_events: str
     orchestrator_info: str
 

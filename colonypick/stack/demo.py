@@ -49,16 +49,22 @@ class DemoError(RuntimeError):
 def station_config(
     scene: Any, scene_path: str | None, workdir: Path, runs_dir: str
 ) -> dict[str, Any]:
-    """The station YAML for a scene: what the orchestrator must know of the simulated bench."""
+    """The station YAML for a scene: what the orchestrator must know of the simulated bench.
+
+    The scene's destination becomes the station's one named destination: `plate-1` for a 96-well
+    plate, `dish-1` for a dish (the names of the simulated station), its slots as the scene has them.
+    """
+    kind = "plate96" if scene.destination.kind == "well_plate_96" else "dish"
+    dest = "plate-1" if kind == "plate96" else "dish-1"
     orch: dict[str, Any] = {
         "runs_dir": runs_dir,
         "journal_path": str(workdir / "journal.sqlite"),
         "plate_center_m": list(scene.plate.center_m),
         "agar_z_m": scene.plate.agar_z_m,
-        "destination": {
-            "kind": scene.destination.kind,
-            "slots": [list(s) for s in scene.destination.slots()],
+        "destinations": {
+            dest: {"kind": kind, "slots": [list(s) for s in scene.destination.slots()]}
         },
+        "default_destination": dest,
     }
     cfg: dict[str, Any] = {"orchestrator": orch}
     if scene_path is not None:
@@ -156,9 +162,7 @@ def figures_of(
     }
 
 
-def _wait_run(
-    client: Station, run_id: str, timeout_s: float, progress: bool
-) -> StatusReply | None:
+def _wait_run(client: Station, run_id: str, timeout_s: float, progress: bool) -> StatusReply | None:
     """The run's final status, or its last one (None if none came) when `timeout_s` passes.
 
     Raises:

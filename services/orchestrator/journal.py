@@ -6,9 +6,15 @@ Tables:
   times, timestamps, final message).
 - `detections`: every colony vision found in the run's image, pickable or not, with its pixel pick
   point, its target on the agar in the base frame and the reason it was left out.
-- `picks`: one row per planned colony in travel order, with the destination slot, the target, the
-  joints sent, the joints the firmware reached, the tip point those joints give, the phase reached,
-  the outcome and timestamps.
+- `picks`: one row per planned colony in travel order, with the destination, its slot and well
+  name, the target, the joints sent, the joints the firmware reached, the tip point those joints
+  give, the phase reached, the outcome and timestamps.
+- `plates`: the plates (generations) each named destination has had: `retire` ends the current one
+  and the next claim starts a new, empty one.
+- `wells`: every well (slot) of a destination's plate that a pick has claimed, across runs and
+  restarts. A well is claimed in the transaction that gives the pick its slot, so a crash never
+  frees or double-books one; it is freed only when its pick fails before its sample (nothing can
+  have been dispensed then).
 
 A pick goes `pending -> approach -> aspirate -> sampled -> done`. What a restarted orchestrator
 does follows from the phase stored before each motion: a pick that crashed before its sample is
@@ -95,11 +101,54 @@ CREATE TABLE IF NOT EXISTS picks (
     FOREIGN KEY (run_id, colony_id) REFERENCES detections(run_id, colony_id)
 );
 CREATE UNIQUE INDEX IF NOT EXISTS picks_slot ON picks(run_id, slot) WHERE slot IS NOT NULL;
+CREATE TABLE IF NOT EXISTS plates (
+    destination TEXT NOT NULL,
+    generation INTEGER NOT NULL,
+    started_s REAL NOT NULL,
+    retired_s REAL,
+    PRIMARY KEY (destination, generation)
+);
+CREATE TABLE IF NOT EXISTS wells (
+    destination TEXT NOT NULL,
+    generation INTEGER NOT NULL,
+    slot INTEGER NOT NULL,
+    well TEXT NOT NULL,
+    run_id TEXT NOT NULL,
+    colony_id INTEGER NOT NULL,
+    claimed_s REAL NOT NULL,
+    PRIMARY KEY (destination, generation, slot),
+    FOREIGN KEY (destination, generation) REFERENCES plates(destination, generation)
+);
 """
 
 
 class JournalError(RuntimeError):
     """A journal operation that breaks its rules (unknown run, colony picked twice, bad phase)."""
+
+
+class DestinationFull(JournalError):
+    """Every slot of a destination's plate is used: retire it or choose another."""
+
+    def __init__(self, destination: str, n_slots: int) -> None:
+        super().__init__(
+            f"destination {destination} is full: retire it or choose another "
+            f"(all {n_slots} wells used)"
+        )
+        self.destination = destination
+        self.n_slots = n_slots
+
+
+@dataclass
+class WellRecord:
+    """One used well of a destination: which plate of it, which slot, and the pick that holds it."""
+
+    destination: str
+    plate: int
+    slot: int
+    well: str
+    run_id: str
+    colony_id: int
+    claimed_s: float
 
 
 @dataclass
@@ -144,6 +193,8 @@ class PickRecord:
     started_s: float | None = None
     finished_s: float | None = None
     held_before_ul: float | None = None  # syringe volume when the aspirate was sent [uL]
+    destination: str | None = None  # the named destination the slot belongs to
+    well: str | None = None  # the slot's name: A1..H12 on a 96-well plate, S1.. on a dish
 
 
 @dataclass
@@ -194,6 +245,9 @@ class Journal:
         cols = {r["name"] for r in self._db.execute("PRAGMA table_info(picks)")}
         if "held_before_ul" not in cols:  # a journal written before the aspirate phase existed
             self._db.execute("ALTER TABLE picks ADD COLUMN held_before_ul REAL")
+        for col in ("destination TEXT", "well TEXT", "generation INTEGER"):
+            if col.split()[0] not in cols:  # written before destinations were named
+                self._db.execute(f"ALTER TABLE picks ADD COLUMN {col}")
         with self._tx() as db:
             db.execute(
                 "INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)",
@@ -424,6 +478,8 @@ class Journal:
             started_s=r["started_s"],
             finished_s=r["finished_s"],
             held_before_ul=r["held_before_ul"],
+            destination=r["destination"],
+            well=r["well"],
         )
 
     def picks(self, run_id: str) -> list[PickRecord]:
@@ -454,17 +510,52 @@ class Journal:
             ).fetchone()
         return None if r is None else self._pick_from_row(r)
 
-    def begin_pick(self, run_id: str, colony_id: int, n_slots: int | None = None) -> PickRecord:
+    def begin_pick(
+        self,
+        run_id: str,
+        colony_id: int,
+        n_slots: int | None = None,
+        *,
+        destination: str | None = None,
+        wells: Sequence[str] | None = None,
+    ) -> PickRecord:
         """Start (or restart) work on a pick: count the attempt, give it the next free slot.
 
-        A pick keeps the slot it was given the first time. Raises JournalError if the pick is
-        finished or, with `n_slots`, when every destination slot is taken.
+        A pick keeps the slot it was given the first time. With `destination` the slot is the
+        first well of that destination's current plate that no pick of any run holds (`wells`:
+        the slot names in fill order, their count the number of slots), claimed in this same
+        transaction; without it, the first slot this run has not used (`n_slots` of them).
+        Raises JournalError if the pick is finished, or DestinationFull when every slot is used.
         """
         now = time.time()
         with self._tx() as db:
             r = _open_pick(db, run_id, colony_id, "outcome, slot")
             slot = r["slot"]
-            if slot is None:
+            if slot is None and destination is not None:
+                names = list(wells or [])
+                gen = _current_plate(db, destination, now)
+                used = {
+                    row[0]
+                    for row in db.execute(
+                        "SELECT slot FROM wells WHERE destination=? AND generation=?",
+                        (destination, gen),
+                    )
+                }
+                free = [k for k in range(len(names)) if k not in used]
+                if not free:
+                    raise DestinationFull(destination, len(names))
+                slot = free[0]
+                db.execute(
+                    "INSERT INTO wells(destination, generation, slot, well, run_id, colony_id,"
+                    " claimed_s) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (destination, gen, slot, names[slot], run_id, colony_id, now),
+                )
+                db.execute(
+                    "UPDATE picks SET destination=?, well=?, generation=?"
+                    " WHERE run_id=? AND colony_id=?",
+                    (destination, names[slot], gen, run_id, colony_id),
+                )
+            elif slot is None:
                 used = {
                     row[0]
                     for row in db.execute(
@@ -547,17 +638,25 @@ class Journal:
         if outcome not in PICK_OUTCOMES:
             raise JournalError(f"unknown outcome {outcome!r}")
         with self._tx() as db:
-            r = _open_pick(db, run_id, colony_id, "outcome, phase")
+            r = _open_pick(db, run_id, colony_id, "outcome, phase, destination, generation, slot")
             if outcome == "picked" and r["phase"] != "sampled":
                 raise JournalError(f"colony {colony_id} cannot be picked from phase {r['phase']}")
             phase = "done" if outcome == "picked" else r["phase"]
             # A failed pick frees its slot unless something was put there.
             keep_slot = outcome == "picked" or r["phase"] == "sampled"
+            if not keep_slot and r["destination"] is not None and r["slot"] is not None:
+                db.execute(
+                    "DELETE FROM wells WHERE destination=? AND generation=? AND slot=?"
+                    " AND run_id=? AND colony_id=?",
+                    (r["destination"], r["generation"], r["slot"], run_id, colony_id),
+                )
             db.execute(
                 "UPDATE picks SET outcome=?, reason=?, phase=?, finished_s=?,"
-                " slot=CASE WHEN ? THEN slot ELSE NULL END WHERE run_id=? AND colony_id=?",
-                (outcome, reason, phase, time.time(), int(keep_slot), run_id, colony_id),
-            )
+                " slot=CASE WHEN ? THEN slot ELSE NULL END,"
+                " well=CASE WHEN ? THEN well ELSE NULL END WHERE run_id=? AND colony_id=?",
+                (outcome, reason, phase, time.time(), int(keep_slot), int(keep_slot), run_id,
+                 colony_id),
+            )  # fmt: skip
 
     def counts(self, run_id: str) -> dict[str, int]:
         """Found, pickable, planned, picked, failed, skipped and remaining picks of the run."""
@@ -581,6 +680,79 @@ class Journal:
             "skipped": by.get("skipped", 0),
             "remaining": by.get("remaining", 0),
         }
+
+    # destinations ---------------------------------------------------------------------------------
+
+    def used_wells(self, destination: str) -> list[WellRecord]:
+        """The wells of `destination`'s current plate that picks hold, in slot order."""
+        with self._lock:
+            row = self._db.execute(
+                "SELECT MAX(generation) FROM plates WHERE destination=? AND retired_s IS NULL",
+                (destination,),
+            ).fetchone()
+            if row is None or row[0] is None:
+                return []
+            rows = self._db.execute(
+                "SELECT * FROM wells WHERE destination=? AND generation=? ORDER BY slot",
+                (destination, row[0]),
+            ).fetchall()
+        return [_well_from_row(r) for r in rows]
+
+    def well_history(self, destination: str) -> list[WellRecord]:
+        """Every well `destination` has had used, retired plates included, oldest plate first."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT * FROM wells WHERE destination=? ORDER BY generation, slot",
+                (destination,),
+            ).fetchall()
+        return [_well_from_row(r) for r in rows]
+
+    def plate_generation(self, destination: str) -> int:
+        """The number of `destination`'s current plate (1 for the first; the next after retire)."""
+        with self._lock:
+            row = self._db.execute(
+                "SELECT MAX(generation), SUM(retired_s IS NULL) FROM plates WHERE destination=?",
+                (destination,),
+            ).fetchone()
+        if row[0] is None:
+            return 1
+        return int(row[0]) if row[1] else int(row[0]) + 1
+
+    def retire(self, destination: str) -> int:
+        """Mark `destination`'s current plate taken away; returns how many used wells it had.
+
+        The next claim starts a new, empty plate of that name at its first well; the retired
+        plate's wells stay in the history. Raises JournalError while an unfinished pick of an
+        active run holds a well of it.
+        """
+        now = time.time()
+        with self._tx() as db:
+            row = db.execute(
+                "SELECT generation FROM plates WHERE destination=? AND retired_s IS NULL",
+                (destination,),
+            ).fetchone()
+            if row is None:
+                return 0
+            gen = row[0]
+            busy = db.execute(
+                "SELECT p.run_id FROM picks p JOIN runs r ON r.run_id = p.run_id"
+                " WHERE p.destination=? AND p.generation=? AND p.outcome IS NULL"
+                f" AND r.state IN ({','.join('?' * len(RUN_ACTIVE_STATES))}) LIMIT 1",
+                (destination, gen, *RUN_ACTIVE_STATES),
+            ).fetchone()
+            if busy is not None:
+                raise JournalError(
+                    f"destination {destination} is in use by run {busy[0]}: finish or abort it"
+                )
+            n = db.execute(
+                "SELECT COUNT(*) FROM wells WHERE destination=? AND generation=?",
+                (destination, gen),
+            ).fetchone()[0]
+            db.execute(
+                "UPDATE plates SET retired_s=? WHERE destination=? AND generation=?",
+                (now, destination, gen),
+            )
+        return int(n)
 
     # export ---------------------------------------------------------------------------------------
 
@@ -633,6 +805,30 @@ class Journal:
         if path is not None:
             Path(path).write_text(text)
         return text
+
+
+def _current_plate(db: sqlite3.Connection, destination: str, now: float) -> int:
+    """The generation of `destination`'s current plate, starting a new one if there is none."""
+    row = db.execute(
+        "SELECT generation FROM plates WHERE destination=? AND retired_s IS NULL", (destination,)
+    ).fetchone()
+    if row is not None:
+        return int(row[0])
+    last = db.execute(
+        "SELECT COALESCE(MAX(generation), 0) FROM plates WHERE destination=?", (destination,)
+    ).fetchone()[0]
+    db.execute(
+        "INSERT INTO plates(destination, generation, started_s) VALUES (?, ?, ?)",
+        (destination, int(last) + 1, now),
+    )
+    return int(last) + 1
+
+
+def _well_from_row(r: sqlite3.Row) -> WellRecord:
+    return WellRecord(
+        destination=r["destination"], plate=r["generation"], slot=r["slot"], well=r["well"],
+        run_id=r["run_id"], colony_id=r["colony_id"], claimed_s=r["claimed_s"],
+    )  # fmt: skip
 
 
 def _open_pick(db: sqlite3.Connection, run_id: str, colony_id: int, cols: str) -> sqlite3.Row:

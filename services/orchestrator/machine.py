@@ -46,6 +46,7 @@ from colonypick.services.orchestrator.events import Emitter
 from colonypick.services.orchestrator.journal import (
     DetectionRecord,
     Journal,
+    DestinationFull,
     JournalError,
     PickRecord,
 )
@@ -202,6 +203,21 @@ class PickMachine:
             self._set_state("DONE", END_MESSAGE)
             counts = self.journal.counts(run_id)
             self.emit("run.start.completed", message=END_MESSAGE, counts=counts)
+        except DestinationFull as exc:
+            # no free well: nothing more can be dispensed, so the run ends here, saying why
+            message = str(exc)
+            with self._lock:
+                self._colony = None
+            for p in self.journal.picks(run_id):
+                if p.outcome is None:
+                    self.journal.finish_pick(
+                        run_id, p.colony_id, "skipped", f"destination {exc.destination} is full"
+                    )
+            self.journal.set_run_state(run_id, "done", message)
+            self._set_state("DONE", message)
+            self.emit("run.destination.full", destination=exc.destination, message=message)
+            counts = self.journal.counts(run_id)
+            self.emit("run.start.completed", message=message, counts=counts)
         except RunAborted:
             for p in self.journal.picks(run_id):
                 if p.outcome is None:
@@ -353,24 +369,32 @@ class PickMachine:
                 Candidate(c.id, tuple(target) if target else None, pickable, reason)  # type: ignore[arg-type]
             )
         self.journal.add_detections(run_id, dets)
-        dest = self._destination(request)
+        name, dest = self._destination(request)
+        used = {w.slot for w in self.journal.used_wells(name)}
+        free = [p for k, p in enumerate(dest.points()) if k not in used]
+        if not free:
+            raise DestinationFull(name, len(dest.points()))
         start = self.cfg.plate_center_m
-        plan = plan_picks(cands, start, dest.points(), request.max_colonies)
+        # the k-th pick goes to the k-th free well (begin_pick claims them in that order)
+        plan = plan_picks(cands, start, free, request.max_colonies)
         self.journal.plan(run_id, plan.order)
         self.emit(
             "run.plan.completed", planned=len(plan.order), excluded=plan.excluded,
             travel_m=plan.travel_m,
         )  # fmt: skip
 
-    def _destination(self, request: RunRequest) -> DestinationConfig:
-        dest = self.cfg.destination
-        if request.destination is not None and request.destination != dest.kind:
-            dest = dest.model_copy(update={"kind": request.destination, "slots": None})
-        return dest
+    def _destination(self, request: RunRequest) -> tuple[str, DestinationConfig]:
+        """(name, layout) of the run's destination; RunFault if the config no longer has it."""
+        try:
+            return self.cfg.destination(request.destination)
+        except KeyError as exc:
+            raise RunFault(str(exc.args[0])) from exc
 
     def _pick_all(self, run_id: str) -> None:
         request = RunRequest.model_validate(self.journal.run(run_id).request)
-        slots = self._destination(request).points()
+        name, dest = self._destination(request)
+        slots = dest.points()
+        wells = dest.well_names()
         while True:
             self._checkpoint()
             pick = self.journal.next_pick(run_id)
@@ -379,7 +403,7 @@ class PickMachine:
             with self._lock:
                 self._colony = pick.colony_id
             try:
-                self._pick_one(run_id, pick, slots)
+                self._pick_one(run_id, pick, slots, name, wells)
             except ColonyFailed as exc:
                 self._fail_colony(run_id, pick.colony_id, f"{exc.code}: {exc.message}")
             except DeviceFault as exc:
@@ -390,13 +414,24 @@ class PickMachine:
                 self._fault_wait(run_id, str(exc), pick.colony_id)
 
     def _pick_one(
-        self, run_id: str, pick: PickRecord, slots: list[tuple[float, float, float]]
+        self,
+        run_id: str,
+        pick: PickRecord,
+        slots: list[tuple[float, float, float]],
+        destination: str,
+        wells: list[str],
     ) -> None:
-        """APPROACH -> SAMPLE -> RETRACT -> DISPENSE for one colony, resumed at its phase."""
+        """APPROACH -> SAMPLE -> RETRACT -> DISPENSE for one colony, resumed at its phase.
+
+        Its well is the first free one of `destination` (claimed in the journal with the pick);
+        DestinationFull goes up to end the run.
+        """
         st = self.station
         cid = pick.colony_id
         try:
-            rec = self.journal.begin_pick(run_id, cid, n_slots=len(slots))
+            rec = self.journal.begin_pick(run_id, cid, destination=destination, wells=wells)
+        except DestinationFull:
+            raise
         except JournalError as exc:
             raise ColonyFailed("out_of_limits", str(exc)) from exc
         assert rec.target is not None and rec.slot is not None
@@ -407,7 +442,10 @@ class PickMachine:
         sx, sy, sz = slots[rec.slot]
         slot_above = (sx, sy, sz + self.cfg.approach_height_m)
         slot_pt = (sx, sy, sz)
-        self.emit("pick.colony.started", colony=cid, slot=rec.slot, attempt=rec.attempts)
+        self.emit(
+            "pick.colony.started", colony=cid, slot=rec.slot, destination=destination,
+            well=rec.well, attempt=rec.attempts,
+        )  # fmt: skip
 
         t0 = time.perf_counter()
         sol = st.solve([above, sample, slot_above, slot_pt])
@@ -463,7 +501,10 @@ class PickMachine:
         st.move(q_slot_above)
         self.journal.update_pick(run_id, cid, phase_time=("dispense", time.perf_counter() - t0))
         self.journal.finish_pick(run_id, cid, "picked")
-        self.emit("pick.colony.completed", colony=cid, slot=rec.slot)
+        self.emit(
+            "pick.colony.completed", colony=cid, slot=rec.slot, destination=destination,
+            well=rec.well,
+        )  # fmt: skip
 
     def _aspirated(self, rec: PickRecord) -> bool:
         """Whether the aspirate sent before a crash happened.

@@ -21,6 +21,10 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from colonypick.schemas.orchestrator import (
+    DestinationInfo,
+    DestinationsReply,
+    DestinationsRequest,
+    UsedWell,
     ControlRequest,
     Counts,
     Event,
@@ -38,7 +42,7 @@ from colonypick.services.orchestrator.client import (
     arm_joints,
 )
 from colonypick.services.orchestrator.config import OrchestratorConfig
-from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.journal import Journal, JournalError
 from colonypick.services.orchestrator.machine import END_MESSAGE, PickMachine, RunAborted
 
 __all__ = [
@@ -124,6 +128,13 @@ class Orchestrator:
             if self.busy():
                 run_id = self.machine.snapshot()[0]
                 raise ServiceError("busy", f"run {run_id} is in progress", {"run_id": run_id})
+            if req.destination is not None and req.destination not in self.cfg.destinations:
+                raise ServiceError(
+                    "invalid_request",
+                    f"unknown destination {req.destination!r}; known: "
+                    f"{', '.join(sorted(self.cfg.destinations))}",
+                    {"known": sorted(self.cfg.destinations)},
+                )
             unfinished = self.journal.unfinished_run(self.cfg.bus.station)
             if unfinished is not None:
                 self.machine.launch(unfinished.run_id)
@@ -151,6 +162,58 @@ class Orchestrator:
             logger.info("resuming run %s from the journal (state %s)", run.run_id, run.state)
             self.machine.launch(run.run_id)
             return run.run_id
+
+    def destinations(self, req: DestinationsRequest) -> DestinationsReply:
+        """List the destinations, show one's wells, or retire one's plate (a new one starts at A1).
+
+        Raises ServiceError `invalid_request` for an unknown name, `busy` when retiring a
+        destination an unfinished pick of a run holds.
+        """
+        names = sorted(self.cfg.destinations)
+        if req.action != "list":
+            if req.name is None:
+                raise ServiceError("invalid_request", f"{req.action} needs a destination name")
+            if req.name not in self.cfg.destinations:
+                raise ServiceError(
+                    "invalid_request",
+                    f"unknown destination {req.name!r}; known: {', '.join(names)}",
+                    {"known": names},
+                )
+            names = [req.name]
+        retired: int | None = None
+        if req.action == "retire":
+            assert req.name is not None
+            with self.machine.lock:
+                try:
+                    retired = self.journal.retire(req.name)
+                except JournalError as exc:
+                    raise ServiceError("busy", str(exc)) from exc
+        out = []
+        for name in names:
+            dest = self.cfg.destinations[name]
+            wells = dest.well_names()
+            used = self.journal.used_wells(name)
+            taken = {w.slot for w in used}
+            out.append(
+                DestinationInfo(
+                    name=name,
+                    kind=dest.kind,
+                    default=name == self.cfg.default_destination,
+                    plate=self.journal.plate_generation(name),
+                    n_wells=len(wells),
+                    n_used=len(taken),
+                    next_well=next((w for k, w in enumerate(wells) if k not in taken), None),
+                    used=[
+                        UsedWell(well=w.well, run_id=w.run_id, colony_id=w.colony_id) for w in used
+                    ]
+                    if req.action != "list"
+                    else [],
+                    free=[w for k, w in enumerate(wells) if k not in taken]
+                    if req.action != "list"
+                    else [],
+                )
+            )
+        return DestinationsReply(destinations=out, retired_wells=retired)
 
     def control(self, req: ControlRequest) -> StatusReply:
         """Pause, resume or abort the current run."""

@@ -1,4 +1,4 @@
-"""`colonypick serve orchestrator`: orchestrator/run, /control, /status and /events.
+"""`colonypick serve orchestrator`: orchestrator/run, /control, /status, /destinations, /events.
 
 At start-up the service opens the station's journal and, unless `auto_resume` is off, resumes the
 unfinished run it finds there (a crash or SIGKILL mid-run loses nothing).
@@ -11,7 +11,15 @@ import logging
 from typing import Any
 
 from colonypick.schemas.common import Empty
-from colonypick.schemas.orchestrator import ControlRequest, Event, RunReply, RunRequest, StatusReply
+from colonypick.schemas.orchestrator import (
+    ControlRequest,
+    DestinationsReply,
+    DestinationsRequest,
+    Event,
+    RunReply,
+    RunRequest,
+    StatusReply,
+)
 from colonypick.services.common import bus
 from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.config import load_config
@@ -42,6 +50,10 @@ class OrchestratorHandlers:
     def control(self, req: ControlRequest) -> StatusReply:
         """orchestrator/control: pause, resume or abort the run."""
         return self.orchestrator.control(req)
+
+    def destinations(self, req: DestinationsRequest) -> DestinationsReply:
+        """orchestrator/destinations: list, show or retire the station's destinations."""
+        return self.orchestrator.destinations(req)
 
     def status(self, _req: Empty) -> StatusReply:
         """orchestrator/status: where the run is."""
@@ -74,6 +86,7 @@ def setup(svc: Service, cfg: OrchestratorConfig) -> OrchestratorHandlers:
     svc.answer("run", handlers.run)
     svc.answer("control", handlers.control)
     svc.answer("status", handlers.status, workers=2)
+    svc.answer("destinations", handlers.destinations)
     svc.info_extra = handlers.info
     if cfg.auto_resume:
         handlers.orchestrator.resume_unfinished()

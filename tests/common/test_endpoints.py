@@ -85,13 +85,14 @@ CONTRACT = {
     "orchestrator/run": ("RunRequest", "RunReply"),
     "orchestrator/control": ("ControlRequest", "StatusReply"),
     "orchestrator/status": ("Empty", "StatusReply"),
+    "orchestrator/destinations": ("DestinationsRequest", "DestinationsReply"),
     "orchestrator/events": (None, "Event"),
     "orchestrator/info": ("Empty", "ServiceInfo"),
 }
 
 
 def test_the_table_and_the_registry_are_the_contract():
-    assert len(CONTRACT) == 19
+    assert len(CONTRACT) == 20
     assert [(e.path, _names((e.request, e.reply))) for e in TABLE] == list(CONTRACT.items())
     assert list(ENDPOINTS) == list(CONTRACT)
     assert {path: _names(models) for path, models in ENDPOINTS.items()} == CONTRACT
