@@ -33,6 +33,7 @@ GROUP_MODULES = (
     "colonypick.services.ik.cli",
     "colonypick.services.arm.cli",
     "colonypick.services.camera.cli",
+    "colonypick.stack.destinations",
 )
 TOP_LEVEL_MODULE = "colonypick.stack.cli"
 

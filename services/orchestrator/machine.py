@@ -197,6 +197,9 @@ class PickMachine:
                     self._fault_wait(run_id, str(exc), None)
                 except DeviceFault as exc:
                     self._fault_wait(run_id, f"device_fault: {exc}", None)
+            full = self._left_for_want_of_wells(run_id)
+            if full is not None:
+                raise full
             with self._lock:
                 self._colony = None
             self.journal.set_run_state(run_id, "done", END_MESSAGE)
@@ -389,6 +392,21 @@ class PickMachine:
             return self.cfg.destination(request.destination)
         except KeyError as exc:
             raise RunFault(str(exc.args[0])) from exc
+
+    def _left_for_want_of_wells(self, run_id: str) -> DestinationFull | None:
+        """DestinationFull when the run's destination is full and pickable colonies were left."""
+        request = RunRequest.model_validate(self.journal.run(run_id).request)
+        name, dest = self._destination(request)
+        n = len(dest.points())
+        if len(self.journal.used_wells(name)) < n:
+            return None
+        c = self.journal.counts(run_id)
+        wanted = (
+            c["pickable"]
+            if request.max_colonies is None
+            else min(c["pickable"], request.max_colonies)
+        )
+        return DestinationFull(name, n) if c["planned"] < wanted else None
 
     def _pick_all(self, run_id: str) -> None:
         request = RunRequest.model_validate(self.journal.run(run_id).request)

@@ -328,5 +328,7 @@ def orchestrator_yaml(tmp: Any, endpoint: str, **extra: Any) -> dict[str, Any]:
         "move_timeout_s": 5.0,
         "bus": {"mode": "client", "connect": [endpoint]},
     }
+    if "destinations" in extra:  # the named form replaces the single legacy section
+        del cfg["destination"]
     cfg.update(extra)
     return cfg
