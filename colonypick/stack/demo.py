@@ -52,7 +52,7 @@ def station_config(
     """The station YAML for a scene: what the orchestrator must know of the simulated bench.
 
     The scene's destination becomes the station's one named destination: `plate-1` for a 96-well
-    plate, `dish-1` for a dish (the names of the simulated station), its slots as the scene has them.
+    plate, `dish-1` for a dish (the names of the simulated station), with the scene's slots.
     """
     kind = "plate96" if scene.destination.kind == "well_plate_96" else "dish"
     dest = "plate-1" if kind == "plate96" else "dish-1"

@@ -13,7 +13,6 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from colonypick.services.common.config import ServiceConfig
 
-
 PLATE_ROWS = "ABCDEFGH"
 """Row letters of a 96-well plate."""
 

@@ -44,9 +44,9 @@ from colonypick.services.orchestrator.client import (
 from colonypick.services.orchestrator.config import DestinationConfig, OrchestratorConfig
 from colonypick.services.orchestrator.events import Emitter
 from colonypick.services.orchestrator.journal import (
+    DestinationFull,
     DetectionRecord,
     Journal,
-    DestinationFull,
     JournalError,
     PickRecord,
 )

@@ -21,16 +21,16 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from colonypick.schemas.orchestrator import (
+    ControlRequest,
+    Counts,
     DestinationInfo,
     DestinationsReply,
     DestinationsRequest,
-    UsedWell,
-    ControlRequest,
-    Counts,
     Event,
     RunReply,
     RunRequest,
     StatusReply,
+    UsedWell,
 )
 from colonypick.services.common.bus import ServiceError
 from colonypick.services.orchestrator.client import (

@@ -13,7 +13,6 @@ from colonypick.services.common.bus import RemoteError, call
 from colonypick.services.common.config import ConfigError, load_config
 from colonypick.services.orchestrator.config import OrchestratorConfig, well_name
 from colonypick.services.orchestrator.journal import DestinationFull, Journal
-from tests.orchestrator.doubles import World
 from tests.orchestrator.test_runner import COLONIES, harness  # noqa: F401
 
 PLATE = [[0.2 + 0.002 * (k // 12), -0.05 + 0.008 * (k % 12), 0.0] for k in range(96)]
