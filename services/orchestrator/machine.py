@@ -8,7 +8,7 @@ DISPENSE) -> DONE, with PAUSED and FAULT from anywhere:
 - SEGMENT: vision finds the colonies and their pick points [px];
 - PLAN: each pick point is back-projected onto the agar [m, base] and the planner orders them;
 - per colony: APPROACH above it and down into it, SAMPLE (aspirate), RETRACT, DISPENSE into the
-  next destination slot.
+  next free well of the run's named destination (claimed in the journal, across runs).
 
 Every step is written to the journal before and after its motion, so a restarted orchestrator
 resumes where the last one stopped (see `journal.py`). The calls to the other services, and what

@@ -220,3 +220,22 @@ def test_the_destinations_cli_lists_shows_and_retires(harness, router) -> None: 
     assert "plate 2 starts at A1" in out.stdout
     out = cli("show", "nope")
     assert out.returncode == 1 and "unknown destination 'nope'" in out.stderr
+
+
+def test_every_well_of_the_shipped_destinations_is_reachable_with_the_syringe_down() -> None:
+    """plate-1 and dish-1 of the simulated station, at the dispense point and above it."""
+    import numpy as np
+
+    from colonypick.services.ik.config import DEFAULT_MODEL
+    from colonypick.services.ik.solver import IKSolver, SolveOptions
+
+    solver = IKSolver.load(DEFAULT_MODEL)
+    cfg = OrchestratorConfig()
+    for name, dest in cfg.destinations.items():
+        pts = np.array(dest.points())
+        above = pts + np.array([0.0, 0.0, cfg.approach_height_m])
+        res = solver.solve(
+            np.vstack([pts, above]),
+            SolveOptions(approach=True, approach_tolerance_rad=cfg.axis_tolerance_rad),
+        )
+        assert res.ok.all(), (name, np.vstack([pts, above])[~res.ok])
