@@ -239,3 +239,17 @@ def test_every_well_of_the_shipped_destinations_is_reachable_with_the_syringe_do
             SolveOptions(approach=True, approach_tolerance_rad=cfg.axis_tolerance_rad),
         )
         assert res.ok.all(), (name, np.vstack([pts, above])[~res.ok])
+
+
+def test_a_plate_a_pick_is_dispensing_into_cannot_be_retired(harness) -> None:  # noqa: F811
+    from tests.orchestrator.doubles import World
+
+    h = harness(World(colonies=list(COLONIES), move_s=0.2), **named())
+    h.run()
+    h.wait_state("SAMPLE", "RETRACT")
+    with pytest.raises(RemoteError) as exc:
+        ask(h, "retire", "plate-1")
+    assert exc.value.code == "busy" and "in use by run" in exc.value.error.message
+    h.control("abort")
+    h.wait_state("IDLE")
+    assert ask(h, "retire", "plate-1").destinations[0].next_well == "A1"
