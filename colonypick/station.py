@@ -340,7 +340,7 @@ class Station:
                 while the orchestrator answers (see `wait`).
             on_status: with `wait`, called with each new status of the run (a progress display).
             **fields: the `RunRequest` fields: `plate`, `strategy` ("inscribed" | "centroid"),
-                `destination` ("dish" | "well_plate_96" | None), `max_colonies`.
+                `destination` (a destination's name, None for the default), `max_colonies`.
 
         Raises:
             RemoteError: the orchestrator refused (`busy`: a run is in progress).

@@ -46,7 +46,8 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("run", help="start a picking run on a live stack and wait for it")
     p.add_argument("--plate", default="plate", help="name of the source plate (journal)")
     p.add_argument("--strategy", choices=["inscribed", "centroid"], default="inscribed")
-    p.add_argument("--destination", default=None, metavar="NAME", help="destination (config)")
+    p.add_argument("--destination", default=None, metavar="NAME",
+                   help="destination by name (the station config's; default: its default one)")
     p.add_argument("--max-colonies", type=int, default=None, help="pick at most this many")
     p.add_argument("--no-wait", action="store_true", help="return once the run has started")
     p.add_argument("--timeout", type=float, default=3600.0, help="give up waiting after [s]")
