@@ -10,10 +10,10 @@ a dish's spots are S1, S2, ...
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from colonypick.services.common.exitcodes import ExitCode
+from colonypick.services.common.output import print_json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -70,7 +70,7 @@ def cmd_destinations(args: argparse.Namespace) -> int:
         return ExitCode.NO_REPLY
     assert isinstance(reply, DestinationsReply)
     if args.json:
-        print(json.dumps(reply.model_dump(mode="json")))
+        print_json(reply.model_dump(mode="json"))  # stdout holds only this with --json
         return ExitCode.OK
     print(format_reply(args.action, reply))
     return ExitCode.OK
