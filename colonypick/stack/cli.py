@@ -3,7 +3,8 @@
 - `up [--sim]`: the router and every service as child processes (`colonypick.stack.supervisor`),
   logs prefixed by service, restarts with backoff, all stopped on Ctrl-C / SIGTERM.
 - `run`: start a picking run on a live stack, show a progress bar, wait for the end; Ctrl-C pauses
-  the run (the orchestrator stops before its next call to a service) and asks resume or abort.
+  the run (the orchestrator stops at its next safe point: needle up, between colonies) and asks
+  resume or abort.
 - `pause`, `resume`, `abort`: control the station's run (`orchestrator/control`); `stop` halts the
   arm at once (`arm/stop`). Each prints the resulting state (`--json`: the status as JSON).
 - `demo [--json]`: `up --sim`, the default scene's plate picked, a report in `runs/<id>/`,
@@ -55,7 +56,7 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_run)
 
     for action, what in (
-        ("pause", "pause the station's run before its next step; print the state"),
+        ("pause", "pause the station's run at its next safe point (needle up); print the state"),
         ("resume", "resume the paused (or faulted) run; print the state"),
         ("abort", "abort the station's run (the colonies left are skipped); print the state"),
     ):
@@ -221,8 +222,8 @@ def _interrupted(station: Station, run_id: str) -> tuple[str, StatusReply | None
     from colonypick.station import CallError, run_ended
 
     print(
-        f"\ninterrupted: pausing run {run_id}; the orchestrator stops before its next step "
-        "(its next call to a service); Ctrl-C again aborts",
+        f"\ninterrupted: pausing run {run_id}; the orchestrator stops at its next safe point "
+        "(needle up, between colonies); Ctrl-C again aborts",
         file=sys.stderr, flush=True,
     )  # fmt: skip
     try:

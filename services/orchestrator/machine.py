@@ -94,6 +94,9 @@ class PickMachine:
         self._reason: str | None = None
         self._thread: threading.Thread | None = None
         self._pause = threading.Event()
+        # set while the needle may be down (in the agar or a well): the operator's pause waits
+        # for the colony to finish, so that a paused arm always stands with its needle up
+        self._pause_deferred = False
         self._abort = threading.Event()
         self._resume_fault = threading.Event()
         self._closing = threading.Event()
@@ -444,7 +447,6 @@ class PickMachine:
         Its well is the first free one of `destination` (claimed in the journal with the pick);
         DestinationFull goes up to end the run.
         """
-        st = self.station
         cid = pick.colony_id
         try:
             rec = self.journal.begin_pick(run_id, cid, destination=destination, wells=wells)
@@ -465,6 +467,27 @@ class PickMachine:
             well=rec.well, attempt=rec.attempts,
         )  # fmt: skip
 
+        self._checkpoint()  # the last point the operator's pause stops at before this colony
+        self._pause_deferred = True
+        try:
+            self._pick_down(run_id, rec, destination, above, sample, slot_above, slot_pt)
+        finally:
+            self._pause_deferred = False
+
+    def _pick_down(
+        self,
+        run_id: str,
+        rec: PickRecord,
+        destination: str,
+        above: tuple[float, float, float],
+        sample: tuple[float, float, float],
+        slot_above: tuple[float, float, float],
+        slot_pt: tuple[float, float, float],
+    ) -> None:
+        """The motions of one colony, from its IK to the needle up over its well."""
+        st = self.station
+        cid = rec.colony_id
+        assert rec.slot is not None
         t0 = time.perf_counter()
         sol = st.solve([above, sample, slot_above, slot_pt])
         compute = time.perf_counter() - t0
@@ -489,7 +512,6 @@ class PickMachine:
                 )  # fmt: skip
             t0 = time.perf_counter()
             self._set_state("APPROACH")
-            self._checkpoint()
             st.move(q_above)
             reached = st.move(q_sample)
             self.journal.update_pick(run_id, cid, phase_time=("approach", time.perf_counter() - t0))
@@ -560,12 +582,16 @@ class PickMachine:
         self.emit("run.fault.completed")
 
     def _checkpoint(self) -> None:
-        """Honour abort, shutdown and operator pause between steps."""
+        """Honour abort and shutdown between steps, and the operator's pause where the needle is up.
+
+        During a colony's motions the pause waits for the colony to end (a few seconds of arm
+        motion); a service going missing still pauses where it happens (`need`).
+        """
         if self._closing.is_set():
             raise Closing()
         if self._abort.is_set():
             raise RunAborted()
-        if self._pause.is_set():
+        if self._pause.is_set() and not self._pause_deferred:
             self.paused("paused by the operator", lambda: not self._pause.is_set())
 
     def _wait_until(self, until: Callable[[], bool]) -> None:

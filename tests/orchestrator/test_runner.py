@@ -233,6 +233,23 @@ def test_operator_pause_resume_and_abort(harness) -> None:
     assert "skipped" in outcomes and None not in outcomes
 
 
+def test_an_operator_pause_mid_pick_waits_for_the_needle_to_come_up(harness) -> None:
+    h = harness(World(colonies=list(COLONIES), move_s=0.15))
+    rep = h.run()
+    h.wait_state("APPROACH", "SAMPLE", "RETRACT", "DISPENSE")  # the needle going down or down
+    h.control("pause")
+    st = h.wait_state("PAUSED")
+    assert st.reason == "paused by the operator"
+    # the colony being sampled was finished (dispensed, needle up over its well) before pausing
+    picks = h.journal().picks(rep.run_id)
+    assert any(p.outcome == "picked" for p in picks)
+    midway = [p for p in picks
+              if p.outcome is None and p.phase in ("approach", "aspirate", "sampled")]
+    assert midway == [], midway
+    h.control("abort")
+    h.wait_state("IDLE")
+
+
 def test_a_restarted_orchestrator_resumes_without_picking_twice(harness) -> None:
     h = harness(World(colonies=list(COLONIES), move_s=0.05))
     rep = h.run()
