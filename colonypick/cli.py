@@ -77,10 +77,6 @@ def cmd_router(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
-def _print_json(data: Any) -> None:
-    print(json.dumps(data, indent=2, sort_keys=False))
-
-
 def cmd_query(args: argparse.Namespace) -> int:
     """Send one query and print the reply JSON."""
     import zenoh
@@ -119,7 +115,7 @@ def cmd_query(args: argparse.Namespace) -> int:
                 if att is not None and args.out:
                     Path(args.out).write_bytes(payload)
                 try:
-                    _print_json(json.loads(text))
+                    print_json(json.loads(text), indent=2)
                 except ValueError:
                     print(text.decode("utf-8", "replace"))
                 if att is not None and not args.out:
@@ -130,14 +126,14 @@ def cmd_query(args: argparse.Namespace) -> int:
                 return ExitCode.OK
             err = bytes(reply.err.payload.to_bytes()) if reply.err is not None else b""
             try:
-                _print_json(json.loads(err))
+                print_json(json.loads(err), indent=2)
                 return ExitCode.ERROR
             except ValueError:
                 message = err.decode("utf-8", "replace")
                 if message.strip().lower() == "timeout":
                     print(f"error: no reply from {key} within {args.timeout} s", file=sys.stderr)
                     return ExitCode.NO_REPLY
-                _print_json({"code": "internal", "message": message})
+                print_json({"code": "internal", "message": message}, indent=2)
                 return ExitCode.ERROR
         elapsed = time.monotonic() - start
         what = "timed out" if elapsed >= args.timeout * 0.95 else "no service answers"

@@ -40,6 +40,8 @@ from colonypick.schemas.ik import SolveReply, SolveRequest
 from colonypick.schemas.keys import Keys, parse_alive
 from colonypick.schemas.orchestrator import (
     ControlRequest,
+    DestinationsReply,
+    DestinationsRequest,
     RunReply,
     RunRequest,
     StatusReply,
@@ -419,7 +421,7 @@ class Station:
         return self._call(self.keys.orchestrator_control, request, StatusReply, None)
 
     def pause(self) -> StatusReply:
-        """Pause the current run after the step in progress (`RemoteError` when none runs)."""
+        """Pause the current run at its next safe point, the needle up (`RemoteError` if none)."""
         return self._control("pause")
 
     def resume(self) -> StatusReply:
@@ -429,6 +431,13 @@ class Station:
     def abort(self) -> StatusReply:
         """Abort the current run: the colonies left are marked skipped, the state goes IDLE."""
         return self._control("abort")
+
+    def destinations(
+        self, action: Literal["list", "show", "retire"] = "list", name: str | None = None
+    ) -> DestinationsReply:
+        """The station's destinations and their used wells; `retire` starts a fresh plate."""
+        request = DestinationsRequest(action=action, name=name)
+        return self._call(self.keys.orchestrator_destinations, request, DestinationsReply, None)
 
     # devices ---------------------------------------------------------------------------------
 

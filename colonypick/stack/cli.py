@@ -17,7 +17,8 @@ import argparse
 import logging
 import sys
 import time
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from colonypick.schemas.keys import SERVICES
 from colonypick.services.common.exitcodes import USAGE, ExitCode
@@ -26,6 +27,8 @@ from colonypick.services.common.output import print_json
 if TYPE_CHECKING:
     from colonypick.schemas.orchestrator import StatusReply
     from colonypick.station import Station
+
+T = TypeVar("T")
 
 logger = logging.getLogger(__name__)
 
@@ -316,38 +319,51 @@ def _halted(st: StatusReply) -> bool:
 # pause / resume / abort / stop --------------------------------------------------------------------
 
 
-def _open_station(args: argparse.Namespace) -> Station:
-    from colonypick.services.common.args import bus_config
-    from colonypick.station import Station
+def with_station(
+    args: argparse.Namespace, who: str, fn: Callable[[Station], T]
+) -> tuple[T | None, ExitCode]:
+    """Open the station of `args`, run `fn` on it, and map a failure to its exit code.
 
-    return Station(connect=bus_config(args), timeout_s=min(10.0, args.timeout)).open()
+    Returns `(fn's result, OK)`, or `(None, code)` after printing why: NO_CONNECT when no router
+    answers, ERROR for a typed error reply, NO_REPLY when `who` (the service asked) does not answer.
+    """
+    from colonypick.services.common.args import bus_config
+    from colonypick.station import CallError, RemoteError, Station
+
+    try:
+        station = Station(connect=bus_config(args), timeout_s=min(10.0, args.timeout)).open()
+    except Exception as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None, ExitCode.NO_CONNECT
+    with station:
+        try:
+            return fn(station), ExitCode.OK
+        except RemoteError as exc:
+            print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
+            return None, ExitCode.ERROR
+        except CallError as exc:
+            print(f"error: {who} does not answer: {exc}", file=sys.stderr)
+            return None, ExitCode.NO_REPLY
 
 
 def cmd_control(args: argparse.Namespace) -> int:
     """`colonypick pause | resume | abort`: send it, wait for the state, print it."""
-    from colonypick.station import CallError, RemoteError, run_ended
+    from colonypick.station import run_ended
 
-    try:
-        station = _open_station(args)
-    except Exception as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return ExitCode.NO_CONNECT
-    with station:
-        try:
-            st = getattr(station, args.action)()
-        except RemoteError as exc:
-            print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
-            return ExitCode.ERROR
-        except CallError as exc:
-            print(f"error: the orchestrator does not answer: {exc}", file=sys.stderr)
-            return ExitCode.NO_REPLY
-        wanted = {
-            "pause": _halted,
-            "abort": run_ended,
-            # still PAUSED for another reason (a service is gone) is resumed as far as it goes
-            "resume": lambda s: s.state != "PAUSED" or s.reason != OPERATOR_PAUSE,
-        }[args.action]
-        now = settle(station, st.run_id, wanted, timeout_s=args.timeout) or st
+    wanted = {
+        "pause": _halted,
+        "abort": run_ended,
+        # still PAUSED for another reason (a service is gone) is resumed as far as it goes
+        "resume": lambda s: s.state != "PAUSED" or s.reason != OPERATOR_PAUSE,
+    }[args.action]
+
+    def act(station: Station) -> StatusReply:
+        st = getattr(station, args.action)()
+        return settle(station, st.run_id, wanted, timeout_s=args.timeout) or st
+
+    now, code = with_station(args, "the orchestrator", act)
+    if now is None:
+        return code
     ok = wanted(now) or (args.action == "pause" and run_ended(now))
     if args.json:
         print_json(now.model_dump_json())
@@ -362,22 +378,9 @@ def cmd_control(args: argparse.Namespace) -> int:
 
 def cmd_stop(args: argparse.Namespace) -> int:
     """`colonypick stop`: halt the arm at once; print the joints it holds."""
-    from colonypick.station import CallError, RemoteError
-
-    try:
-        station = _open_station(args)
-    except Exception as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return ExitCode.NO_CONNECT
-    with station:
-        try:
-            rep = station.stop(timeout_s=args.timeout)
-        except RemoteError as exc:
-            print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
-            return ExitCode.ERROR
-        except CallError as exc:
-            print(f"error: the arm does not answer: {exc}", file=sys.stderr)
-            return ExitCode.NO_REPLY
+    rep, code = with_station(args, "the arm", lambda s: s.stop(timeout_s=args.timeout))
+    if rep is None:
+        return code
     if args.json:
         print_json(rep.model_dump_json())
     else:

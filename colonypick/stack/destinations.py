@@ -10,7 +10,6 @@ a dish's spots are S1, S2, ...
 from __future__ import annotations
 
 import argparse
-import sys
 
 from colonypick.services.common.exitcodes import ExitCode
 from colonypick.services.common.output import print_json
@@ -39,36 +38,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_destinations(args: argparse.Namespace) -> int:
     """Ask orchestrator/destinations and print the answer (text, or JSON with `--json`)."""
-    from colonypick.schemas.orchestrator import DestinationsReply, DestinationsRequest
-    from colonypick.services.common.args import bus_config
-    from colonypick.services.common.bus import (
-        BusError,
-        CallTimeout,
-        NoReply,
-        RemoteError,
-        call_endpoint,
-        open_session,
-    )
+    from colonypick.stack.cli import with_station
 
-    try:
-        cfg = bus_config(args)
-        session = open_session(cfg)
-    except (BusError, Exception) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return ExitCode.NO_CONNECT
-    req = DestinationsRequest(action=args.action, name=args.name)
-    try:
-        with session:
-            reply = call_endpoint(
-                session, cfg.station, "orchestrator/destinations", req, args.timeout
-            )
-    except RemoteError as exc:
-        print(f"error: {exc.error.message}", file=sys.stderr)
-        return ExitCode.ERROR
-    except (NoReply, CallTimeout) as exc:
-        print(f"error: no orchestrator answered ({exc}); is the stack up?", file=sys.stderr)
-        return ExitCode.NO_REPLY
-    assert isinstance(reply, DestinationsReply)
+    reply, code = with_station(
+        args, "the orchestrator", lambda st: st.destinations(args.action, args.name)
+    )
+    if reply is None:
+        return code
     if args.json:
         print_json(reply.model_dump(mode="json"))  # stdout holds only this with --json
         return ExitCode.OK
