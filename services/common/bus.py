@@ -6,6 +6,13 @@ against its pydantic model, run the handler on a worker thread (never on Zenoh's
 and always answer: a `ServiceError` becomes that typed error reply, a validation failure
 `invalid_request`, any other exception `internal`.
 
+Each queryable holds at most `queue_depth` queries at a time, the running ones included (default
+`DEFAULT_QUEUE_DEPTH`). A query past that bound is answered `busy` at once, on Zenoh's callback
+thread and before its payload is read (so a flood costs neither memory nor decoding), with
+details `key`, `queue_depth`, `in_flight` and `retry_after_s` (a hint: the mean handler time times
+the queries ahead, per worker). A query whose caller has already timed out still holds its slot
+until its handler returns: Zenoh does not tell a queryable that the caller gave up.
+
 Callers use `call` / `call_blob`, which return the reply model or raise exactly one of
 `RemoteError` (the service answered a typed error), `NoReply` (nobody serves the key),
 `CallTimeout` (a server matched but did not answer in time). `call_endpoint` names the endpoint
@@ -25,7 +32,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Literal, TypeVar
 
 import zenoh
@@ -139,6 +146,14 @@ class RemoteError(CallError):
         """The error code of the reply."""
         return self.error.code
 
+    @property
+    def retry_after_s(self) -> float | None:
+        """The wait a `busy` reply suggests before trying again [s]; None without a hint."""
+        hint = (self.error.details or {}).get("retry_after_s")
+        if isinstance(hint, int | float) and not isinstance(hint, bool) and hint >= 0:
+            return float(hint)
+        return None
+
 
 class NoReply(CallError):
     """Nobody answered: no service serves the key (it is down or not started)."""
@@ -162,13 +177,100 @@ def _format_validation(exc: ValidationError) -> tuple[str, dict[str, Any]]:
     return f"invalid request: {loc}{first['msg']}", {"errors": errors}
 
 
-class Served:
-    """A declared queryable with its worker pool; `undeclare()` frees both."""
+DEFAULT_QUEUE_DEPTH = 8
+"""Queries one queryable holds at most, running ones included, before it answers `busy`.
 
-    def __init__(self, queryable: Any, pool: ThreadPoolExecutor, key: str):
+The orchestrator of a station sends one query at a time per endpoint; a few more come from
+`colonypick status`, the view and a timed-out call still running: 8 never refuses that traffic,
+and a flood costs at most 8 queries' payloads per endpoint.
+"""
+
+
+class _Gate:
+    """Counts the queries of one queryable that are queued or running; refuses past `depth`.
+
+    `enter` and `leave` pair exactly: `enter` under the lock, `leave` in a `finally` of the work
+    (or when the work is never run: a pool shut down, a cancelled future).
+    """
+
+    def __init__(self, depth: int, workers: int):
+        self.depth = depth
+        self.workers = workers
+        self._lock = threading.Lock()
+        self._n = 0
+        self._refused = 0
+        self._mean_s = 0.05  # moving mean of the handler time, for the retry hint
+
+    def enter(self) -> bool:
+        """Take a slot; False (and one more refusal counted) when all `depth` are taken."""
+        with self._lock:
+            if self._n >= self.depth:
+                self._refused += 1
+                return False
+            self._n += 1
+            return True
+
+    def leave(self, took_s: float | None = None) -> None:
+        """Give a slot back; `took_s`: how long its handler ran (feeds the retry hint)."""
+        with self._lock:
+            if self._n <= 0:  # a bug: never let the count drift below zero
+                log.error("queue gate released more often than taken")
+                return
+            self._n -= 1
+            if took_s is not None:
+                self._mean_s = 0.8 * self._mean_s + 0.2 * took_s
+
+    @property
+    def in_flight(self) -> int:
+        """Queries queued or running now."""
+        with self._lock:
+            return self._n
+
+    @property
+    def refused(self) -> int:
+        """Queries answered `busy` so far."""
+        with self._lock:
+            return self._refused
+
+    def busy(self, key: str) -> ErrorReply:
+        """The `busy` reply for a query on `key` that found every slot taken."""
+        with self._lock:
+            n, mean = self._n, self._mean_s
+        hint = round(min(max(mean * n / self.workers, 0.01), 10.0), 3)
+        return ErrorReply(
+            code="busy",
+            message=f"{n} queries queued or running (bound {self.depth}): retry in {hint} s",
+            details={"key": key, "queue_depth": self.depth, "in_flight": n, "retry_after_s": hint},
+        )
+
+
+class Served:
+    """A declared queryable with its worker pool; `undeclare()` frees both.
+
+    `in_flight` (queries queued or running), `refused` (answered `busy`) and `queue_depth` show
+    its queue.
+    """
+
+    def __init__(self, queryable: Any, pool: ThreadPoolExecutor, key: str, gate: _Gate):
         self._queryable = queryable
         self._pool = pool
+        self._gate = gate
         self.key = key
+
+    @property
+    def queue_depth(self) -> int:
+        """The bound: queries queued or running at most before `busy`."""
+        return self._gate.depth
+
+    @property
+    def in_flight(self) -> int:
+        """Queries queued or running now."""
+        return self._gate.in_flight
+
+    @property
+    def refused(self) -> int:
+        """Queries answered `busy` so far."""
+        return self._gate.refused
 
     def undeclare(self) -> None:
         """Stop serving and wait for running handlers."""
@@ -187,13 +289,20 @@ def _serve(
     *,
     blob: bool,
     workers: int,
+    queue_depth: int,
 ) -> Served:
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, not {workers}")
+    if queue_depth < 1:
+        raise ValueError(f"queue_depth must be >= 1, not {queue_depth}")
     pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"serve:{key}")
+    gate = _Gate(queue_depth, workers)
 
     def answer_error(query: zenoh.Query, err: ErrorReply) -> None:
         query.reply_err(err.model_dump_json(), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def work(query: zenoh.Query) -> None:
+        started = time.monotonic()
         try:
             payload = _to_bytes(query.payload)
             attachment = _to_bytes(query.attachment)
@@ -250,17 +359,44 @@ def _serve(
         except Exception:
             log.exception("could not reply on %s", key)
         finally:
-            query.drop()
+            try:
+                query.drop()
+            finally:
+                gate.leave(time.monotonic() - started)
+
+    def never_ran(future: Future[None], query: zenoh.Query) -> None:
+        if future.cancelled():  # undeclared before its turn: the slot and the query go
+            try:
+                query.drop()
+            finally:
+                gate.leave()
 
     def on_query(query: zenoh.Query) -> None:
+        if not gate.enter():
+            # Past the bound: answer here, without reading the payload or queueing anything.
+            try:
+                answer_error(query, gate.busy(str(query.key_expr)))
+            except Exception:
+                log.debug("could not answer busy on %s", key, exc_info=True)
+            finally:
+                query.drop()
+            refused = gate.refused
+            if refused == 1 or refused % 1000 == 0:
+                log.warning("%s: %d queries answered busy (bound %d)", key, refused, queue_depth)
+            return
         try:
-            pool.submit(work, query)
+            future = pool.submit(work, query)
         except RuntimeError:  # pool shut down while the session closes
-            query.drop()
+            try:
+                query.drop()
+            finally:
+                gate.leave()
+            return
+        future.add_done_callback(lambda f: never_ran(f, query))
 
     queryable = session.declare_queryable(key, on_query)
-    log.debug("serving %s", key)
-    return Served(queryable, pool, key)
+    log.debug("serving %s (queue depth %d, %d workers)", key, queue_depth, workers)
+    return Served(queryable, pool, key, gate)
 
 
 def serve(
@@ -270,6 +406,7 @@ def serve(
     handler: Callable[[Req], BaseModel],
     *,
     workers: int = 1,
+    queue_depth: int = DEFAULT_QUEUE_DEPTH,
 ) -> Served:
     """Declare a queryable that validates JSON requests and always replies.
 
@@ -279,9 +416,14 @@ def serve(
         request_type: the pydantic model of the request.
         handler: request -> reply model; raise `ServiceError` for a typed error.
         workers: handler threads; 1 serialises the requests of this key.
+        queue_depth: queries queued or running at most (>= 1); past it the answer is `busy`.
+
+    Raises:
+        ValueError: `workers` or `queue_depth` is below 1.
     """
     return _serve(
-        session, key, request_type, lambda req, _b: handler(req), blob=False, workers=workers
+        session, key, request_type, lambda req, _b: handler(req), blob=False, workers=workers,
+        queue_depth=queue_depth,
     )
 
 
@@ -292,19 +434,22 @@ def serve_blob(
     handler: Callable[[Req, bytes], BaseModel | tuple[BaseModel, bytes]],
     *,
     workers: int = 1,
+    queue_depth: int = DEFAULT_QUEUE_DEPTH,
 ) -> Served:
     """Declare a queryable whose requests carry raw bytes (an image) with a JSON header.
 
     The request header is the query's attachment, the bytes its payload. The handler returns a reply
     model (sent as JSON) or `(reply, bytes)` (bytes in the payload, the reply JSON in the
-    attachment).
+    attachment). `workers` and `queue_depth` as for `serve`.
     """
 
     def run(req: Req, data: bytes | None) -> BaseModel | tuple[BaseModel, bytes]:
         assert data is not None
         return handler(req, data)
 
-    return _serve(session, key, request_type, run, blob=True, workers=workers)
+    return _serve(
+        session, key, request_type, run, blob=True, workers=workers, queue_depth=queue_depth
+    )
 
 
 def _get(

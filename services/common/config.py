@@ -13,6 +13,9 @@ The file has one section per service plus a shared `bus` section::
 Environment variables override the file: `COLONYPICK_<SECTION>__<FIELD>` (nested fields with `__`),
 e.g. `COLONYPICK_ARM__PORT=/dev/ttyUSB0`, `COLONYPICK_BUS__STATION=bench2`; lists as JSON
 (`COLONYPICK_BUS__CONNECT='["tcp/10.0.0.2:7447"]'`). Command-line flags override both.
+
+Every section also takes `queue_depth` (queries an endpoint holds at most before it answers
+`busy`) and `queue_depths` (per endpoint), e.g. `COLONYPICK_VISION__QUEUE_DEPTH=4`.
 """
 
 from __future__ import annotations
@@ -24,10 +27,10 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from colonypick.services.common.bus import BusConfig
+from colonypick.services.common.bus import DEFAULT_QUEUE_DEPTH, BusConfig
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +48,30 @@ class ServiceConfig(BaseSettings):
 
     bus: BusConfig = Field(default_factory=BusConfig, description="How to join the Zenoh network.")
     log_level: str = Field(default="INFO", description="Python log level of the service.")
+    queue_depth: int = Field(
+        default=DEFAULT_QUEUE_DEPTH,
+        ge=1,
+        le=4096,
+        description="Queries each endpoint of the service holds at most, running ones included; "
+        "past it a query is answered `busy` at once.",
+    )
+    queue_depths: dict[str, int] = Field(
+        default_factory=dict,
+        description="Per-endpoint bounds overriding `queue_depth`, e.g. {segment: 4, info: 16} "
+        "(env: COLONYPICK_<SECTION>__QUEUE_DEPTHS='{\"segment\": 4}').",
+    )
+
+    @field_validator("queue_depths")
+    @classmethod
+    def _depths(cls, v: dict[str, int]) -> dict[str, int]:
+        for name, depth in v.items():
+            if not isinstance(depth, int) or isinstance(depth, bool) or not 1 <= depth <= 4096:
+                raise ValueError(f"queue_depths[{name!r}] must be an integer in 1..4096")
+        return v
+
+    def depth_of(self, endpoint: str) -> int:
+        """The queue bound of `endpoint` (its entry in `queue_depths`, else `queue_depth`)."""
+        return self.queue_depths.get(endpoint, self.queue_depth)
 
     @classmethod
     def settings_customise_sources(

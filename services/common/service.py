@@ -52,8 +52,30 @@ def package_version() -> str:
 class Service:
     """A running service: its session, keys and endpoints."""
 
-    def __init__(self, name: str, session: zenoh.Session, station: str):
+    def __init__(
+        self,
+        name: str,
+        session: zenoh.Session,
+        station: str,
+        *,
+        queue_depth: int = bus.DEFAULT_QUEUE_DEPTH,
+        queue_depths: dict[str, int] | None = None,
+    ):
+        """A service on `session` for `station`.
+
+        Args:
+            name: the service (`camera`, `vision`, `ik`, `arm`, `orchestrator`).
+            session: its open Zenoh session.
+            station: the station in its keys.
+            queue_depth: the queue bound of each endpoint (its config's `queue_depth`).
+            queue_depths: per-endpoint bounds that win over everything else (its config's
+                `queue_depths`; `info` names the info endpoint).
+        """
+        if queue_depth < 1:
+            raise ValueError(f"queue_depth must be >= 1, not {queue_depth}")
         self.name = name
+        self.queue_depth = queue_depth
+        self.queue_depths = dict(queue_depths or {})
         self.session = session
         self.station = station
         self.keys = Keys(station)
@@ -71,9 +93,30 @@ class Service:
         handler: Callable[[Req], BaseModel],
         *,
         workers: int = 1,
+        queue_depth: int | None = None,
+        endpoint: str | None = None,
     ) -> None:
-        """Serve a JSON endpoint (see `colonypick.services.common.bus.serve`)."""
-        self._served.append(bus.serve(self.session, key, request_type, handler, workers=workers))
+        """Serve a JSON endpoint (see `colonypick.services.common.bus.serve`).
+
+        The queue bound is `queue_depths[endpoint]` if configured, else `queue_depth`, else the
+        service's `queue_depth`.
+        """
+        depth = self.depth_of(endpoint, queue_depth)
+        self._served.append(
+            bus.serve(self.session, key, request_type, handler, workers=workers, queue_depth=depth)
+        )
+
+    def depth_of(self, endpoint: str | None, default: int | None = None) -> int:
+        """The queue bound of `endpoint`: configured per endpoint, else `default`, else the
+        service's."""
+        if endpoint is not None and endpoint in self.queue_depths:
+            return self.queue_depths[endpoint]
+        return default if default is not None else self.queue_depth
+
+    @property
+    def served(self) -> list[bus.Served]:
+        """The queryables declared so far (their keys and queues)."""
+        return list(self._served)
 
     def answer(
         self,
@@ -84,6 +127,7 @@ class Service:
         *,
         workers: int = 1,
         key: str | None = None,
+        queue_depth: int | None = None,
     ) -> None:
         """Serve this service's `endpoint` of the contract with `handler`.
 
@@ -98,10 +142,13 @@ class Service:
             handler: request (and bytes) -> reply; raise `ServiceError` for a typed error.
             workers: handler threads; 1 serialises the requests of this endpoint.
             key: serve this key expression instead of the station's (e.g. a wildcard station).
+            queue_depth: the queue bound of this endpoint, running handlers included, past which
+                a query is answered `busy`; a configured `queue_depths[endpoint]` wins over it,
+                and without either it is the service's `queue_depth`.
 
         Raises:
             KeyError: the endpoint is not in the table.
-            ValueError: it is a publisher, not a queryable.
+            ValueError: it is a publisher, not a queryable (or a bound below 1).
         """
         row = lookup(self.name, endpoint)
         if row.kind != "queryable" or row.request is None:
@@ -122,10 +169,16 @@ class Service:
                 raise bus.ServiceError("internal", f"{row.path} answered {wrong}")
             return out
 
+        depth = self.depth_of(endpoint, queue_depth)
         if row.request_bytes:
-            served = bus.serve_blob(self.session, k, row.request, checked, workers=workers)
+            served = bus.serve_blob(
+                self.session, k, row.request, checked, workers=workers, queue_depth=depth
+            )
         else:
-            served = bus.serve(self.session, k, row.request, checked, workers=workers)  # type: ignore[arg-type]
+            served = bus.serve(
+                self.session, k, row.request, checked, workers=workers,  # type: ignore[arg-type]
+                queue_depth=depth,
+            )
         self._served.append(served)
 
     def every(
@@ -239,7 +292,7 @@ class Service:
 
     def start(self) -> None:
         """Answer `<name>/info` and declare the liveliness token (after the endpoints exist)."""
-        self.serve(self.keys.info(self.name), Empty, lambda _req: self.info())
+        self.serve(self.keys.info(self.name), Empty, lambda _req: self.info(), endpoint="info")
         self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
         log.info("%s serving on station %s", self.name, self.station)
 
@@ -307,7 +360,13 @@ def run_service(
             log.error("%s", exc)
             return ExitCode.NO_CONNECT
         with session:
-            svc = Service(name, session, config.bus.station)
+            svc = Service(
+                name,
+                session,
+                config.bus.station,
+                queue_depth=config.queue_depth,
+                queue_depths=config.queue_depths,
+            )
             try:
                 handlers = setup(svc, config)
                 svc.start()

@@ -6,7 +6,11 @@ which holds the whole failure policy:
 
 - a service without its liveliness token, or a call that gets no reply: the run waits (PAUSED
   with the reason, through `Waits`) and the call is sent again when the service is back;
-- `busy` / `not_ready` replies: sent again after `retry_wait_s` (PAUSED after a few);
+- `busy` (the service's queue is full: a vision worker shared by several stations): sent again
+  after a short backoff (the reply's `retry_after_s` hint, doubling, at most `retry_wait_s`) for as
+  long as the endpoint's timeout; no event, no pause, the colony does not fail. A service busy for
+  longer than that counts as one transient failure, as below;
+- `busy` past that and `not_ready` replies: sent again after `retry_wait_s` (PAUSED after a few);
 - any other typed error (and a reply that does not match its schema, as `internal`) is never
   sent again: it becomes the failure its endpoint's policy names (`ColonyFailed`, `DeviceFault`,
   `RunFault` or `Retake`) after a `<event>.failed` event.
@@ -60,6 +64,8 @@ PLUNGER_JOINTS = ("syringe_plunger",)
 RETRYABLE = ("busy", "not_ready")
 # transient failures in a row after which the run shows PAUSED while it waits to try again
 PAUSE_AFTER = 3
+# the first wait after a `busy` reply without a hint [s]; doubled up to `retry_wait_s`
+BUSY_BACKOFF_S = 0.02
 
 
 class ColonyFailed(Exception):
@@ -353,6 +359,8 @@ class StationClient:
             # `call_endpoint` refuses a wrong request on the JSON endpoints; the same here
             raise TypeError(f"{ep.row.path} takes {want.__name__}, not {type(request).__name__}")
         transient = 0
+        busy_until: float | None = None  # the deadline of a run of `busy` replies
+        backoff = BUSY_BACKOFF_S
         while True:
             self._waits.need([service])
             try:
@@ -361,6 +369,18 @@ class StationClient:
                                      blob=blob)  # fmt: skip
                 return call_endpoint(self.session, ep.station, ep.row.path, request, ep.timeout_s)
             except RemoteError as exc:
+                if exc.code == "busy":
+                    now = time.monotonic()
+                    if busy_until is None:
+                        busy_until, backoff = now + ep.timeout_s, BUSY_BACKOFF_S
+                    hint = exc.retry_after_s
+                    wait = min(max(backoff, hint or 0.0), self.cfg.retry_wait_s)
+                    if now + wait < busy_until:  # still within the call's deadline
+                        logger.debug("%s busy, again in %.3f s", ep.key, wait)
+                        self._waits.sleep(wait)
+                        backoff = min(backoff * 2, self.cfg.retry_wait_s)
+                        continue
+                    busy_until = None  # busy for a whole timeout: a transient failure
                 if exc.code not in RETRYABLE:
                     raise
                 transient += 1

@@ -36,6 +36,7 @@ from colonypick.schemas.orchestrator import ControlRequest, RunRequest
 from colonypick.schemas.vision import SegmentRequest
 from colonypick.services.common.bus import ServiceError, open_session, serve, serve_blob
 from colonypick.services.orchestrator.client import (
+    BUSY_BACKOFF_S,
     ColonyFailed,
     DeviceFault,
     Endpoint,
@@ -96,7 +97,7 @@ class Client:
 
     def __init__(self, router: Any, tmp: Path, **cfg: Any) -> None:
         self.cfg = OrchestratorConfig.model_validate(
-            orchestrator_yaml(tmp, router.endpoint, retry_wait_s=0.01, **cfg)
+            orchestrator_yaml(tmp, router.endpoint, **{"retry_wait_s": 0.01, **cfg})
         )
         self.serving = open_session(router.client_config())
         self.session = open_session(self.cfg.bus)
@@ -217,12 +218,12 @@ def test_every_endpoint_sends_busy_again_and_turns_a_typed_error_into_its_failur
         method(c)
     assert str(exc.value) == text
     assert script.calls == 2  # busy was sent again, the typed error never is
-    assert c.waits.slept == [c.cfg.retry_wait_s]
+    # busy: a short backoff (capped at retry_wait_s), quietly: no event, no pause
+    assert c.waits.slept == [min(BUSY_BACKOFF_S, c.cfg.retry_wait_s)]
+    assert c.waits.pauses == []
     service = key.split("_")[0]
     assert c.waits.needed == [(service,), (service,)]  # each send waited for the service's token
-    retried = [d for e, d in c.events if e == f"{service}.call.failed"]
-    assert [d["attempt"] for d in retried] == [1]
-    assert retried[0]["error"] == f"{service} answered busy: later"
+    assert [d for e, d in c.events if e == f"{service}.call.failed"] == []
     failed = [d for e, d in c.events if e.endswith(".failed") and ".call." not in e]
     if service == "ik":  # ik calls have no lifecycle events of their own
         assert failed == []
@@ -255,6 +256,43 @@ def test_transient_failures_pause_the_run_after_three_in_a_row(client) -> None:
     assert c.waits.pauses == ["arm answered not_ready: homing"] * 2  # then the run shows why
     assert c.client.current_joints() == {"base_yaw": 0.099}  # no arm/state: the last move's
     assert c.names()[-1] == "arm.move.completed"
+
+
+def test_busy_backs_off_doubling_from_the_hint_up_to_retry_wait(client) -> None:
+    c = client(retry_wait_s=0.2)
+    reply = FKReply(poses={})
+    hinted = ServiceError("busy", "full", {"retry_after_s": 0.5})
+    script = Script(ServiceError("busy", "full"), ServiceError("busy", "full"), hinted,
+                    ServiceError("busy", "full"), reply)  # fmt: skip
+    c.serve(c.client.keys.ik_fk, FKRequest, script)
+    ep = Endpoint.of(c.cfg.bus.station, "ik/fk", 5.0, colony_failure("ik/fk"))
+    assert c.client.request(ep, FKRequest(joints={}, links=[])) == reply
+    # 0.02, 0.04, then the larger of the backoff and the hint (0.5) capped at retry_wait_s, then
+    # the backoff again (0.16)
+    assert c.waits.slept == pytest.approx([0.02, 0.04, 0.2, 0.16])
+    assert c.events == [] and c.waits.pauses == []
+
+
+def test_busy_for_a_whole_timeout_is_a_transient_failure(client) -> None:
+    c = client()
+    reply = FKReply(poses={})
+    free_at = time.monotonic() + 0.6
+    calls = []
+
+    def busy_then_free(_req: FKRequest) -> FKReply:
+        calls.append(1)
+        if time.monotonic() < free_at:
+            raise ServiceError("busy", "full", {"retry_after_s": 0.05})
+        return reply
+
+    c.serve(c.client.keys.ik_fk, FKRequest, busy_then_free)
+    ep = Endpoint.of(c.cfg.bus.station, "ik/fk", 0.2, colony_failure("ik/fk"))
+    assert c.client.request(ep, FKRequest(joints={}, links=[])) == reply
+    # past the call's 0.2 s of busy replies it counts as a failure the operator sees
+    fails = [d for e, d in c.events if e == "ik.call.failed"]
+    assert fails and fails[0] == {"key": ep.key, "error": "ik answered busy: full", "attempt": 1}
+    # within the window, it waited the hint (capped at retry_wait_s = 0.01 here)
+    assert set(c.waits.slept) == {0.01}
 
 
 def test_a_reply_that_breaks_its_schema_is_internal_and_not_sent_again(client) -> None:
