@@ -301,68 +301,68 @@ def _serve(
     def answer_error(query: zenoh.Query, err: ErrorReply) -> None:
         query.reply_err(err.model_dump_json(), encoding=zenoh.Encoding.APPLICATION_JSON)
 
+    def respond(query: zenoh.Query) -> Callable[[], None]:
+        """Validate and run the handler; returns what sends its answer (not sent yet)."""
+
+        def error(err: ErrorReply) -> Callable[[], None]:
+            return lambda: answer_error(query, err)
+
+        payload = _to_bytes(query.payload)
+        attachment = _to_bytes(query.attachment)
+        header = attachment if blob else payload
+        data: bytes | None = payload if blob else None
+        try:
+            text = (header or b"{}").decode("utf-8")
+            req = request_type.model_validate_json(text)
+        except UnicodeDecodeError:
+            return error(
+                ErrorReply(code="invalid_request", message="request header is not UTF-8 JSON")
+            )
+        except ValidationError as exc:
+            message, details = _format_validation(exc)
+            return error(ErrorReply(code="invalid_request", message=message, details=details))
+        if blob and not data:
+            return error(
+                ErrorReply(code="invalid_request", message="no image bytes in the payload")
+            )
+        try:
+            out = run(req, data)
+        except ServiceError as exc:
+            return error(exc.reply())
+        except Exception as exc:
+            log.exception("handler of %s failed", key)
+            return error(
+                ErrorReply(
+                    code="internal", message=f"{type(exc).__name__}: {exc}", details={"key": key}
+                )
+            )
+        if isinstance(out, tuple):
+            reply_model, reply_blob = out
+            att = reply_model.model_dump_json().encode()
+            return lambda: query.reply(query.key_expr, reply_blob, attachment=att)
+        body = out.model_dump_json()
+        return lambda: query.reply(
+            query.key_expr, body, encoding=zenoh.Encoding.APPLICATION_JSON
+        )
+
     def work(query: zenoh.Query) -> None:
         started = time.monotonic()
+        send: Callable[[], None] | None = None
         try:
-            payload = _to_bytes(query.payload)
-            attachment = _to_bytes(query.attachment)
-            header = attachment if blob else payload
-            data: bytes | None = payload if blob else None
-            try:
-                text = (header or b"{}").decode("utf-8")
-                req = request_type.model_validate_json(text)
-            except UnicodeDecodeError:
-                answer_error(
-                    query,
-                    ErrorReply(code="invalid_request", message="request header is not UTF-8 JSON"),
-                )
-                return
-            except ValidationError as exc:
-                message, details = _format_validation(exc)
-                answer_error(
-                    query, ErrorReply(code="invalid_request", message=message, details=details)
-                )
-                return
-            if blob and not data:
-                answer_error(
-                    query,
-                    ErrorReply(code="invalid_request", message="no image bytes in the payload"),
-                )
-                return
-            try:
-                out = run(req, data)
-            except ServiceError as exc:
-                answer_error(query, exc.reply())
-                return
-            except Exception as exc:
-                log.exception("handler of %s failed", key)
-                answer_error(
-                    query,
-                    ErrorReply(
-                        code="internal",
-                        message=f"{type(exc).__name__}: {exc}",
-                        details={"key": key},
-                    ),
-                )
-                return
-            if isinstance(out, tuple):
-                reply_model, reply_blob = out
-                query.reply(
-                    query.key_expr,
-                    reply_blob,
-                    attachment=reply_model.model_dump_json().encode(),
-                )
-            else:
-                query.reply(
-                    query.key_expr, out.model_dump_json(), encoding=zenoh.Encoding.APPLICATION_JSON
-                )
+            send = respond(query)
+        except Exception:
+            log.exception("could not answer on %s", key)
+        finally:
+            # The slot is given back before the answer goes out, so a caller that sends its
+            # next query on receiving this answer always finds it free.
+            gate.leave(time.monotonic() - started)
+        try:
+            if send is not None:
+                send()
         except Exception:
             log.exception("could not reply on %s", key)
         finally:
-            try:
-                query.drop()
-            finally:
-                gate.leave(time.monotonic() - started)
+            query.drop()
 
     def never_ran(future: Future[None], query: zenoh.Query) -> None:
         if future.cancelled():  # undeclared before its turn: the slot and the query go
