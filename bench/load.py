@@ -54,8 +54,13 @@ DEFAULT_ENDPOINTS = ("ik/solve", "ik/info", "vision/segment", "orchestrator/stat
 CALL_TIMEOUT_S = 15.0
 
 
-def plate_jpeg(width: int = 640, height: int = 480, seed: int = 0) -> bytes:
-    """A 640x480 JPEG of a dish with a few dozen colonies, as the camera sends by default."""
+FRAME = {"width": 640, "height": 480, "encoding": "jpeg"}  # --frame, --encoding
+
+
+def plate_image(width: int = 640, height: int = 480, encoding: str = "jpeg", seed: int = 0
+                ) -> bytes:
+    """A frame of a dish with a few dozen colonies and sensor noise (JPEG q92 as the camera
+    sends by default, or PNG, which the noise keeps large)."""
     rng = np.random.default_rng(seed)
     img = np.full((height, width, 3), (70, 80, 90), np.uint8)
     cv2.circle(img, (width // 2, height // 2), int(0.45 * height), (150, 170, 180), -1)
@@ -64,9 +69,24 @@ def plate_jpeg(width: int = 640, height: int = 480, seed: int = 0) -> bytes:
         a = float(rng.uniform(0, 2 * np.pi))
         x, y = int(width / 2 + r * np.cos(a)), int(height / 2 + r * np.sin(a))
         cv2.circle(img, (x, y), int(rng.integers(3, 9)), (230, 235, 240), -1)
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    noise = rng.integers(-6, 7, img.shape, dtype=np.int16)
+    img = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    if encoding == "png":
+        ok, buf = cv2.imencode(".png", img)
+    else:
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
     assert ok
     return bytes(buf.tobytes())
+
+
+_FRAMES: dict[tuple[int, int, str], bytes] = {}
+
+
+def _frame() -> bytes:
+    k = (int(FRAME["width"]), int(FRAME["height"]), str(FRAME["encoding"]))
+    if k not in _FRAMES:
+        _FRAMES[k] = plate_image(*k)
+    return _FRAMES[k]
 
 
 def request_of(path: str) -> tuple[BaseModel, bytes | None]:
@@ -74,7 +94,7 @@ def request_of(path: str) -> tuple[BaseModel, bytes | None]:
     if path == "ik/solve":
         return SolveRequest(targets=[Point3(x=0.18, y=0.0, z=0.01)]), None
     if path == "vision/segment":
-        return SegmentRequest(), plate_jpeg()
+        return SegmentRequest(), _frame()
     row = lookup(*path.split("/", 1))
     if row.request is Empty:
         return Empty(), None
@@ -292,8 +312,13 @@ def main() -> int:
     ap.add_argument("--queue-depth", type=int, default=None,
                     help="start the services with this queue bound (own stack only)")  # fmt: skip
     ap.add_argument("--sessions", type=int, default=4, help="client Zenoh sessions (shared)")
+    ap.add_argument("--frame", default="640x480", help="vision/segment frame size WxH")
+    ap.add_argument("--encoding", choices=("jpeg", "png"), default="jpeg",
+                    help="vision/segment frame encoding (png: a few MB at 1920x1080)")  # fmt: skip
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    w, _, h = args.frame.partition("x")
+    FRAME.update(width=int(w), height=int(h), encoding=args.encoding)
     clients = [int(x) for x in (args.clients or ("1,8,32" if args.quick else "1,8,32,128")
                                 ).split(",")]  # fmt: skip
     duration = args.duration or (1.0 if args.quick else 2.0)
@@ -323,6 +348,9 @@ def main() -> int:
         pids = {s: i.pid for s, i in infos.items() if i.host == here}
         sampler = RssSampler(pids)
         stack.callback(sampler.close)
+        if "vision/segment" in paths:
+            print(f"# vision/segment frame {args.frame} {args.encoding}, "
+                  f"{len(_frame()) / 1e6:.2f} MB")
         print(f"# stack {endpoint} ({'live' if args.connect else 'own'}), station {args.station}"
               f", {duration:g} s per round, services' output in {log if not args.connect else '-'}")
         print(f"# {'endpoint':<20} {'N':>4} {'sent':>7} {'ok':>6} {'busy':>7} {'other':>6} "
@@ -352,6 +380,7 @@ def main() -> int:
                 })  # fmt: skip
     if args.json:
         print(json.dumps({"duration_s": duration, "queue_depth": args.queue_depth,
+                          "frame": FRAME,
                           "rounds": rows}))  # fmt: skip
     return 0
 
