@@ -30,8 +30,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import ExitStack, contextmanager
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -59,8 +59,10 @@ FRAME = {"width": 640, "height": 480, "encoding": "jpeg"}  # --frame, --encoding
 
 def plate_image(width: int = 640, height: int = 480, encoding: str = "jpeg", seed: int = 0
                 ) -> bytes:
-    """A frame of a dish with a few dozen colonies and sensor noise (JPEG q92 as the camera
-    sends by default, or PNG, which the noise keeps large)."""
+    """A frame of a dish with a few dozen colonies and sensor noise.
+
+    JPEG at quality 92 as the camera sends by default, or PNG (which the noise keeps large).
+    """
     rng = np.random.default_rng(seed)
     img = np.full((height, width, 3), (70, 80, 90), np.uint8)
     cv2.circle(img, (width // 2, height // 2), int(0.45 * height), (150, 170, 180), -1)
@@ -286,10 +288,8 @@ def wait_infos(session: Any, station: str, services: list[str], timeout_s: float
     while time.monotonic() < deadline and len(out) < len(services):
         for s in services:
             if s not in out:
-                try:
+                with suppress(bus.CallError):
                     out[s] = bus.call(session, keys.info(s), Empty(), ServiceInfo, timeout_s=2.0)
-                except bus.CallError:
-                    pass
         time.sleep(0.2)
     missing = [s for s in services if s not in out]
     if missing:

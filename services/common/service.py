@@ -107,8 +107,7 @@ class Service:
         )
 
     def depth_of(self, endpoint: str | None, default: int | None = None) -> int:
-        """The queue bound of `endpoint`: configured per endpoint, else `default`, else the
-        service's."""
+        """The queue bound of `endpoint`: configured per endpoint, else `default`, else ours."""
         if endpoint is not None and endpoint in self.queue_depths:
             return self.queue_depths[endpoint]
         return default if default is not None else self.queue_depth

@@ -218,7 +218,7 @@ def test_undeclaring_with_queued_queries_gives_every_slot_back(session, pool) ->
     closing = threading.Thread(target=served.undeclare)
     closing.start()
     # the pool cancels what waits under its shutdown lock, as it marks itself shut down
-    pool_of = served._pool  # noqa: SLF001 - the only way to see that the cancelling is done
+    pool_of = served._pool  # the only way to see that the cancelling is done
     assert wait_for(lambda: pool_of._shutdown, timeout=10)
     with pool_of._shutdown_lock:
         pass
