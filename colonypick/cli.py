@@ -1,6 +1,7 @@
 """The `colonypick` command.
 
-Top-level commands: `router`, `query`, `status`, `schemas`, `serve NAME`, and the groups each
+Top-level commands: `router`, `query`, `status`, `schemas`, `serve NAME`, `secure init | issue`
+(`colonypick.secure`: the lab's CA and the deny-by-default router config), and the groups each
 service contributes (`vision`, `ik`, `arm`, `camera`) plus `up`, `run`, `demo`, `pause`, `resume`,
 `abort` and `stop` from `colonypick.stack.cli`. Service modules are imported lazily so a machine
 with only some extras installed still runs the commands it has.
@@ -278,6 +279,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim", action="store_true", help="use the simulated device (arm, camera)")
     p.set_defaults(func=cmd_serve)
 
+    from colonypick.secure import register as register_secure
+
+    register_secure(sub)
+
     for mod_name in GROUP_MODULES:
         try:
             importlib.import_module(mod_name).register(sub)
@@ -304,7 +309,8 @@ def _add_flags_recursive(parser: argparse.ArgumentParser) -> None:
             action.help = "default: %(default)s"  # an option without help still shows it
     children = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
     if not children:
-        add_bus_flags(parser)
+        if not parser.prog.startswith(f"{parser.prog.split()[0]} secure "):  # files, no bus
+            add_bus_flags(parser)
         return
     for group in children:
         for child in group.choices.values():

@@ -1,7 +1,8 @@
 """`colonypick up`, `colonypick run` and `colonypick demo`.
 
-- `up [--sim]`: the router and every service as child processes (`colonypick.stack.supervisor`),
-  logs prefixed by service, restarts with backoff, all stopped on Ctrl-C / SIGTERM.
+- `up [--sim] [--secure DIR]`: the router and every service as child processes
+  (`colonypick.stack.supervisor`), logs prefixed by service, restarts with backoff, all stopped on
+  Ctrl-C / SIGTERM; with `--secure`, mTLS and the access control of `colonypick secure init`.
 - `run`: start a picking run on a live stack, show a progress bar, wait for the end; Ctrl-C pauses
   the run (the orchestrator stops at its next safe point: needle up, between colonies) and asks
   resume or abort.
@@ -40,6 +41,9 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("up", help="start the router and every service on this machine")
     p.add_argument("--sim", action="store_true", help="simulated arm (simavr) and camera")
     p.add_argument("--port", type=int, default=7447, help="router TCP port on 127.0.0.1")
+    p.add_argument("--secure", default=None, metavar="DIR",
+                   help="run with the files of `colonypick secure init --dir DIR`: the router's "
+                   "mTLS and deny-by-default access control, each service as its own identity")
     p.add_argument(
         "--services",
         default=None,
@@ -89,7 +93,12 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run the whole stack under the supervisor until Ctrl-C / SIGTERM."""
-    from colonypick.stack.supervisor import STACK_SERVICES, Supervisor, stack_specs
+    from colonypick.stack.supervisor import (
+        STACK_SERVICES,
+        Supervisor,
+        secure_problem,
+        stack_specs,
+    )
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s [up] %(levelname)s %(message)s")
     services = STACK_SERVICES
@@ -101,15 +110,24 @@ def cmd_up(args: argparse.Namespace) -> int:
                 f"error: unknown services {unknown}; choose from {STACK_SERVICES}", file=sys.stderr
             )
             return USAGE
+    if args.secure is not None:
+        problem = secure_problem(args.secure, services)
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return USAGE
     specs = stack_specs(
         args.port,
         station=args.station or "local",
         config=args.config,
         sim=args.sim,
         services=services,
+        secure=args.secure,
     )
+    where = (f"tls/127.0.0.1:{args.port} (mTLS, access control of {args.secure}/router.json5; "
+             f"connect as operator: --zenoh-config {args.secure}/operator.json5 --connect "
+             f"tls/localhost:{args.port})" if args.secure else f"tcp/127.0.0.1:{args.port}")
     print(
-        f"colonypick up: router on tcp/127.0.0.1:{args.port}, services {', '.join(services)}"
+        f"colonypick up: router on {where}, services {', '.join(services)}"
         f"{' (sim)' if args.sim else ''}; Ctrl-C stops everything",
         flush=True,
     )

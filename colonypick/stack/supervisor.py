@@ -376,26 +376,51 @@ def stack_specs(
     sim: bool = False,
     services: Sequence[str] = STACK_SERVICES,
     env: dict[str, str] | None = None,
+    secure: str | Path | None = None,
 ) -> list[ChildSpec]:
     """The router on 127.0.0.1:`port` and one `colonypick serve NAME` child per service.
 
     With `sim`, the camera and the arm get `--sim` (the sim renderer, the firmware in simavr).
+    With `secure` (a folder of `colonypick secure init`), the router runs its `router.json5`
+    (mTLS, access control) on `tls/127.0.0.1:port` and each service connects as its own
+    identity, `DIR/<service>.json5`, to `tls/localhost:port` (the router's certificate names
+    localhost); `secure_problem` says what such a folder lacks.
     """
     endpoint = f"tcp/127.0.0.1:{port}"
+    router_args = ["router", "--listen", endpoint]
+    connect = endpoint
+    if secure is not None:
+        d = Path(secure).resolve()
+        router_args = ["router", "--zenoh-config", str(d / "router.json5"),
+                       "--listen", f"tls/127.0.0.1:{port}"]
+        connect = f"tls/localhost:{port}"
     env = dict(env or {})
     specs = [
         ChildSpec(
             name="router",
-            argv=colonypick_argv("router", "--listen", endpoint),
+            argv=colonypick_argv(*router_args),
             env=env,
             ready_tcp=("127.0.0.1", port),
         )
     ]
     for name in services:
-        args = ["serve", name, "--connect", endpoint, "--station", station]
+        args = ["serve", name, "--connect", connect, "--station", station]
+        if secure is not None:
+            args += ["--zenoh-config", str(Path(secure).resolve() / f"{name}.json5")]
         if config:
             args += ["--config", config]
         if sim and name in SIM_SERVICES:
             args.append("--sim")
         specs.append(ChildSpec(name=name, argv=colonypick_argv(*args), env=env))
     return specs
+
+
+def secure_problem(secure: str | Path, services: Sequence[str]) -> str | None:
+    """What the folder `secure` lacks to run `services` (None: nothing)."""
+    d = Path(secure)
+    missing = [p.name for p in (d / "router.json5", *(d / f"{n}.json5" for n in services))
+               if not p.is_file()]
+    if missing:
+        return (f"{d} has no {', '.join(missing)}: make it with `colonypick secure init --dir {d}`"
+                " (or add an identity with `colonypick secure issue NAME --dir DIR`)")
+    return None

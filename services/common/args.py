@@ -1,6 +1,8 @@
 """The bus flags every command and service shares, and how they override the station config.
 
-The flags are `--config`, `--connect`, `--listen`, `--mode` and `--station`.
+The flags are `--config`, `--connect`, `--listen`, `--mode`, `--station` and `--zenoh-config` (a
+Zenoh JSON5 file such as a client config of `colonypick secure init`; its `connect` endpoints are
+used unless `--connect` is given).
 """
 
 from __future__ import annotations
@@ -34,16 +36,42 @@ def add_bus_flags(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--mode", choices=["client", "peer"], default=None, help="Zenoh mode")
     if "--station" not in have:
         parser.add_argument("--station", default=None, help="station name (default: local)")
+    if "--zenoh-config" not in have:
+        parser.add_argument(
+            "--zenoh-config",
+            default=None,
+            metavar="FILE",
+            help="Zenoh JSON5 file (TLS identity, e.g. DIR/operator.json5 of `colonypick secure "
+            "init`); its connect endpoints unless --connect is given",
+        )
 
 
 def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The bus fields given on the command line, for `load_config(..., overrides=...)`."""
     bus: dict[str, Any] = {}
-    for name in ("connect", "listen", "mode", "station"):
+    for name in ("connect", "listen", "mode", "station", "zenoh_config"):
         value = getattr(args, name, None)
         if value is not None:
             bus[name] = value
+    if "zenoh_config" in bus and "connect" not in bus:
+        bus["connect"] = _file_endpoints(bus["zenoh_config"])
     return {"bus": bus} if bus else {}
+
+
+def _file_endpoints(path: str) -> list[str]:
+    """The `connect` endpoints of a Zenoh JSON5 file; [] when it names none or cannot be read.
+
+    An unreadable file is reported by the session that opens it, with Zenoh's own message.
+    """
+    import json
+
+    import zenoh
+
+    try:
+        endpoints = json.loads(zenoh.Config.from_file(path).get_json("connect/endpoints"))
+    except Exception:
+        return []
+    return [str(e) for e in endpoints] if isinstance(endpoints, list) else []
 
 
 def bus_config(args: argparse.Namespace, section: str = "bus") -> Any:
