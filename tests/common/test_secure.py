@@ -1,0 +1,402 @@
+"""`colonypick secure`: the files it writes, and what its router lets each identity do.
+
+The network tests run a real `colonypick router` from the generated `router.json5` (mTLS on
+loopback, access control with `default_permission: "deny"`), the real arm service with the
+firmware in simavr, and client sessions that each show one identity's certificate. A denied
+query is dropped by the router: the caller gets no reply at all, never an error to read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import stat
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from colonypick import secure
+from colonypick.schemas.arm import JointsReply, MoveReply, MoveRequest, StopRequest
+from colonypick.schemas.common import Empty, ServiceInfo
+from colonypick.schemas.endpoints import TABLE
+from colonypick.schemas.keys import Keys
+from colonypick.services.common.bus import (
+    BusConfig,
+    BusError,
+    CallTimeout,
+    NoReply,
+    call,
+    open_session,
+)
+from tests.conftest import ROOT, colonypick_cmd, free_port, run_cli, wait_for, wait_serving
+
+KEYS = Keys("local")
+LISTED = ("orchestrator", "camera", "vision", "ik", "arm", "operator", "view")
+needs_simavr = pytest.mark.skipif(
+    shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").exists(),
+    reason="needs gcc-avr, avr-libc and libsimavr-dev (the arm runs its firmware in simavr)",
+)
+
+
+# the files ----------------------------------------------------------------------------------------
+
+
+def _config(path: Path) -> dict:
+    return json.loads("\n".join(path.read_text().splitlines()[1:]))  # after the // comment
+
+
+def test_init_writes_a_ca_a_key_pair_per_identity_and_the_configs(tmp_path: Path) -> None:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    d = tmp_path / "lab"
+    r = run_cli("secure", "init", "--dir", str(d), "--host", "jetson.lab", "--host", "10.0.0.2")
+    assert r.returncode == 0, r.stderr
+    ca = x509.load_pem_x509_certificate((d / "certs" / "ca.pem").read_bytes())
+    for name in secure.DEFAULT_IDENTITIES:
+        cert = x509.load_pem_x509_certificate((d / "certs" / f"{name}.pem").read_bytes())
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        cert.verify_directly_issued_by(ca)
+        key = d / "certs" / f"{name}-key.pem"
+        assert stat.S_IMODE(key.stat().st_mode) == 0o600, name
+    assert stat.S_IMODE((d / "ca-key.pem").stat().st_mode) == 0o600
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    router = x509.load_pem_x509_certificate((d / "certs" / "router.pem").read_bytes())
+    san = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert {"localhost", "router", "jetson.lab"} <= set(san.get_values_for_type(x509.DNSName))
+    assert {str(a) for a in san.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.0.0.2"}
+    rc = _config(d / "router.json5")
+    assert rc["access_control"]["enabled"] is True
+    assert rc["access_control"]["default_permission"] == "deny"
+    assert rc["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert rc["transport"]["link"]["tls"]["enable_mtls"] is True
+    for name in LISTED:
+        cc = _config(d / f"{name}.json5")
+        assert cc["connect"]["endpoints"] == ["tls/jetson.lab:7447"]  # the first --host
+        tls = cc["transport"]["link"]["tls"]
+        assert tls["connect_certificate"] == str(d / "certs" / f"{name}.pem")
+        assert tls["enable_mtls"] is True
+    assert not (d / "router-client.json5").exists()
+
+
+def test_init_refuses_to_replace_a_ca_unless_forced(tmp_path: Path) -> None:
+    d = tmp_path / "lab"
+    secure.init(d, ["orchestrator"])
+    before = (d / "certs" / "ca.pem").read_bytes()
+    r = run_cli("secure", "init", "--dir", str(d))
+    assert r.returncode == 64 and "already has a CA" in r.stderr
+    assert (d / "certs" / "ca.pem").read_bytes() == before
+    secure.init(d, ["orchestrator"], force=True)
+    assert (d / "certs" / "ca.pem").read_bytes() != before
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["issue", "Bad Name"], "invalid identity name"),
+    (["issue", "orchestrator"], "exists already"),
+    (["issue", "x", "--role", "root"], "invalid choice"),
+])
+def test_issue_refuses_bad_input(tmp_path: Path, argv: list[str], says: str) -> None:
+    secure.init(tmp_path, ["orchestrator"])
+    r = run_cli("secure", *argv, "--dir", str(tmp_path))
+    assert r.returncode == 64 and says in r.stderr, r.stderr
+
+
+def test_issue_without_a_ca_says_to_run_init(tmp_path: Path) -> None:
+    r = run_cli("secure", "issue", "dashboard", "--dir", str(tmp_path))
+    assert r.returncode == 64 and "secure init" in r.stderr
+
+
+def _subjects(d: Path) -> dict[str, list[str]]:
+    ac = _config(d / "router.json5")["access_control"]
+    return {s["id"]: s["cert_common_names"] for s in ac["subjects"]}
+
+
+def test_issue_adds_a_name_that_gets_nothing_unless_given_a_role(tmp_path: Path) -> None:
+    secure.init(tmp_path)
+    secure.issue(tmp_path, "dashboard")
+    secure.issue(tmp_path, "tablet", role="view")
+    secure.issue(tmp_path, "vision2", role="vision")
+    subjects = _subjects(tmp_path)
+    names = {n for ns in subjects.values() for n in ns}
+    assert "dashboard" not in names  # in no subject: the default, deny, is all it gets
+    assert (tmp_path / "dashboard.json5").is_file()
+    assert subjects["view"] == ["tablet", "view"]
+    assert subjects["vision"] == ["vision", "vision2"]
+    assert "router" not in names  # the router's own certificate is no client
+    assert all(subjects.values())  # a subject without names must never be written
+
+
+def _rules_of(ac: dict, role: str) -> list[dict]:
+    (policy,) = [p for p in ac["policies"] if p["subjects"] == [role]]
+    return [r for r in ac["rules"] if r["id"] in policy["rules"]]
+
+
+def _keys(rules: list[dict], flow: str, message: str) -> set[str]:
+    return {k.removeprefix("colonypick/*/") for r in rules
+            if flow in r["flows"] and message in r["messages"] for k in r["key_exprs"]}
+
+
+def test_the_acl_comes_from_the_endpoint_table() -> None:
+    ac = secure.acl({n: n for n in secure.ROLES})
+    assert all(r["permission"] == "allow" for r in ac["rules"])  # deny is the default, alone
+    paths = {e.path for e in TABLE} | {f"alive/{s}" for s in {e.service for e in TABLE}}
+    for r in ac["rules"]:
+        assert all(k.startswith("colonypick/*/") for k in r["key_exprs"]), r
+        assert _keys([r], r["flows"][0], r["messages"][0]) <= paths | {"alive/*"}, r
+    motion = set(secure.arm_motion())
+    assert {"arm/move", "arm/syringe", "arm/home"} <= motion
+    assert not motion & {"arm/stop", "arm/info"}
+    for role in secure.ROLES[1:]:
+        rules = _rules_of(ac, role)
+        own = {e.path for e in TABLE if e.service == role}
+        # each identity declares only its own service's keys
+        assert _keys(rules, "ingress", "declare_queryable") == {
+            e.path for e in TABLE if e.service == role and e.kind == "queryable"}
+        assert _keys(rules, "ingress", "reply") <= own
+        assert _keys(rules, "egress", "query") <= own  # only it is asked its keys
+        assert _keys(rules, "ingress", "put") <= own
+        assert _keys(rules, "ingress", "liveliness_token") <= {f"alive/{role}"}
+        calls = _keys(rules, "ingress", "query")
+        # every listed identity may stop the arm and read every info and the run's status
+        assert {"arm/stop", "orchestrator/status"} <= calls
+        assert {e.path for e in TABLE if e.name == "info"} <= calls
+        assert bool(calls & motion) == (role in ("orchestrator", "operator")), role
+    view = _keys(_rules_of(ac, "view"), "ingress", "query")
+    assert {"orchestrator/run", "orchestrator/control"} <= view
+    assert _keys(_rules_of(ac, "view"), "ingress", "declare_subscriber") == {
+        "camera/preview", "orchestrator/events"}
+    orch = _keys(_rules_of(ac, "orchestrator"), "ingress", "query")
+    assert {e.path for e in TABLE if e.kind == "queryable"
+            and e.service in ("camera", "vision", "ik", "arm")} <= orch
+    assert _keys(_rules_of(ac, "camera"), "ingress", "query") >= {"ik/fk"}
+    assert _keys(_rules_of(ac, "camera"), "ingress", "declare_subscriber") == {"arm/state"}
+    assert secure.acl({"dashboard": None})["subjects"] == []
+
+
+# the network --------------------------------------------------------------------------------------
+
+
+class Lab:
+    """A `secure init` folder (plus `dashboard`, no role) and its router on loopback."""
+
+    def __init__(self, d: Path, endpoint: str) -> None:
+        self.dir = d
+        self.endpoint = endpoint
+
+    def session(self, name: str) -> zenoh.Session:
+        """A client session showing `name`'s certificate."""
+        return open_session(BusConfig(connect=[self.endpoint],
+                                      zenoh_config=str(self.dir / f"{name}.json5")))
+
+
+def _start_router(d: Path, port: int) -> subprocess.Popen[str]:
+    proc = subprocess.Popen(
+        colonypick_cmd("router", "--zenoh-config", str(d / "router.json5"),
+                       "--listen", f"tls/127.0.0.1:{port}"),
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "listening" in line, line + proc.stdout.read()
+    return proc
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    """The lab's files made by the CLI, and `colonypick router` running their router.json5."""
+    d = tmp_path_factory.mktemp("secure") / "lab"
+    assert run_cli("secure", "init", "--dir", str(d)).returncode == 0
+    assert run_cli("secure", "issue", "dashboard", "--dir", str(d)).returncode == 0
+    port = free_port()
+    proc = _start_router(d, port)
+    try:
+        yield Lab(d, f"tls/localhost:{port}")
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def arm(lab: Lab) -> Iterator[subprocess.Popen[bytes]]:
+    """The real arm service (firmware in simavr) connected as the `arm` identity."""
+    if shutil.which("avr-gcc") is None or not Path("/usr/include/simavr/sim_avr.h").exists():
+        pytest.skip("needs gcc-avr, avr-libc and libsimavr-dev")
+    proc = subprocess.Popen(
+        colonypick_cmd("serve", "arm", "--sim", "--connect", lab.endpoint,
+                       "--zenoh-config", str(lab.dir / "arm.json5")),
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        with lab.session("orchestrator") as s:
+            wait_serving(s, "local", "arm", timeout=180)
+        yield proc
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=20)
+
+
+def _move(s: zenoh.Session, base_yaw: float) -> MoveReply:
+    return call(s, KEYS.arm_move, MoveRequest(joints={"base_yaw": base_yaw}, duration_s=0.3),
+                MoveReply, timeout_s=20)
+
+
+def _joints(s: zenoh.Session) -> dict[str, float]:
+    return call(s, KEYS.arm_stop, StopRequest(), JointsReply, timeout_s=5).joints
+
+
+def _replies(s: zenoh.Session, key: str, body: str = "{}") -> list[str]:
+    """Every reply to one query (target ALL: every queryable the router lets it reach)."""
+    return [(r.ok.payload.to_string() if r.ok is not None else "err")
+            for r in s.get(key, payload=body, timeout=5.0, target=zenoh.QueryTarget.ALL)]
+
+
+@needs_simavr
+def test_the_orchestrator_and_the_operator_move_the_arm_no_one_else(lab: Lab, arm: object
+                                                                      ) -> None:
+    with lab.session("orchestrator") as orch:
+        rep = _move(orch, 0.2)
+        assert rep.accepted and abs((rep.reached or {})["base_yaw"] - 0.2) < 0.02
+        for name in ("vision", "view", "camera", "ik", "dashboard"):
+            with lab.session(name) as other:
+                with pytest.raises((NoReply, CallTimeout)):  # dropped by the router: no answer
+                    call(other, KEYS.arm_move, MoveRequest(joints={"base_yaw": -0.3}),
+                         MoveReply, timeout_s=2)
+                with pytest.raises((NoReply, CallTimeout)):
+                    call(other, KEYS.arm_home, Empty(), JointsReply, timeout_s=2)
+        assert abs(_joints(orch)["base_yaw"] - 0.2) < 0.02  # it never moved for them
+    with lab.session("operator") as op:  # jogging, calibration
+        assert abs((_move(op, -0.1).reached or {})["base_yaw"] + 0.1) < 0.02
+
+
+@needs_simavr
+def test_an_unlisted_identity_can_serve_no_arm_or_ik_key(lab: Lab, arm: object) -> None:
+    asked: list[str] = []
+    keys = [e for e in TABLE if e.kind == "queryable" and e.service in ("arm", "ik")]
+    with lab.session("dashboard") as dash, lab.session("ik") as ik, \
+            lab.session("orchestrator") as orch:
+        impostors = [dash.declare_queryable(k, lambda q: (asked.append(str(q.key_expr)),
+                                                          q.reply(q.key_expr, "impostor")))
+                     for k in [KEYS.endpoint(e.service, e.name) for e in keys]
+                     + ["colonypick/*/arm/move", "colonypick/**"]]
+        real_ik = ik.declare_queryable(KEYS.ik_solve, lambda q: q.reply(q.key_expr, "ik"))
+        wait_serving(orch, "local", "arm")
+        assert wait_for(lambda: _replies(orch, KEYS.ik_solve) == ["ik"], timeout=10)
+        time.sleep(0.5)  # the impostor's declarations had every chance to arrive
+        body = MoveRequest(joints={"base_yaw": 0.05}, duration_s=0.2).model_dump_json()
+        moves = _replies(orch, KEYS.arm_move, body)
+        assert len(moves) == 1 and MoveReply.model_validate_json(moves[0]).accepted
+        assert _replies(orch, KEYS.ik_solve) == ["ik"]
+        for e in keys:  # only the real services answer, whatever key
+            assert "impostor" not in _replies(orch, KEYS.endpoint(e.service, e.name)), e.path
+        # the bus' own call gets the real reply too
+        assert call(orch, KEYS.arm_info, Empty(), ServiceInfo).service == "arm"
+        assert asked == []  # the router never passed a query to the impostor
+        for q in [*impostors, real_ik]:
+            q.undeclare()
+    # and the unlisted identity asks nothing: not even stop, info or the live services
+    with lab.session("dashboard") as dash:
+        with pytest.raises((NoReply, CallTimeout)):
+            call(dash, KEYS.arm_info, Empty(), ServiceInfo, 2)
+        assert [r for r in dash.liveliness().get(KEYS.alive_all, timeout=1.0)
+                if r.ok is not None] == []
+
+
+def test_vision_cannot_serve_ik_solve(lab: Lab) -> None:
+    asked: list[str] = []
+    with lab.session("vision") as vision, lab.session("ik") as ik, \
+            lab.session("orchestrator") as orch:
+        fake = vision.declare_queryable(KEYS.ik_solve, lambda q: (asked.append("x"),
+                                                                  q.reply(q.key_expr, "vision")))
+        real = ik.declare_queryable(KEYS.ik_solve, lambda q: q.reply(q.key_expr, "ik"))
+        assert wait_for(lambda: _replies(orch, KEYS.ik_solve) == ["ik"], timeout=10)
+        real.undeclare()  # with the real one gone, nobody answers: vision still is not asked
+        assert wait_for(lambda: _replies(orch, KEYS.ik_solve) == [], timeout=10)
+        assert asked == []
+        fake.undeclare()
+
+
+@needs_simavr
+def test_everyone_listed_can_stop_the_arm(lab: Lab, arm: object) -> None:
+    for name in LISTED:
+        with lab.session(name) as s:
+            assert "base_yaw" in _joints(s), name
+    with lab.session("dashboard") as dash, pytest.raises((NoReply, CallTimeout)):
+        _joints(dash)
+
+
+def test_a_certificate_of_another_ca_is_refused(lab: Lab, tmp_path: Path) -> None:
+    other = tmp_path / "other"
+    secure.init(other, ["orchestrator"])  # the right name, the wrong CA
+    cfg = (other / "orchestrator.json5").read_text()
+    # it trusts the lab's CA (so it would accept the router): only its own certificate is wrong
+    cfg = cfg.replace(str(other / "certs" / "ca.pem"), str(lab.dir / "certs" / "ca.pem"))
+    (other / "orchestrator.json5").write_text(cfg)
+    with pytest.raises(BusError):
+        open_session(BusConfig(connect=[lab.endpoint],
+                               zenoh_config=str(other / "orchestrator.json5"))).close()
+    with lab.session("orchestrator") as s:  # the lab's own still gets in
+        assert s.info.zid() is not None
+
+
+def test_a_client_without_a_certificate_is_refused(lab: Lab, tmp_path: Path) -> None:
+    cfg = _config(lab.dir / "view.json5")
+    tls = cfg["transport"]["link"]["tls"]
+    del tls["connect_private_key"], tls["connect_certificate"]
+    tls["enable_mtls"] = False
+    (tmp_path / "anon.json5").write_text(json.dumps(cfg))
+    with pytest.raises(BusError):
+        open_session(BusConfig(connect=[lab.endpoint],
+                               zenoh_config=str(tmp_path / "anon.json5"))).close()
+    plain = lab.endpoint.replace("tls/", "tcp/").replace("localhost", "127.0.0.1")
+    with pytest.raises(BusError):  # nor over plain TCP
+        open_session(BusConfig(connect=[plain])).close()
+
+
+# the stack ----------------------------------------------------------------------------------------
+
+
+@needs_simavr
+def test_up_secure_runs_the_stack_that_the_operator_sees_and_view_runs(tmp_path: Path) -> None:
+    d = tmp_path / "lab"
+    t0 = time.monotonic()
+    assert run_cli("secure", "init", "--dir", str(d)).returncode == 0
+    init_s = time.monotonic() - t0
+    port = free_port()
+    log = open(tmp_path / "up.log", "w")  # noqa: SIM115
+    up = subprocess.Popen(
+        colonypick_cmd("up", "--sim", "--secure", str(d), "--port", str(port)),
+        cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=log, stderr=subprocess.STDOUT)
+    who = ["--connect", f"tls/localhost:{port}", "--zenoh-config"]
+    try:
+        def live(name: str) -> set[str]:
+            r = run_cli("status", "--json", *who, str(d / f"{name}.json5"), timeout=30)
+            if r.returncode != 0:
+                return set()
+            return {s["service"] for s in json.loads(r.stdout.splitlines()[-1])["services"]}
+
+        every = {"camera", "vision", "ik", "arm", "orchestrator"}
+        assert wait_for(lambda: live("operator") == every, timeout=240, interval=1), \
+            (tmp_path / "up.log").read_text()[-3000:]
+        r = run_cli("run", "--max-colonies", "1", "--json", "--timeout", "120", *who,
+                    str(d / "view.json5"), timeout=180)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert json.loads(r.stdout.splitlines()[-1])["picked"] == 1
+        r = run_cli("stop", *who, str(d / "vision.json5"), timeout=30)
+        assert r.returncode == 0 and "arm stopped" in r.stdout, r.stderr
+        r = run_cli("query", "arm/home", "--timeout", "2", *who, str(d / "view.json5"))
+        assert r.returncode == 2, r.stdout  # no reply: view may not move the arm
+        r = run_cli("secure", "issue", "dashboard", "--dir", str(d))
+        assert r.returncode == 0
+        assert live("dashboard") == set()  # a new name sees nothing (even before a restart)
+    finally:
+        up.send_signal(signal.SIGTERM)
+        up.wait(timeout=60)
+        log.close()
+    assert init_s < 10
