@@ -4,6 +4,8 @@
 #   docker compose --profile hardware up      # the real arm (/dev/ttyACM0) and camera (/dev/video0)
 #   docker compose -f compose.yaml -f compose.gpu.yaml --profile hardware up   # vision on a GPU
 #   docker compose run --rm orchestrator colonypick run --connect tcp/router:7447
+#   docker compose -f compose.yaml -f compose.secure.yaml --profile sim up   # mTLS + access
+#       control: COLONYPICK_SECURE_DIR=the folder of `colonypick secure init` (compose.secure.yaml)
 #
 # Every service is a Zenoh client of the router (multicast scouting off, shared memory off: the
 # containers do not share an IPC namespace). Two-machine deployment: docs/deployment.md.

@@ -1,4 +1,4 @@
-"""compose.yaml (and its GPU override) validates with Compose v2, for each profile.
+"""compose.yaml (and its GPU and secure overrides) validates with Compose v2, for each profile.
 
 Compose's own parser is the binary bundled in the compose-go wheel; no Docker engine is needed.
 """
@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -26,10 +27,11 @@ def _compose_binary() -> Path:
 
 
 GPU = REPO / "compose.gpu.yaml"
+SECURE = REPO / "compose.secure.yaml"
 
 
-def _config(*args: str, file: Path | None = None,
-            override: Path | None = None) -> subprocess.CompletedProcess[str]:
+def _config(*args: str, file: Path | None = None, override: Path | None = None,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     # The wheel's wrapper script exits 0 whatever happens: call the binary itself.
     files = ["-f", str(file or REPO / "compose.yaml")]
     if override is not None:
@@ -40,11 +42,14 @@ def _config(*args: str, file: Path | None = None,
         text=True,
         timeout=60,
         cwd=REPO,
+        env={**os.environ, **(env or {})},
     )
 
 
-def _model(profile: str, override: Path | None = None) -> dict:
-    proc = _config("--profile", profile, "config", "--format", "json", override=override)
+def _model(profile: str, override: Path | None = None, env: dict[str, str] | None = None
+           ) -> dict:
+    proc = _config("--profile", profile, "config", "--format", "json", override=override,
+                   env=env)
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
 
@@ -102,3 +107,44 @@ def test_the_gpu_override_reserves_one_nvidia_gpu_for_vision_only(profile: str) 
     assert gpu["driver"] == "nvidia" and gpu["capabilities"] == ["gpu"] and gpu["count"] == 1
     assert services["vision"]["command"] == plain["vision"]["command"]
     assert [n for n, svc in services.items() if _gpus(svc)] == ["vision"]
+
+
+@pytest.fixture(scope="module")
+def secure_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder made by `colonypick secure init` (what compose.secure.yaml mounts)."""
+    from colonypick.secure import init
+
+    d = tmp_path_factory.mktemp("compose") / "lab-secure"
+    init(d)
+    return d
+
+
+@pytest.mark.parametrize("profile", ["sim", "hardware"])
+def test_the_secure_override_runs_every_service_as_its_identity_over_mtls(
+        profile: str, secure_dir: Path) -> None:
+    env = {"COLONYPICK_SECURE_DIR": str(secure_dir)}
+    plain = _model(profile)["services"]
+    services = _model(profile, override=SECURE, env=env)["services"]
+    assert set(services) == set(plain)
+    for name, svc in services.items():
+        mounts = [v for v in svc["volumes"] if v["target"] == str(secure_dir)]
+        assert mounts and mounts[0]["source"] == str(secure_dir) and mounts[0]["read_only"], name
+        cmd = svc["command"]
+        zc = Path(cmd[cmd.index("--zenoh-config") + 1])
+        if name == "router":
+            assert zc == secure_dir / "router.json5" and "--listen" not in cmd  # the file's tls
+            continue
+        identity = name.removesuffix("-sim")
+        assert cmd[:3] == ["colonypick", "serve", identity], name
+        assert zc == secure_dir / f"{identity}.json5" and zc.is_file(), name
+        assert cmd[cmd.index("--connect") + 1] == "tls/router:7447", name
+        assert ("--sim" in cmd) == ("--sim" in plain[name]["command"]), name
+
+
+def test_the_secure_override_wants_the_folder_named() -> None:
+    env = {k: v for k, v in os.environ.items() if k != "COLONYPICK_SECURE_DIR"}
+    proc = subprocess.run(
+        [str(_compose_binary()), "-f", str(REPO / "compose.yaml"), "-f", str(SECURE),
+         "config", "--quiet"],
+        capture_output=True, text=True, timeout=60, cwd=REPO, env=env)
+    assert proc.returncode != 0 and "COLONYPICK_SECURE_DIR" in proc.stderr
