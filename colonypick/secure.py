@@ -152,10 +152,15 @@ def grants(role: str | None) -> Grants:
         serves=_paths(e for e in own if e.kind == "queryable"),
         publishes=_paths(e for e in own if e.kind == "publisher"),
         token=f"alive/{role}" if role in SERVICES else None,
-        calls=tuple(dict.fromkeys(calls)),
-        subscribes=tuple(dict.fromkeys(subscribes)),
+        calls=_in_table_order(calls),
+        subscribes=_in_table_order(subscribes),
         watches=role in _WATCHERS,
     )
+
+
+def _in_table_order(paths: Iterable[str]) -> tuple[str, ...]:
+    wanted = set(paths)
+    return tuple(e.path for e in TABLE if e.path in wanted)
 
 
 def _k(path: str) -> str:
@@ -213,18 +218,36 @@ def acl(identities: dict[str, str | None]) -> dict[str, Any]:
             "policies": policies}
 
 
-def permission_table() -> list[tuple[str, str, str, str, str]]:
-    """One row per role: (role, serves, publishes, calls, subscribes), as docs/deployment.md."""
+def _braces(paths: Sequence[str]) -> str:
+    """`arm/{move,stop}, ik/solve`: paths grouped by service, in table order."""
+    by: dict[str, list[str]] = {}
+    for p in paths:
+        service, _, name = p.partition("/")
+        by.setdefault(service, []).append(name)
+    return ", ".join(f"`{s}/{n[0]}`" if len(n) == 1 else f"`{s}/{{{','.join(n)}}}`"
+                     for s, n in by.items()) or "-"
 
-    def short(paths: Sequence[str]) -> str:
-        return ", ".join(f"`{p}`" for p in paths) or "-"
 
-    rows = []
+def permission_table() -> list[tuple[str, ...]]:
+    """One row per role, as the table of docs/deployment.md shows it.
+
+    The columns: role, declares (queryables and liveliness token), publishes, may query, may
+    subscribe to, liveliness (`follows` the tokens or only `lists` them).
+    """
+    rows: list[tuple[str, ...]] = []
     for role in ROLES:
         g = grants(role)
-        own = [*g.serves, *([g.token] if g.token else [])]
-        rows.append((role, short(own), short(g.publishes), short(g.calls), short(g.subscribes)))
+        live = "-" if role == "router" else ("follows" if g.watches else "lists")
+        rows.append((role, _braces([*g.serves, *([g.token] if g.token else [])]),
+                     _braces(g.publishes), _braces(g.calls), _braces(g.subscribes), live))
     return rows
+
+
+def permission_markdown() -> str:
+    """`permission_table` as the Markdown table of docs/deployment.md."""
+    head = ("| identity | declares | publishes | may query | may subscribe to | liveliness |\n"
+            "| --- | --- | --- | --- | --- | --- |\n")
+    return head + "".join("| " + " | ".join(r) + " |\n" for r in permission_table())
 
 
 # files --------------------------------------------------------------------------------------------

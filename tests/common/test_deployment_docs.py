@@ -1,122 +1,113 @@
-"""The TLS and access-control configs of docs/deployment.md, run as written.
+"""docs/deployment.md, Security for multi-machine labs, against the code that it describes.
 
-A CA and one certificate per service identity are made with openssl; `colonypick router` runs
-the router file of the docs with the access-control section of the docs; services connect with
-the client file of the docs through `bus.zenoh_config`. Then: the orchestrator may move the arm,
-the vision service may not (its query is dropped by the router) but may stop it, and a client
-without a certificate of the CA does not get in.
+The commands of the docs (`colonypick secure init`, `issue`) are run as written, into a temporary
+folder standing for `/etc/colonypick/secure`; the client config the docs show must be the one they
+write, and each rule, subject and top-level field of the router excerpt one that `router.json5`
+holds. The table of what each identity may do is `colonypick.secure.permission_markdown()`, and
+the table of messages names exactly the (flow, message) pairs the generated rules use. What the
+router then lets each identity do is tests/common/test_secure.py's. And the install table names
+real extras.
 """
 
 from __future__ import annotations
 
-import os
+import json
 import re
-import subprocess
-from collections.abc import Iterator
+import shlex
 from pathlib import Path
 
-import pytest
-import zenoh
-
-from colonypick.services.common.bus import BusConfig, BusError, open_session
-from tests.conftest import ROOT, colonypick_cmd, free_port, wait_for
+from colonypick import secure
+from tests.conftest import ROOT, run_cli
 
 DOCS = ROOT / "docs" / "deployment.md"
-ARM_KEYS = ("colonypick/local/arm/move", "colonypick/local/arm/stop")
+DOC_DIR = "/etc/colonypick/secure"
 
 
-def _blocks() -> dict[str, str]:
-    """The json5 code blocks of the docs, by the name in their first comment line."""
-    out = {}
-    for body in re.findall(r"```json5\n(.*?)```", DOCS.read_text(), re.S):
-        lines = [ln.strip() for ln in body.splitlines()]
-        name = lines[0].lstrip("/ ").split(" ")[0] if lines[0].startswith("//") else ""
-        key = "acl" if lines[0].startswith("// in router.json5") else name
-        out[key] = "\n".join(body.splitlines()[1:])
+def _security() -> str:
+    text = DOCS.read_text()
+    start = text.index("## Security for multi-machine labs")
+    return text[start:text.index("\n## ", start + 1) if "\n## " in text[start + 1:] else None]
+
+
+def _blocks(lang: str) -> list[str]:
+    return re.findall(rf"```{lang}\n(.*?)```", _security(), re.S)
+
+
+def _json5(body: str) -> dict:
+    """A docs block as data: its `//` comment lines dropped (the rest is plain JSON)."""
+    return json.loads("\n".join(ln for ln in body.splitlines() if not ln.strip().startswith("//")))
+
+
+def _commands() -> list[list[str]]:
+    """Every `colonypick ...` command line of the section's bash blocks, continuations joined."""
+    out = []
+    for body in _blocks("bash"):
+        for line in body.replace("\\\n", " ").splitlines():
+            line = line.split(" #", 1)[0].strip().rstrip("&").strip()
+            if line.startswith("colonypick "):
+                out.append(shlex.split(line))
     return out
 
 
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+def _made(tmp_path: Path) -> Path:
+    d = tmp_path / "secure"
+    for argv in _commands():
+        if argv[1] == "secure":
+            argv = [a.replace(DOC_DIR, str(d)) for a in argv]
+            r = run_cli(*argv[1:])
+            assert r.returncode == 0, (argv, r.stderr)
+    return d
 
 
-def _certs(d: Path, names: list[str]) -> None:
-    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca-key.pem",
-             "-out", "ca.pem", "-days", "2", "-subj", "/CN=colonypick-test-ca", cwd=d)
-    ext = d / "ext.cnf"
-    ext.write_text("basicConstraints=CA:FALSE\nsubjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    for n in names:
-        _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{n}-key.pem",
-                 "-out", f"{n}.csr", "-subj", f"/CN={n}", cwd=d)
-        _openssl("x509", "-req", "-in", f"{n}.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
-                 "-CAcreateserial", "-out", f"{n}.pem", "-days", "2", "-extfile", str(ext),
-                 cwd=d)
+def _as_docs(d: Path, name: str) -> dict:
+    text = (d / name).read_text().replace(str(d), DOC_DIR)
+    return _json5(text)
 
 
-@pytest.fixture(scope="module")
-def secured(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
-    """A router started from the docs' router file + ACL section; (cert dir, endpoint)."""
-    d = tmp_path_factory.mktemp("certs")
-    names = ["router", "orchestrator", "vision", "arm"]
-    _certs(d, names)
-    blocks = _blocks()
-    router = blocks["router.json5"].replace("/certs/", f"{d}/")
-    acl = blocks["acl"]
-    assert router.rstrip().endswith("}")
-    # the ACL section goes "in router.json5": inside its outer braces
-    (d / "router.json5").write_text(router.rstrip()[:-1] + acl + "\n}\n")
-    for n in names[1:]:
-        client = blocks["zenoh-client.json5"].replace("/certs/", f"{d}/")
-        (d / f"{n}.json5").write_text(client.replace("vision-key.pem", f"{n}-key.pem")
-                                      .replace("vision.pem", f"{n}.pem"))
-    endpoint = f"tls/localhost:{free_port()}"
-    proc = subprocess.Popen(
-        colonypick_cmd("router", "--zenoh-config", str(d / "router.json5"), "--listen",
-                       endpoint.replace("localhost", "127.0.0.1")),
-        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
-        assert "listening" in line, line + proc.stdout.read()
-        yield d, endpoint
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+def test_the_commands_of_the_docs_write_the_files_the_docs_show(tmp_path: Path) -> None:
+    d = _made(tmp_path)
+    shown = {b.splitlines()[0]: _json5(b) for b in _blocks("json5")}
+    assert shown["// vision.json5"] == _as_docs(d, "vision.json5")
+    excerpt = shown["// router.json5, excerpt"]
+    router = _as_docs(d, "router.json5")
+    for key, value in excerpt.items():
+        if key != "access_control":
+            assert value == router[key], key
+    ac, made = excerpt["access_control"], router["access_control"]
+    assert ac["default_permission"] == made["default_permission"] == "deny"
+    assert ac["enabled"] is made["enabled"] is True
+    for part in ("rules", "subjects", "policies"):
+        by_id = {x["id"]: x for x in made[part]}
+        for item in ac.get(part, []):
+            assert item == by_id[item["id"]], (part, item["id"])
+    assert "dashboard" not in json.dumps(made["subjects"])  # issued without a role
 
 
-def _client(d: Path, endpoint: str, name: str) -> zenoh.Session:
-    return open_session(BusConfig(connect=[endpoint], zenoh_config=str(d / f"{name}.json5")))
+def test_every_command_of_the_section_parses() -> None:
+    from colonypick.cli import build_parser
+
+    parser = build_parser()
+    commands = _commands()
+    assert {c[1] for c in commands} >= {"secure", "up", "status", "run", "stop", "router", "serve"}
+    for argv in commands:
+        args = parser.parse_args([a.replace("$s", "vision") for a in argv[1:]])
+        assert callable(args.func), argv
 
 
-def _replies(session: zenoh.Session, key: str) -> list[str]:
-    return [r.ok.payload.to_string() for r in session.get(key, timeout=2.0) if r.ok is not None]
+def test_the_permission_table_is_the_codes() -> None:
+    assert secure.permission_markdown() in _security()
 
 
-def test_only_the_orchestrator_may_move_the_arm_and_anyone_may_stop_it(
-        secured: tuple[Path, str]) -> None:
-    d, endpoint = secured
-    with _client(d, endpoint, "arm") as arm, _client(d, endpoint, "orchestrator") as orch, \
-            _client(d, endpoint, "vision") as vision:
-        qs = [arm.declare_queryable(k, lambda q: q.reply(q.key_expr, "ok")) for k in ARM_KEYS]
-        # the declarations reach the router and the clients asynchronously: poll the answers
-        assert wait_for(lambda: _replies(orch, ARM_KEYS[0]) == ["ok"], timeout=10)
-        assert wait_for(lambda: _replies(vision, ARM_KEYS[1]) == ["ok"], timeout=10)  # arm/stop
-        assert _replies(vision, ARM_KEYS[0]) == []  # dropped by the router's ACL
-        for q in qs:
-            q.undeclare()
-
-
-def test_a_client_without_a_certificate_of_the_ca_does_not_get_in(
-        secured: tuple[Path, str], tmp_path: Path) -> None:
-    d, endpoint = secured
-    other = tmp_path / "other"
-    other.mkdir()
-    _certs(other, ["orchestrator"])  # right name, wrong CA
-    cfg = (d / "orchestrator.json5").read_text().replace(str(d), str(other))
-    (other / "orchestrator.json5").write_text(cfg.replace(f"{other}/ca.pem", f"{d}/ca.pem"))
-    with pytest.raises(BusError):
-        open_session(BusConfig(connect=[endpoint], zenoh_config=str(other / "orchestrator.json5")))
+def test_the_message_table_names_what_the_rules_use() -> None:
+    table = _security().split("| X may ... key K |", 1)[1].split("\n\n", 1)[0]
+    documented: set[tuple[str, str]] = set()
+    for row in table.splitlines()[2:]:
+        _what, ingress, egress = (c.strip() for c in row.strip().strip("|").split("|"))
+        documented |= {("ingress", m) for m in re.findall(r"`(\w+)`", ingress)}
+        documented |= {("egress", m) for m in re.findall(r"`(\w+)`", egress)}
+    made = secure.acl({n: n for n in secure.ROLES})
+    used = {(f, m) for r in made["rules"] for f in r["flows"] for m in r["messages"]}
+    assert documented == used
 
 
 def test_the_install_table_names_real_extras_and_the_torch_constraint() -> None:
