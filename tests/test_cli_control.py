@@ -227,3 +227,24 @@ def test_arm_selftest_json_stdout_is_the_json_object_alone(built):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["passed"] is True
     assert "roundtrip_ms_median" in r.stderr  # the figures as text go to stderr
+
+
+def test_zenoh_config_gives_the_endpoint_unless_connect_does_and_a_missing_file_is_named(
+        tmp_path: Path):
+    from colonypick.cli import build_parser
+    from colonypick.secure import init
+    from colonypick.services.common.args import bus_config
+    from colonypick.services.common.config import ConfigError
+
+    init(tmp_path, ["operator"], hosts=["jetson.lab"])
+    parser = build_parser()
+    op = str(tmp_path / "operator.json5")
+    cfg = bus_config(parser.parse_args(["status", "--zenoh-config", op]))
+    assert cfg.connect == ["tls/jetson.lab:7447"] and cfg.zenoh_config == op
+    cfg = bus_config(parser.parse_args(["stop", "--zenoh-config", op, "--connect",
+                                        "tls/localhost:7000"]))
+    assert cfg.connect == ["tls/localhost:7000"]
+    with pytest.raises(ConfigError, match=r"no such file: .*nope\.json5"):
+        bus_config(parser.parse_args(["status", "--zenoh-config", str(tmp_path / "nope.json5")]))
+    r = run_cli("pause", "--zenoh-config", str(tmp_path / "nope.json5"))
+    assert r.returncode == 3 and "no such file" in r.stderr

@@ -8,6 +8,7 @@ used unless `--connect` is given).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 
@@ -53,6 +54,10 @@ def bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
         value = getattr(args, name, None)
         if value is not None:
             bus[name] = value
+    if "zenoh_config" in bus and not Path(bus["zenoh_config"]).is_file():
+        from colonypick.services.common.config import ConfigError
+
+        raise ConfigError(f"--zenoh-config: no such file: {bus['zenoh_config']}")
     if "zenoh_config" in bus and "connect" not in bus:
         bus["connect"] = _file_endpoints(bus["zenoh_config"])
     return {"bus": bus} if bus else {}
