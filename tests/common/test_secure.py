@@ -321,6 +321,51 @@ def test_vision_cannot_serve_ik_solve(lab: Lab) -> None:
         fake.undeclare()
 
 
+def test_only_the_arm_publishes_its_state_and_no_one_fakes_a_liveliness_token(lab: Lab) -> None:
+    keys = Keys("pubsub")  # a station of its own: the module's arm service holds local's tokens
+    got: dict[str, list[str]] = {"camera": [], "orchestrator": [], "vision": []}
+    alive: list[str] = []
+    with lab.session("arm") as arm, lab.session("dashboard") as dash, \
+            lab.session("vision") as vision, lab.session("camera") as cam, \
+            lab.session("orchestrator") as orch:
+        subs = [s.declare_subscriber(keys.arm_state, lambda x, n=n: got[n].append(
+            x.payload.to_string())) for n, s in (("camera", cam), ("orchestrator", orch),
+                                                   ("vision", vision))]
+        watch = orch.liveliness().declare_subscriber(
+            keys.alive_all, lambda x: alive.append(str(x.key_expr)), history=True)
+        fakes = [dash.liveliness().declare_token(keys.alive("ik")),
+                 vision.liveliness().declare_token(keys.alive("arm"))]
+        time.sleep(1.0)
+        assert alive == []  # vision's alive/arm and the dashboard's alive/ik never reach it
+        real = arm.liveliness().declare_token(keys.alive("arm"))
+        assert wait_for(lambda: alive == [keys.alive("arm")], timeout=10)
+        pubs = {n: s.declare_publisher(keys.arm_state) for n, s in
+                (("arm", arm), ("dashboard", dash), ("vision", vision))}
+
+        def put_all() -> bool:
+            for n, p in pubs.items():
+                p.put(n)
+            return bool(got["camera"]) and bool(got["orchestrator"])
+
+        assert wait_for(put_all, timeout=10, interval=0.2)
+        time.sleep(0.5)
+        assert set(got["camera"]) == set(got["orchestrator"]) == {"arm"}
+        assert set(got["vision"]) <= {"vision"}  # vision may not subscribe: its own puts only
+        assert alive == [keys.alive("arm")]
+        for x in [*subs, watch, *fakes, real, *pubs.values()]:
+            x.undeclare()
+
+
+def test_one_router_serves_several_stations(lab: Lab) -> None:
+    with lab.session("vision") as vision, lab.session("orchestrator") as orch:
+        q = vision.declare_queryable("colonypick/*/vision/segment",
+                                     lambda x: x.reply(x.key_expr, "vision"))
+        for station in ("local", "b"):
+            key = Keys(station).vision_segment
+            assert wait_for(lambda key=key: _replies(orch, key) == ["vision"], timeout=10), station
+        q.undeclare()
+
+
 @needs_simavr
 def test_everyone_listed_can_stop_the_arm(lab: Lab, arm: object) -> None:
     for name in LISTED:
