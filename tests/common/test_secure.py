@@ -16,6 +16,7 @@ import stat
 import subprocess
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -401,6 +402,83 @@ def test_a_client_without_a_certificate_is_refused(lab: Lab, tmp_path: Path) -> 
     plain = lab.endpoint.replace("tls/", "tcp/").replace("localhost", "127.0.0.1")
     with pytest.raises(BusError):  # nor over plain TCP
         open_session(BusConfig(connect=[plain])).close()
+
+
+# Each (rule kind, message) that `secure.acl` grants, and the flow that stops without it.
+NEEDED = {
+    ("serve", "declare_queryable"): "query", ("serve", "reply"): "query",
+    ("serve-asked", "query"): "query", ("call", "query"): "query",
+    ("call-answered", "reply"): "query",
+    ("publish", "put"): "publish", ("publish-heard", "declare_subscriber"): "publish",
+    ("subscribe", "declare_subscriber"): "publish", ("subscribe-fed", "put"): "publish",
+    ("token", "liveliness_token"): "list", ("liveliness", "liveliness_query"): "list",
+    ("liveliness", "declare_liveliness_subscriber"): "follow",
+    ("liveliness-fed", "liveliness_token"): "list",
+}
+
+
+def _flows(d: Path, router_cfg: dict, timeout: float, only: str | None = None
+           ) -> dict[str, bool]:
+    """Run a router from `router_cfg` in-process; try each flow (or `only`) from the arm."""
+    port = free_port()
+    conf = zenoh.Config.from_json5(json.dumps(router_cfg))
+    conf.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    ep = f"tls/localhost:{port}"
+
+    def client(name: str) -> zenoh.Session:
+        return open_session(BusConfig(connect=[ep], zenoh_config=str(d / f"{name}.json5")))
+
+    with zenoh.open(conf), client("arm") as arm, client("orchestrator") as orch, \
+            client("camera") as cam, client("vision") as vision:
+        q = arm.declare_queryable(KEYS.arm_move, lambda x: x.reply(x.key_expr, "arm"))
+        token = arm.liveliness().declare_token(KEYS.alive("arm"))
+        got: list[int] = []
+        seen: list[int] = []
+        sub = cam.declare_subscriber(KEYS.arm_state, lambda _s: got.append(1))
+        watch = orch.liveliness().declare_subscriber(KEYS.alive_all, lambda _s: seen.append(1),
+                                                     history=True)
+        pub = arm.declare_publisher(KEYS.arm_state)
+
+        def asked() -> bool:
+            return [r.ok.payload.to_string() for r in orch.get(KEYS.arm_move, timeout=0.5)
+                    if r.ok is not None] == ["arm"]
+
+        def listed() -> bool:
+            return any(r.ok is not None for r in vision.liveliness().get(KEYS.alive_all,
+                                                                         timeout=0.5))
+
+        if only in (None, "publish"):
+            # a client publishes everything until the router has told it which subscribers
+            # exist, and then only where it knows of one: look at that steady state
+            time.sleep(1.0)
+        checks = {"query": asked, "publish": lambda: pub.put("x") or bool(got),
+                  "list": listed, "follow": lambda: bool(seen)}
+        out = {name: wait_for(check, timeout=timeout, interval=0.1)
+               for name, check in checks.items() if only in (None, name)}
+        for x in (q, token, sub, watch):
+            x.undeclare()
+    return out
+
+
+def test_every_message_the_rules_grant_is_needed(tmp_path: Path) -> None:
+    """The ACL grants nothing it does not need: each message taken out stops its flow."""
+    secure.init(tmp_path, ["orchestrator", "camera", "vision", "arm"])
+    base = _config(tmp_path / "router.json5")
+    assert all(_flows(tmp_path, base, timeout=10).values())
+    used = {(r["id"].split("/", 1)[1], m) for r in base["access_control"]["rules"]
+            for m in r["messages"]}
+    assert used == set(NEEDED)  # a new kind of grant needs its line here, and its proof
+
+    def without(kind: str, message: str, flow: str) -> bool:
+        cfg = json.loads(json.dumps(base))
+        for r in cfg["access_control"]["rules"]:
+            if r["id"].split("/", 1)[1] == kind:
+                r["messages"] = [m for m in r["messages"] if m != message] or ["delete"]
+        return _flows(tmp_path, cfg, timeout=1.5, only=flow)[flow]
+
+    with ThreadPoolExecutor(max_workers=4) as pool:  # each its own router: they mostly wait
+        still = {k: pool.submit(without, *k, flow) for k, flow in NEEDED.items()}
+        assert [k for k, f in still.items() if f.result()] == []  # each one stopped its flow
 
 
 # the stack ----------------------------------------------------------------------------------------
