@@ -49,6 +49,8 @@ CA_DAYS = 3650
 CERT_DAYS = 825
 
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,62}$")
+_HOST_RE = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                      r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
 
 # The services' own calls of each other, beyond what every identity may ask. The orchestrator
 # drives a run: every queryable of the camera, vision, ik and arm (`_needs`); the sim camera
@@ -80,6 +82,17 @@ def check_name(name: str) -> str:
             "starting with a letter or digit"
         )
     return name
+
+
+def check_host(host: str) -> str:
+    """`host` if it is an IP address or a DNS name the router's certificate can carry."""
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        if not _HOST_RE.match(host):
+            raise SecureError(f"invalid --host {host!r}: give a DNS name or an IP address"
+                              ) from None
+    return host
 
 
 def check_role(role: str | None) -> str | None:
@@ -324,7 +337,8 @@ class Manifest:
     @property
     def connect(self) -> str:
         """Where the clients dial: the first `--host` given, else localhost."""
-        return f"tls/{self.hosts[0] if self.hosts else 'localhost'}:{self.port}"
+        host = self.hosts[0] if self.hosts else "localhost"
+        return f"tls/{f'[{host}]' if ':' in host else host}:{self.port}"
 
     @classmethod
     def load(cls, d: Path) -> Manifest:
@@ -496,12 +510,20 @@ def init(d: Path, identities: Sequence[str] = DEFAULT_IDENTITIES, *, hosts: Sequ
     roles = dict(roles or {})
     for r in roles.values():
         check_role(r)
+    if not 0 < port < 65536:
+        raise SecureError(f"invalid port {port}: 1-65535")
+    for h in hosts:
+        check_host(h)  # before anything is written
+    d = d.absolute()  # the configs name their files by absolute path
     if (d / CA_KEY).exists() and not force:
         raise SecureError(f"{d / CA_KEY} exists: this folder already has a CA (its certificates "
                           "would stop working); use `secure issue` to add an identity, or "
                           "--force to start over")
-    for h in hosts:
-        _san([h])  # an invalid name fails here, before anything is written
+    if (d / MANIFEST).exists():  # --force: the old identities' files go with their CA
+        old = Manifest.load(d)
+        for n in old.identities:
+            for f in (d / CERTS / f"{n}.pem", d / CERTS / f"{n}-key.pem", d / f"{n}.json5"):
+                f.unlink(missing_ok=True)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     make_ca(d)
@@ -523,6 +545,7 @@ def issue(d: Path, name: str, *, role: str | None = None, force: bool = False) -
     """
     check_name(name)
     check_role(role)
+    d = d.absolute()
     m = Manifest.load(d)
     if name in m.identities and not force:
         raise SecureError(f"identity {name!r} exists already in {d} (role "

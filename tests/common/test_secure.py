@@ -97,6 +97,32 @@ def test_init_refuses_to_replace_a_ca_unless_forced(tmp_path: Path) -> None:
     assert (d / "certs" / "ca.pem").read_bytes() != before
 
 
+def test_a_relative_dir_gives_absolute_paths_and_force_drops_the_old_identities(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    m = secure.init(Path("lab"), ["orchestrator"], hosts=["fe80::1"])
+    assert m.connect == "tls/[fe80::1]:7447"
+    secure.issue(Path("lab"), "dashboard")
+    tls = _config(tmp_path / "lab" / "dashboard.json5")["transport"]["link"]["tls"]
+    assert tls["connect_private_key"] == str(tmp_path / "lab" / "certs" / "dashboard-key.pem")
+    secure.init(Path("lab"), ["view"], force=True)
+    left = {p.name for p in (tmp_path / "lab").rglob("*") if p.is_file()}
+    assert not {n for n in left if n.startswith(("dashboard", "orchestrator"))}, left
+    assert {"view.json5", "view.pem", "router.json5"} <= left
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["init", "--host", "bad host"], "invalid --host"),
+    (["init", "--port", "70000"], "invalid port"),
+    (["init", "--identities", "orchestrator,No"], "invalid identity name"),
+])
+def test_init_refuses_bad_input_and_writes_nothing(tmp_path: Path, argv: list[str], says: str
+                                                   ) -> None:
+    r = run_cli("secure", *argv, "--dir", str(tmp_path / "lab"))
+    assert r.returncode == 64 and says in r.stderr, r.stderr
+    assert not (tmp_path / "lab").exists()
+
+
 @pytest.mark.parametrize("argv, says", [
     (["issue", "Bad Name"], "invalid identity name"),
     (["issue", "orchestrator"], "exists already"),
