@@ -157,7 +157,7 @@ def grants(role: str | None) -> Grants:
         calls += _paths(e for e in queryables if e.service == "orchestrator")
         subscribes += ["camera/preview", "orchestrator/events"]
     elif role == "orchestrator":
-        calls += _paths(e for e in queryables if e.service in ("camera", "vision", "ik", "arm"))
+        calls += _paths(e for e in queryables if e.service != "orchestrator")
     calls += _SERVICE_CALLS.get(role, ())
     subscribes += _SERVICE_SUBSCRIBES.get(role, ())
     own = [e for e in TABLE if e.service == role]
@@ -172,7 +172,11 @@ def grants(role: str | None) -> Grants:
 
 
 def _in_table_order(paths: Iterable[str]) -> tuple[str, ...]:
+    """`paths` in the endpoint table's order; a path the table does not have is a bug here."""
     wanted = set(paths)
+    unknown = wanted - {e.path for e in TABLE}
+    if unknown:
+        raise KeyError(f"colonypick.secure grants {sorted(unknown)}, not in the endpoint table")
     return tuple(e.path for e in TABLE if e.path in wanted)
 
 

@@ -204,6 +204,8 @@ def test_the_acl_comes_from_the_endpoint_table() -> None:
     assert _keys(_rules_of(ac, "camera"), "ingress", "query") >= {"ik/fk"}
     assert _keys(_rules_of(ac, "camera"), "ingress", "declare_subscriber") == {"arm/state"}
     assert secure.acl({"dashboard": None})["subjects"] == []
+    with pytest.raises(KeyError, match="arm/fly"):  # a hand-written grant the table lacks
+        secure._in_table_order(["arm/fly"])
 
 
 # the network --------------------------------------------------------------------------------------
