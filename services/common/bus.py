@@ -80,13 +80,27 @@ class BusConfig(BaseModel):
         return check_station(v)
 
 
+def _file_connects(cfg: BusConfig, conf: zenoh.Config) -> bool:
+    """True when `cfg`'s Zenoh file names connect endpoints and `connect` was not set explicitly.
+
+    A client file of `colonypick secure init` carries its router's `tls/` endpoint: the default
+    `connect` (tcp/127.0.0.1:7447) must not replace it, only a `connect` the user gave.
+    """
+    if not cfg.zenoh_config or "connect" in cfg.model_fields_set:
+        return False
+    try:
+        return bool(json.loads(conf.get_json("connect/endpoints")))
+    except Exception:  # no such key in the file
+        return False
+
+
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     """Build the `zenoh.Config` for `cfg`."""
     conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
-    if (cfg.connect and cfg.mode != "router") or cfg.connect:
+    if cfg.connect and not _file_connects(cfg, conf):
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))

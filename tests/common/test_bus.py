@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from pydantic import Field
@@ -11,6 +13,7 @@ from pydantic import Field
 from colonypick.schemas.common import Empty, Message, ServiceInfo
 from colonypick.services.common import bus
 from colonypick.services.common.bus import (
+    BusConfig,
     CallTimeout,
     NoReply,
     RemoteError,
@@ -19,6 +22,7 @@ from colonypick.services.common.bus import (
     call_blob,
     serve,
     serve_blob,
+    zenoh_config,
 )
 
 
@@ -178,3 +182,18 @@ def test_service_info_model_round_trips():
         service="ik", station="local", host="h", pid=1, version="dev", started_at=0, uptime_s=1
     )
     assert ServiceInfo.model_validate_json(info.model_dump_json()) == info
+
+
+def test_a_zenoh_files_endpoints_win_over_the_default_connect(tmp_path: Path) -> None:
+    """A client file of `secure init` names its router's tls/ endpoint: the default connect must
+    not replace it; a connect given explicitly does; a file with none gets the default."""
+    f = tmp_path / "client.json5"
+    f.write_text('{ connect: { endpoints: ["tls/localhost:7999"] } }')
+    assert json.loads(zenoh_config(BusConfig(zenoh_config=str(f))).get_json(
+        "connect/endpoints")) == ["tls/localhost:7999"]
+    given = BusConfig(zenoh_config=str(f), connect=["tcp/127.0.0.1:7001"])
+    assert json.loads(zenoh_config(given).get_json("connect/endpoints")) == ["tcp/127.0.0.1:7001"]
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{}")
+    assert json.loads(zenoh_config(BusConfig(zenoh_config=str(bare))).get_json(
+        "connect/endpoints")) == ["tcp/127.0.0.1:7447"]
