@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from colonypick.schemas.common import PixelPoint
+from colonypick.schemas.common import Empty, PixelPoint
+from colonypick.schemas.keys import Keys
 from colonypick.schemas.vision import Colony, Dish, SegmentReply, SegmentRequest, SegmentTiming
 from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
@@ -152,12 +153,31 @@ def load(args: argparse.Namespace) -> VisionConfig:
     return load_config(VisionConfig, getattr(args, "config", None), "vision", bus_overrides(args))
 
 
+def serve_every_station(svc: Service) -> str:
+    """Make `svc`'s vision worker one that every station finds: `serve_all_stations`.
+
+    An orchestrator calls `colonypick/<its station>/vision/segment` only once it sees the token
+    `colonypick/<its station>/alive/vision` (it waits, PAUSED "waiting for vision", meanwhile), and
+    `colonypick status` asks the `info` of each token it lists. So a worker for every station
+    serves `colonypick/*/vision/info` beside its own station's and holds the token
+    `colonypick/*/alive/vision` beside its own: both match every station's key expressions, so
+    each orchestrator sees vision alive, and sees it go when the worker goes. A query's reply goes
+    back to the session that asked, on the key it asked (`bus._serve` answers on the query's key
+    expression), so station `b`'s segment reply reaches station `b`'s orchestrator only.
+
+    Returns the segment key to serve, `colonypick/*/vision/segment`.
+    """
+    every = Keys("*")
+    svc.serve(every.info("vision"), Empty, lambda _req: svc.info())
+    token = svc.session.liveliness().declare_token(every.alive("vision"))
+    svc.on_close(token.undeclare)
+    return every.vision_segment
+
+
 def setup(svc: Service, cfg: VisionConfig) -> VisionHandlers:
-    """Load the model and declare `vision/segment` on `svc`."""
+    """Load the model and declare `vision/segment` (every station's: `serve_every_station`)."""
     handlers = VisionHandlers(cfg)
-    key = None
-    if cfg.serve_all_stations:
-        key = svc.keys.vision_segment.replace(f"/{svc.station}/", "/*/", 1)
+    key = serve_every_station(svc) if cfg.serve_all_stations else None
     svc.answer("segment", handlers.segment, key=key)
     svc.info_extra = handlers.info
     return handlers
