@@ -208,7 +208,7 @@ class ArmDriver:
 
     # ---- reader ----
     def _read_loop(self) -> None:
-        buf = b""
+        reader = protocol.LineReader()
         ser = self._ser
         while self._running and ser is not None:
             try:
@@ -219,17 +219,11 @@ class ArmDriver:
                 return
             if not chunk:
                 continue
-            buf += chunk
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                if not line.strip():
-                    continue
+            for line in reader.feed(chunk):  # bounded: a line without an end is cut as noise
                 try:
                     self._handle_line(line)
                 except Exception:  # a bad line or a callback must not end the reader
                     log.exception("error handling %r", line)
-            if len(buf) > 512:
-                buf = b""  # no line end in sight: noise
 
     def _link_lost(self, reason: str) -> None:
         first = self._down_reason is None

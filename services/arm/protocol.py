@@ -32,7 +32,17 @@ FLAG_UART_OVERRUN = 0x02
 FLAG_STOPPED = 0x04
 FLAG_BROWNOUT = 0x08
 
-_FRAME_RE = re.compile(r"^\$([0-9]{1,5}) ([A-Z])((?: [^ *]+)*)\*([0-9A-F]{2})$")
+_FRAME_RE = re.compile(rb"\$([0-9]{1,5}) ([A-Z])((?: [!-#%-)+-~]+)*)\*([0-9A-F]{2})")
+"""A whole frame: its tokens are printable ASCII without space, `$` or `*` (as `encode` writes)."""
+
+_TOKEN_RE = re.compile(r"[!-#%-)+-~]+")
+"""An argument `encode` writes: printable ASCII without space, `*` or `$` (the frame's marks)."""
+
+_INT_RE = re.compile(rb"-?[0-9]{1,10}")
+_HEX_RE = re.compile(rb"[0-9A-Fa-f]{1,8}")
+
+MAX_LINE = 512
+"""The longest line `LineReader` keeps [bytes]; the firmware's longest reply is under 100."""
 
 
 class ProtocolError(ValueError):
@@ -61,7 +71,7 @@ def encode(seq: int, cmd: str, *args: int | str) -> bytes:
     parts = [str(seq), cmd]
     for a in args:
         token = str(int(a)) if isinstance(a, int) else a
-        if not token or " " in token or "*" in token or "$" in token:
+        if not isinstance(token, str) or not _TOKEN_RE.fullmatch(token):
             raise ValueError(f"bad argument {a!r}")
         parts.append(token)
     body = " ".join(parts).encode("ascii")
@@ -79,18 +89,67 @@ class Frame:
 
 
 def decode(line: bytes) -> Frame:
-    """Decode one line (with or without its line end); raise `ProtocolError` when it is invalid."""
-    text = line.strip(b"\r\n").decode("ascii", errors="replace")
-    m = _FRAME_RE.match(text)
+    """Decode one line (with or without its line end); raise `ProtocolError` when it is invalid.
+
+    Any bytes at all are refused with a `ProtocolError` (never another exception) unless they are
+    exactly one frame: ASCII, `$`, a sequence number 0..65535, a type letter, tokens of printable
+    ASCII, `*` and the CRC of the body in upper-case hex.
+    """
+    data = bytes(line).strip(b"\r\n")
+    m = _FRAME_RE.fullmatch(data)
     if not m:
-        raise ProtocolError(f"not a frame: {text!r}")
-    body = text[1 : text.rindex("*")].encode("ascii")
+        raise ProtocolError(f"not a frame: {data[:80]!r}")
+    body = data[1 : data.rindex(b"*")]
     if crc8(body) != int(m.group(4), 16):
-        raise ProtocolError(f"bad checksum: {text!r}")
+        raise ProtocolError(f"bad checksum: {data[:80]!r}")
     seq = int(m.group(1))
     if seq > 0xFFFF:
-        raise ProtocolError(f"seq out of range: {text!r}")
-    return Frame(seq=seq, kind=m.group(2), args=tuple(m.group(3).split()), raw=bytes(line))
+        raise ProtocolError(f"seq out of range: {data[:80]!r}")
+    args = tuple(a.decode("ascii") for a in m.group(3).split(b" ") if a)
+    return Frame(seq=seq, kind=m.group(2).decode("ascii"), args=args, raw=bytes(line))
+
+
+class LineReader:
+    """Splits the bytes of the serial port into lines, however they arrive in chunks.
+
+    `feed(chunk)` returns the complete lines (without their line feed; blank ones dropped) in
+    order. A line that grows past `max_line` bytes without a line feed is noise: what came before
+    its last `$` (where a frame may be starting) is dropped, or all of it, and the line that
+    finally ends there comes out as what is left (a fragment `decode` refuses). So memory stays
+    bounded whatever the port sends, and a frame after noise is still found.
+    """
+
+    def __init__(self, max_line: int = MAX_LINE) -> None:
+        """A reader keeping at most `max_line` bytes of an unfinished line."""
+        if max_line < 1:
+            raise ValueError("max_line must be >= 1")
+        self.max_line = max_line
+        self.dropped = 0
+        """Bytes dropped as noise so far."""
+        self._buf = bytearray()
+
+    def feed(self, chunk: bytes) -> list[bytes]:
+        """Add `chunk`; return the lines it completed."""
+        self._buf += chunk
+        lines: list[bytes] = []
+        start = 0
+        while (end := self._buf.find(b"\n", start)) >= 0:
+            line = bytes(self._buf[start:end])
+            if line.strip():
+                lines.append(line)
+            start = end + 1
+        del self._buf[:start]
+        if len(self._buf) > self.max_line:
+            mark = self._buf.rfind(b"$")
+            keep = mark if 0 <= mark and len(self._buf) - mark <= self.max_line else len(self._buf)
+            self.dropped += keep
+            del self._buf[:keep]
+        return lines
+
+    @property
+    def pending(self) -> int:
+        """Bytes of the unfinished line held now."""
+        return len(self._buf)
 
 
 @dataclass(frozen=True)
@@ -124,20 +183,25 @@ class Status:
         return names
 
 
+def _int(token: str, frame: Frame, base: int = 10) -> int:
+    """One integer argument (decimal, or hex with `base` 16), or a `ProtocolError`."""
+    pattern = _HEX_RE if base == 16 else _INT_RE
+    if not pattern.fullmatch(token.encode("ascii", "replace")):
+        raise ProtocolError(f"bad number {token!r} in {frame}")
+    return int(token, base)
+
+
 def parse_status(frame: Frame) -> Status:
     """The `Status` in an ``S`` frame (``flags moving c0 t0 c1 t1 ...``)."""
     if frame.kind != "S" or len(frame.args) < 2 or (len(frame.args) - 2) % 2:
         raise ProtocolError(f"not a status frame: {frame}")
-    try:
-        vals = [int(a) for a in frame.args[2:]]
-        return Status(
-            flags=int(frame.args[0], 16),
-            moving_mask=int(frame.args[1], 16),
-            current_cdeg=tuple(vals[0::2]),
-            target_cdeg=tuple(vals[1::2]),
-        )
-    except ValueError as exc:
-        raise ProtocolError(f"bad status frame: {frame}") from exc
+    vals = [_int(a, frame) for a in frame.args[2:]]
+    return Status(
+        flags=_int(frame.args[0], frame, 16),
+        moving_mask=_int(frame.args[1], frame, 16),
+        current_cdeg=tuple(vals[0::2]),
+        target_cdeg=tuple(vals[1::2]),
+    )
 
 
 @dataclass(frozen=True)
@@ -164,7 +228,7 @@ def parse_channel(frame: Frame) -> ChannelConfig:
     """The `ChannelConfig` in an ``A C ...`` reply."""
     if frame.kind != "A" or not frame.args or frame.args[0] != "C" or len(frame.args) != 11:
         raise ProtocolError(f"not a channel reply: {frame}")
-    v = [int(a) for a in frame.args[1:]]
+    v = [_int(a, frame) for a in frame.args[1:]]
     return ChannelConfig(*v)
 
 
@@ -186,4 +250,4 @@ def parse_banner(frame: Frame) -> Banner:
     """The `Banner` in a ``B`` frame."""
     if frame.kind != "B" or len(frame.args) != 3:
         raise ProtocolError(f"not a banner: {frame}")
-    return Banner(frame.args[0], frame.args[1], int(frame.args[2], 16))
+    return Banner(frame.args[0], frame.args[1], _int(frame.args[2], frame, 16))
