@@ -141,7 +141,7 @@ class LineReader:
         del self._buf[:start]
         if len(self._buf) > self.max_line:
             mark = self._buf.rfind(b"$")
-            keep = mark if 0 <= mark and len(self._buf) - mark <= self.max_line else len(self._buf)
+            keep = mark if mark >= 0 and len(self._buf) - mark <= self.max_line else len(self._buf)
             self.dropped += keep
             del self._buf[:keep]
         return lines

@@ -11,6 +11,7 @@ Examples are derandomized (the same ones on every run, so CI is reproducible) an
 
 from __future__ import annotations
 
+import contextlib
 from datetime import timedelta
 
 import pytest
@@ -90,10 +91,8 @@ def test_decode_of_any_bytes_is_a_frame_or_a_protocol_error(line: bytes) -> None
     again = protocol.decode(protocol.encode(frame.seq, frame.kind, *frame.args))
     assert (again.seq, again.kind, again.args) == (frame.seq, frame.kind, frame.args)
     for parse in (protocol.parse_status, protocol.parse_channel, protocol.parse_banner):
-        try:
+        with contextlib.suppress(protocol.ProtocolError):
             parse(frame)
-        except protocol.ProtocolError:
-            pass
 
 
 @PURE
@@ -139,14 +138,13 @@ READER_ARGS = st.one_of(
 @example(["C", "4", "x", *["0"] * 8], "A")
 @example(["colonypick-arm", "1.0.0", "zz"], "B")
 @example(["0x1", "00", "1_000", "2"], "S")
-def test_the_frame_readers_refuse_junk_arguments_with_a_protocol_error(args: list, kind: str
-                                                                       ) -> None:  # fmt: skip
+def test_the_frame_readers_refuse_junk_arguments_with_a_protocol_error(
+    args: list, kind: str
+) -> None:
     frame = protocol.decode(protocol.encode(1, kind, *args))
     for parse in (protocol.parse_status, protocol.parse_channel, protocol.parse_banner):
-        try:
+        with contextlib.suppress(protocol.ProtocolError):
             parse(frame)
-        except protocol.ProtocolError:
-            pass
 
 
 def test_encode_refuses_tokens_decode_would_split_or_refuse() -> None:
@@ -212,8 +210,9 @@ real command: that is the checksum's business, not a fuzzer's)."""
 
 @needs_toolchain
 @FIRMWARE
-@given(st.lists(st.one_of(st.binary(min_size=1, max_size=200), SAFE_CORRUPTED), min_size=1,
-                max_size=4))  # fmt: skip
+@given(
+    st.lists(st.one_of(st.binary(min_size=1, max_size=200), SAFE_CORRUPTED), min_size=1, max_size=4)
+)
 def test_the_firmware_survives_random_bytes_and_still_answers(driver, chunks: list[bytes]) -> None:
     before = driver.status()
     for chunk in chunks:

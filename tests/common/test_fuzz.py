@@ -20,9 +20,11 @@ The examples are derandomized: the same ones on every run, so a failure in CI re
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import re
 import subprocess
 import time
 from collections.abc import Iterator
@@ -40,7 +42,7 @@ from colonypick.schemas.common import ERROR_CODES, Empty, ErrorReply
 from colonypick.schemas.endpoints import TABLE, Endpoint
 from colonypick.schemas.keys import Keys
 from colonypick.schemas.orchestrator import ControlRequest, StatusReply
-from colonypick.services.common.bus import call, zenoh_config
+from colonypick.services.common.bus import CallError, call, zenoh_config
 from tests.conftest import ROOT, Router, colonypick_cmd, wait_for, wait_serving
 
 IK_MODEL = ROOT / "services" / "ik" / "models" / "reference_arm" / "model.pt"
@@ -56,6 +58,7 @@ KEYS = Keys("local")
 QUERYABLES = [e for e in TABLE if e.kind == "queryable"]
 
 SEEDS: dict[str, dict[str, Any]] = {
+    "vision/segment": {"dish_mode": "auto"},  # the fuzzer's small images have no dish
     "ik/solve": {"targets": [{"x": 0.15, "y": 0.0, "z": 0.05}]},
     "ik/fk": {"joints": {"base_yaw": 0.1}},
     "arm/move": {"joints": {"base_yaw": 0.05}, "timeout_s": 5.0},
@@ -68,9 +71,9 @@ SEEDS: dict[str, dict[str, Any]] = {
 """A valid request of each endpoint whose model has required fields (or whose defaults would be
 a poor start); every other endpoint starts from its model's defaults."""
 
-EXAMPLES = {"vision/segment": 25, "camera/capture": 15, "orchestrator/run": 20}
+EXAMPLES = {"vision/segment": 40, "camera/capture": 20, "orchestrator/run": 25}
 """Examples per endpoint where one costs more (a segmentation, a render, a run to abort)."""
-DEFAULT_EXAMPLES = 40
+DEFAULT_EXAMPLES = 50
 SLOW = {"arm/move": 30.0, "arm/syringe": 30.0, "arm/home": 30.0}
 """Seconds to wait for a reply where a valid request may wait for the arm to get there."""
 
@@ -88,13 +91,29 @@ NUMBERS = st.one_of(
     st.integers(),
     st.integers(min_value=-(10**40), max_value=10**40),
     st.floats(allow_nan=True, allow_infinity=True),
-    st.sampled_from([0, -1, -0.0, 1e308, -1e308, 5e-324, 2**63, -(2**63), 2**64, math.nan,
-                     math.inf, -math.inf]),  # fmt: skip
+    st.sampled_from(
+        [0, -1, -0.0, 1e308, -1e308, 5e-324, 2**63, -(2**63), 2**64, math.nan, math.inf, -math.inf]
+    ),
 )
 TEXT = st.one_of(
     st.text(max_size=40),
-    st.sampled_from(["", " ", "\x00", "\u202e", "🦠" * 50, "a" * 100_000, "base_yaw", "plate-1",
-                     "pause", "aspirate", "image/png", "required", "x" * 5000]),  # fmt: skip
+    st.sampled_from(
+        [
+            "",
+            " ",
+            "\x00",
+            "\u202e",
+            "🦠" * 50,
+            "a" * 100_000,
+            "base_yaw",
+            "plate-1",
+            "pause",
+            "aspirate",
+            "image/png",
+            "required",
+            "x" * 5000,
+        ]
+    ),
 )
 SCALARS = st.one_of(st.none(), st.booleans(), NUMBERS, TEXT)
 JUNK = st.recursive(
@@ -115,12 +134,24 @@ RAW = st.one_of(
     st.binary(max_size=300),  # mostly not UTF-8, never JSON
     st.builds(lambda b: b"{" + b + b"}", st.binary(max_size=50)),
     JUNK.map(dumps),
-    st.sampled_from([
-        b"", b"{", b"null", b"[]", b"{}{}", b'{"a":1,"a":2}', b"\xff\xfe{}", b"{\"\xc3\x28\": 1}",
-        b"[" * 50_000 + b"]" * 50_000, b'{"x": "' + b"y" * 1_000_000 + b'"}',
-        b'{"x": 1e999999}', b'{"x": -Infinity}', b'{"x": NaN}',
-    ]),
-)  # fmt: skip
+    st.sampled_from(
+        [
+            b"",
+            b"{",
+            b"null",
+            b"[]",
+            b"{}{}",
+            b'{"a":1,"a":2}',
+            b"\xff\xfe{}",
+            b'{"\xc3\x28": 1}',
+            b"[" * 50_000 + b"]" * 50_000,
+            b'{"x": "' + b"y" * 1_000_000 + b'"}',
+            b'{"x": 1e999999}',
+            b'{"x": -Infinity}',
+            b'{"x": NaN}',
+        ]
+    ),
+)
 
 
 @st.composite
@@ -138,8 +169,24 @@ def mutated(draw: st.DrawFn, row: Endpoint) -> bytes:
         if op == "drop":
             data.pop(name, None)
         elif op == "edge":
-            data[name] = draw(st.sampled_from([None, -1, 0, 1e308, math.nan, math.inf, "", "a" * 5000,
-                                               [], {}, [data.get(name)], {"k": data.get(name)}]))
+            data[name] = draw(
+                st.sampled_from(
+                    [
+                        None,
+                        -1,
+                        0,
+                        1e308,
+                        math.nan,
+                        math.inf,
+                        "",
+                        "a" * 5000,
+                        [],
+                        {},
+                        [data.get(name)],
+                        {"k": data.get(name)},
+                    ]
+                )
+            )
         else:
             data[name] = draw(JUNK)
     # inside a dict-valued field (joints, near): a known key set to junk
@@ -150,10 +197,97 @@ def mutated(draw: st.DrawFn, row: Endpoint) -> bytes:
     return dumps(data)
 
 
+_URDF = (ROOT / "robots" / "reference_arm.urdf").read_text()
+LIMITS: dict[str, tuple[float, float]] = {
+    m.group(1): (float(m.group(2)), float(m.group(3)))
+    for m in re.finditer(
+        r'<joint name="([^"]+)" type="(?:revolute|prismatic)">.*?<limit[^>]*'
+        r'lower="([^"]+)"[^>]*upper="([^"]+)"',
+        _URDF,
+        re.S,
+    )
+}
+"""The reference arm's movable joints and their URDF limits [rad, m]."""
+LINKS = re.findall(r'<link name="([^"]+)"', _URDF)
+NAMES = sorted({*LIMITS, *LINKS})
+"""The reference arm's joint and link names: keys of `joints` and `links` that mean something."""
+KNOWN = st.one_of(
+    *[st.sampled_from(sorted(LIMITS))] * 6, st.sampled_from(NAMES), st.text(max_size=8)
+)
+"""A joint name, mostly one the arm has."""
+
+FIELD = {
+    "timeout_s": st.floats(0.05, 3.0),  # a valid wait stays short, so a test never idles on one
+    "duration_s": st.one_of(st.none(), st.floats(0.05, 1.0)),
+}
+"""Values a typed request's field takes where any valid value could keep the arm busy for long."""
+
+
+def from_schema(schema: dict[str, Any], defs: dict[str, Any], name: str = "") -> st.SearchStrategy:
+    """Values of the right JSON type for a JSON Schema (in range, or just past a bound)."""
+    if "$ref" in schema:
+        return from_schema(defs[schema["$ref"].rsplit("/", 1)[-1]], defs, name)
+    if name in FIELD:
+        return FIELD[name]
+    if "anyOf" in schema:
+        return st.one_of(*(from_schema(s, defs, name) for s in schema["anyOf"]))
+    if "enum" in schema:
+        return st.sampled_from(schema["enum"])
+    kind = schema.get("type")
+    lo = schema.get("minimum", schema.get("exclusiveMinimum"))
+    hi = schema.get("maximum", schema.get("exclusiveMaximum"))
+    edges = [v for b in (lo, hi) if b is not None for v in (b, b - 1, b + 1)]
+    if kind == "number":
+        inside = st.floats(lo if lo is not None else -10.0, hi if hi is not None else 10.0)
+        return st.one_of(inside, st.sampled_from(edges or [0.0]), NUMBERS)
+    if kind == "integer":
+        inside = st.integers(
+            int(lo) if lo is not None else -1000, int(hi) if hi is not None else 1000
+        )
+        return st.one_of(inside, st.sampled_from([int(e) for e in edges] or [0]))
+    if kind == "boolean":
+        return st.booleans()
+    if kind == "null":
+        return st.none()
+    if kind == "string":
+        return st.one_of(st.sampled_from(LINKS), st.sampled_from(NAMES), TEXT)
+    if kind == "array":
+        items = from_schema(schema.get("items", {}), defs, name)
+        lo_n = schema.get("minItems", 0)
+        return st.lists(items, min_size=lo_n, max_size=max(lo_n, 4))
+    if kind == "object":
+        props = schema.get("properties", {})
+        extra = schema.get("additionalProperties")
+        if props:
+            required = set(schema.get("required", []))
+            optional = {
+                k: from_schema(v, defs, k)
+                for k, v in props.items()
+                if k not in required and k != "schema_version"
+            }
+            return st.fixed_dictionaries(
+                {k: from_schema(props[k], defs, k) for k in required}, optional=optional
+            )
+        if isinstance(extra, dict):
+            values = st.one_of(st.floats(-2.0, 2.0), from_schema(extra, defs))
+            return st.dictionaries(
+                KNOWN, values, min_size=schema.get("minProperties", 0), max_size=4
+            )
+        return st.dictionaries(st.text(max_size=8), SCALARS, max_size=3)
+    return JUNK
+
+
+def typed(row: Endpoint) -> st.SearchStrategy[bytes]:
+    """Requests of `row` from its model's JSON Schema: right types, values in or near range."""
+    assert row.request is not None
+    schema = row.request.model_json_schema()
+    return from_schema(schema, schema.get("$defs", {})).map(dumps)
+
+
 def requests(row: Endpoint) -> st.SearchStrategy[bytes]:
-    """What the fuzzer sends to `row`: arbitrary payloads, mutated and (rarely) valid requests."""
+    """What the fuzzer sends to `row`: arbitrary payloads, mutated, typed and valid requests."""
     valid = st.just(dumps(seed(row)))
-    return st.one_of(RAW, mutated(row), mutated(row), valid)
+    return st.one_of(RAW, mutated(row), typed(row), typed(row), valid)
 
 
 def _png(width: int, height: int) -> bytes:
@@ -165,12 +299,16 @@ def _png(width: int, height: int) -> bytes:
     return bytes(cv2.imencode(".png", img)[1].tobytes())
 
 
+OK_IMAGE = st.builds(_png, st.integers(32, 160), st.integers(32, 120))
 IMAGES = st.one_of(
     st.binary(min_size=1, max_size=400),
-    st.sampled_from(["ok", "cut", "tiny"]).map(
-        lambda k: {"ok": _png(96, 64), "cut": _png(96, 64)[:150], "tiny": _png(4, 4)}[k]
+    OK_IMAGE,
+    OK_IMAGE,
+    st.sampled_from(["cut", "tiny", "tall"]).map(
+        lambda k: {"cut": _png(96, 64)[:150], "tiny": _png(4, 4), "tall": _png(20, 5000)}[k]
     ),
 )
+"""Image payloads: random bytes, a small valid frame (often), a cut one, sides out of range."""
 
 
 # the live station ---------------------------------------------------------------------------------
@@ -210,15 +348,17 @@ class Live:
             try:
                 return row.reply.model_validate_json(bytes(body))
             except ValidationError as exc:
-                raise AssertionError(f"{row.path}: a reply that is not a {row.reply.__name__} "
-                                     f"to {shown!r}: {exc}") from None  # fmt: skip
+                raise AssertionError(
+                    f"{row.path}: a reply that is not a {row.reply.__name__} to {shown!r}: {exc}"
+                ) from None
         assert reply.err is not None
         raw = bytes(reply.err.payload.to_bytes())
         try:
             err = ErrorReply.model_validate_json(raw)
         except ValidationError:
-            raise AssertionError(f"{row.path}: an untyped error {raw[:200]!r} to {shown!r}"
-                                 ) from None  # fmt: skip
+            raise AssertionError(
+                f"{row.path}: an untyped error {raw[:200]!r} to {shown!r}"
+            ) from None
         assert err.code in ERROR_CODES
         assert err.code != "internal", f"{row.path}: internal for {shown!r}: {err.message}"
         return err
@@ -231,14 +371,19 @@ class Live:
 
     def abort_run(self, wait_s: float = 0.0) -> None:
         """Abort the orchestrator's run (if any); with `wait_s`, wait until it has ended."""
-        try:
-            call(self.session, KEYS.orchestrator_control, ControlRequest(action="abort"),
-                 StatusReply, 5.0)  # fmt: skip
-        except Exception:  # nothing to abort
-            pass
+        with contextlib.suppress(CallError):  # nothing to abort
+            call(
+                self.session,
+                KEYS.orchestrator_control,
+                ControlRequest(action="abort"),
+                StatusReply,
+                5.0,
+            )
         if wait_s:
-            assert wait_for(lambda: (s := self.status()) is not None and s.state in
-                            ("IDLE", "DONE", "FAULT"), timeout=wait_s), self.status()
+            assert wait_for(
+                lambda: (s := self.status()) is not None and s.state in ("IDLE", "DONE", "FAULT"),
+                timeout=wait_s,
+            ), self.status()
 
 
 @pytest.fixture(scope="module")
@@ -265,8 +410,9 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
             if name in ("camera", "arm"):
                 argv.append("--sim")
             logs[name] = open(tmp / f"{name}.log", "w")  # noqa: SIM115
-            procs[name] = subprocess.Popen(colonypick_cmd(*argv), cwd=tmp, env=env,
-                                           stdout=logs[name], stderr=subprocess.STDOUT)
+            procs[name] = subprocess.Popen(
+                colonypick_cmd(*argv), cwd=tmp, env=env, stdout=logs[name], stderr=subprocess.STDOUT
+            )
         session = zenoh.open(zenoh_config(router.client_config()))
         for name in procs:
             wait_serving(session, "local", name, timeout=120)
@@ -294,8 +440,11 @@ def _settings(row: Endpoint) -> settings:
         deadline=None,  # a live service's latency is not the property
         derandomize=True,  # the same examples on every run: reproducible in CI
         database=None,
-        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                               HealthCheck.function_scoped_fixture],  # fmt: skip
+        suppress_health_check=[
+            HealthCheck.too_slow,
+            HealthCheck.data_too_large,
+            HealthCheck.function_scoped_fixture,
+        ],
     )
 
 
@@ -308,10 +457,15 @@ def test_every_reply_to_any_request_is_the_reply_model_or_a_typed_error(
     @_settings(row)
     @given(data=st.data())
     def fuzz(data: st.DataObject) -> None:
-        payload = data.draw(requests(row), label="request")
+        header = st.one_of(requests(row), st.just(dumps(seed(row))))  # the image's turn, too
+        payload = data.draw(header if row.request_bytes else requests(row), label="request")
         image = data.draw(IMAGES, label="image") if row.request_bytes else None
         out = live.ask(row, payload, image)
         counts["error" if isinstance(out, ErrorReply) else "reply"] += 1
+        if isinstance(out, ErrorReply):
+            counts[out.code] = counts.get(out.code, 0) + 1
+            if os.environ.get("FUZZ_SHOW"):
+                print(row.path, payload[:100], out.message[:100])
         if row.path == "orchestrator/run" and not isinstance(out, ErrorReply):
             live.abort_run()  # accepted: never let it move for long
 
@@ -320,6 +474,7 @@ def test_every_reply_to_any_request_is_the_reply_model_or_a_typed_error(
     finally:
         if row.service == "orchestrator":
             live.abort_run(wait_s=60.0)
+    print(f"\n{row.path}: {counts}")
     assert counts["error"] > 0  # bad input was refused, not accepted
     # the service is alive and answers its info
     info = live.ask(next(e for e in TABLE if e.service == row.service and e.name == "info"), b"{}")
@@ -333,3 +488,31 @@ def test_the_valid_seeds_are_valid_requests() -> None:
         assert row.request is not None
         row.request.model_validate_json(dumps(seed(row)))
         assert isinstance(row.request.model_validate(seed(row)), BaseModel)
+
+
+OUTSIDE = st.one_of(
+    st.sampled_from([1e308, -1e308, math.inf, -math.inf, math.nan, 1e6]),
+    st.floats(2.0, 1e300),
+    st.floats(-1e300, -2.0),
+)
+"""A joint value outside every joint's URDF limits (all lie within [-2, 2] rad or m)."""
+
+
+@pytest.mark.parametrize("path", ["ik/fk", "arm/move"])
+@settings(
+    max_examples=25,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(joint=st.sampled_from(sorted(LIMITS)), value=OUTSIDE)
+def test_a_joint_outside_its_urdf_limits_is_refused(
+    live: Live, path: str, joint: str, value: float
+) -> None:
+    """`ik/fk` as `arm/move`: a joint beyond its URDF limits (or not finite) is a typed error."""
+    assert all(-2.0 < lo <= hi < 2.0 for lo, hi in LIMITS.values())
+    row = next(e for e in TABLE if e.path == path)
+    out = live.ask(row, dumps({"joints": {joint: value}}))
+    assert isinstance(out, ErrorReply), f"{path} {joint}={value!r} answered {out!r}"[:300]
+    assert out.code in ("out_of_limits", "invalid_request")
