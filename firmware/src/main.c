@@ -670,7 +670,9 @@ static void rx_char(char c)
 		line_len = 0;
 		return;
 	}
-	if (!in_frame) {
+	if (!in_frame || (uint8_t)c < 0x20 || (uint8_t)c > 0x7e) {
+		/* outside a frame, or a control or 8-bit byte in one (a NUL would end the C string
+		 * early and hide what follows it from the argument checks): noise */
 		if (!line_junk) {
 			line_junk = 1;
 		}

@@ -230,16 +230,18 @@ class ArmDriver:
         self._down_reason = reason
         self._synced = False
         self._ready = False
+        if first:
+            # let go of the device at once, before a waiter hears of it: a USB port that
+            # re-enumerates while its old file is still open comes back under another name
+            # (/dev/ttyACM1)
+            ser = self._ser
+            if ser is not None:
+                with contextlib.suppress(Exception):
+                    ser.close()
         self._fail_pending(LinkDown(reason))
         if not first:
             return
         log.warning("arm link down: %s", reason)
-        # let go of the device at once: a USB port that re-enumerates while its old file is
-        # still open comes back under another name (/dev/ttyACM1)
-        ser = self._ser
-        if ser is not None:
-            with contextlib.suppress(Exception):
-                ser.close()
         for cb in list(self.on_disconnect):
             try:
                 cb(reason)

@@ -221,3 +221,33 @@ def test_the_firmware_survives_random_bytes_and_still_answers(driver, chunks: li
     after = driver.status()
     assert after.target_cdeg == before.target_cdeg and not after.moving  # nothing moved
     assert driver.resets == 0  # and nothing rebooted it
+
+
+NOT_PRINTABLE = st.one_of(st.integers(0x00, 0x1F), st.integers(0x7F, 0xFF)).filter(
+    lambda b: b not in (0x0A, 0x0D)  # a line end ends the line; a `\r` is ignored anywhere
+)
+
+
+@needs_toolchain
+@FIRMWARE
+@given(
+    st.sampled_from([("P",), ("S",), ("M", "0", "0", "9000")]),
+    NOT_PRINTABLE,
+    st.integers(0, 40),
+)
+def test_the_firmware_refuses_a_frame_with_a_control_byte_even_when_its_crc_holds(
+    sim, command: tuple[str, ...], byte: int, at: int
+) -> None:
+    import serial
+
+    body = " ".join(("60001", *command)).encode()
+    at = at % (len(body) + 1)
+    body = body[:at] + bytes([byte]) + body[at:]  # the checksum covers the byte: only it is wrong
+    port = serial.serial_for_url(sim.port, baudrate=115200, timeout=0.5)
+    try:
+        port.reset_input_buffer()
+        port.write(b"$" + body + b"*" + f"{protocol.crc8(body):02X}".encode() + b"\n")
+        reply = protocol.decode(port.readline())
+    finally:
+        port.close()
+    assert (reply.seq, reply.kind, reply.args) == (0, "N", ("frame",)), (body, reply)
