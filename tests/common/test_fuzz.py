@@ -321,7 +321,8 @@ class Live:
         self.router = router
         self.session = session
         self.procs = procs
-        self.unanswered: list[str] = []
+        self.slowest_refusal: dict[str, float] = {}
+        """The longest an error reply took per endpoint [s] (a figure: `pytest -s` prints it)."""
 
     def ask(self, row: Endpoint, payload: bytes, image: bytes | None = None) -> Any:
         """Send one raw request to `row`; the reply model, or the `ErrorReply` it answered.
@@ -359,6 +360,8 @@ class Live:
             raise AssertionError(
                 f"{row.path}: an untyped error {raw[:200]!r} to {shown!r}"
             ) from None
+        slowest = self.slowest_refusal
+        slowest[row.path] = max(slowest.get(row.path, 0.0), took)
         assert err.code in ERROR_CODES
         assert err.code != "internal", f"{row.path}: internal for {shown!r}: {err.message}"
         return err
@@ -474,7 +477,8 @@ def test_every_reply_to_any_request_is_the_reply_model_or_a_typed_error(
     finally:
         if row.service == "orchestrator":
             live.abort_run(wait_s=60.0)
-    print(f"\n{row.path}: {counts}")
+    slowest_ms = 1000 * live.slowest_refusal.get(row.path, 0.0)
+    print(f"\n{row.path}: {counts}, slowest refusal {slowest_ms:.1f} ms")
     assert counts["error"] > 0  # bad input was refused, not accepted
     # the service is alive and answers its info
     info = live.ask(next(e for e in TABLE if e.service == row.service and e.name == "info"), b"{}")
@@ -516,3 +520,38 @@ def test_a_joint_outside_its_urdf_limits_is_refused(
     out = live.ask(row, dumps({"joints": {joint: value}}))
     assert isinstance(out, ErrorReply), f"{path} {joint}={value!r} answered {out!r}"[:300]
     assert out.code in ("out_of_limits", "invalid_request")
+
+
+def _sized_fields(row: Endpoint) -> list[tuple[str, str]]:
+    """(field, "string" | "array") for each top-level free-text string or list of `row`'s model."""
+    assert row.request is not None
+    out = []
+    for name, prop in row.request.model_json_schema().get("properties", {}).items():
+        kinds = {p.get("type") for p in prop.get("anyOf", [prop]) if "enum" not in p}
+        out += [(name, k) for k in ("string", "array") if k in kinds]
+    return out
+
+
+SIZED = [(row, f, k) for row in QUERYABLES for f, k in _sized_fields(row)]
+
+
+@pytest.mark.parametrize(
+    ("row", "field", "kind"), SIZED, ids=[f"{r.path}.{f}" for r, f, _ in SIZED]
+)
+def test_a_huge_string_or_list_in_any_field_is_refused(
+    live: Live, row: Endpoint, field: str, kind: str
+) -> None:
+    """Every string and list of a request has a maximum length: 100,000 is past every one."""
+    data = dict(seed(row))
+    if kind == "string":
+        data[field] = "p" * 100_000
+    else:
+        item = (data.get(field) or ["base_yaw"])[0]
+        data[field] = [item] * 100_000
+    try:
+        out = live.ask(row, dumps(data), _png(96, 64) if row.request_bytes else None)
+    finally:
+        if row.service == "orchestrator":
+            live.abort_run(wait_s=60.0)
+    assert isinstance(out, ErrorReply), f"{row.path}: {field} of 100,000 was accepted"
+    assert out.code == "invalid_request", out
