@@ -33,12 +33,16 @@ from colonypick.stack.supervisor import (
     colonypick_argv,
     free_port,
 )
+from tests.conftest import wait_for
 
 REPO = Path(__file__).resolve().parents[2]
 IK_MODEL = REPO / "services" / "ik" / "models" / "reference_arm" / "model.pt"
 VISION_WEIGHTS = REPO / "services" / "vision" / "weights" / "default.pt"
 
-pytestmark = pytest.mark.skipif(
+needs_weights = pytest.mark.skipif(
+    not VISION_WEIGHTS.exists(), reason="the shipped U-Net weights are not in this checkout"
+)
+needs_stack = pytest.mark.skipif(
     not (IK_MODEL.exists() and VISION_WEIGHTS.exists())
     or shutil.which("avr-gcc") is None
     or not Path("/usr/include/simavr/sim_avr.h").exists(),
@@ -64,6 +68,73 @@ def station_scene(tmp: Path, station: str, which: slice) -> Path:
     return path
 
 
+def _png(width: int, height: int) -> bytes:
+    import cv2
+    import numpy as np
+
+    img = np.full((height, width, 3), (40, 120, 200), np.uint8)
+    cv2.circle(img, (width // 2, height // 2), min(width, height) // 6, (230, 230, 220), -1)
+    return bytes(cv2.imencode(".png", img)[1].tobytes())
+
+
+@needs_weights
+def test_each_station_gets_the_reply_to_its_own_image(tmp_path: Path) -> None:
+    """Three stations ask the one worker at once; each reply is about the image it sent."""
+    from colonypick.schemas.keys import parse_alive
+    from colonypick.schemas.vision import SegmentReply, SegmentRequest
+    from colonypick.services.common.bus import BusConfig, call_blob, open_session
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = tmp_path / "vision.yaml"
+    cfg.write_text(yaml.safe_dump({"vision": {"serve_all_stations": True, "threads": 1}}))
+    specs = [
+        ChildSpec("router", colonypick_argv("router", "--listen", endpoint),
+                  ready_tcp=("127.0.0.1", port)),
+        ChildSpec("vision", colonypick_argv("serve", "vision", "--connect", endpoint,
+                                            "--station", "local", "--config", str(cfg))),
+    ]  # fmt: skip
+    sizes = {"local": (96, 64), "b": (128, 96), "c": (160, 120)}
+    got: dict[str, list[tuple[int, int]]] = {s: [] for s in sizes}
+    errors: list[BaseException] = []
+    with open(tmp_path / "stack.log", "w") as log, Supervisor(specs, out=log, cwd=tmp_path):
+        sessions = {s: open_session(BusConfig(connect=[endpoint], station=s)) for s in sizes}
+        try:
+            for s, session in sessions.items():  # every station sees the worker alive
+                def alive(session: Any = session, s: str = s) -> bool:
+                    tokens = session.liveliness().get(Keys(s).alive_all, timeout=1.0)
+                    return any(
+                        (p := parse_alive(str(r.ok.key_expr))) and p[1] == "vision"
+                        for r in tokens if r.ok is not None
+                    )  # fmt: skip
+
+                assert wait_for(alive, timeout=90), f"station {s} never saw vision's token"
+
+            def ask(s: str) -> None:
+                try:
+                    for _ in range(3):
+                        rep, _mask = call_blob(sessions[s], Keys(s).vision_segment,
+                                               SegmentRequest(dish_mode="off"), SegmentReply,
+                                               timeout_s=60.0, blob=_png(*sizes[s]))  # fmt: skip
+                        got[s].append((rep.width, rep.height))
+                except BaseException as exc:
+                    errors.append(exc)
+
+            threads = [threading.Thread(target=ask, args=(s,)) for s in sizes]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            info = call(sessions["c"], Keys("c").info("vision"), Empty(), ServiceInfo, 5.0)
+        finally:
+            for session in sessions.values():
+                session.close()
+    assert not errors, errors
+    assert got == {s: [size] * 3 for s, size in sizes.items()}
+    assert info.service == "vision" and info.extra["n_served"] == 9
+
+
+@needs_stack
 def test_one_vision_worker_serves_two_stations_whose_runs_both_complete(tmp_path: Path) -> None:
     from colonypick.services.arm.simavr import build
     from colonypick.sim.scene import load_scene
