@@ -12,6 +12,7 @@ Examples are derandomized (the same ones on every run, so CI is reproducible) an
 from __future__ import annotations
 
 import contextlib
+import os
 from datetime import timedelta
 
 import pytest
@@ -21,10 +22,16 @@ from hypothesis import strategies as st
 from colonypick.services.arm import protocol
 from tests.arm.conftest import needs_toolchain
 
+DERANDOMIZE = not os.environ.get("COLONYPICK_FUZZ_EXPLORE")
+"""The same examples on every run, so a failure in CI reproduces anywhere (a random seed would find
+new cases now and then, and fail a build that changed nothing). `COLONYPICK_FUZZ_EXPLORE=1` draws
+new examples each run to explore; a failure then prints how to reproduce it."""
+
 PURE = settings(
     max_examples=300,
     deadline=timedelta(milliseconds=250),  # a parser that hangs or backtracks fails here
-    derandomize=True,
+    derandomize=DERANDOMIZE,
+    print_blob=True,
     database=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
@@ -198,7 +205,8 @@ def test_the_line_reader_stays_bounded_and_finds_a_frame_after_noise(
 FIRMWARE = settings(
     max_examples=12,
     deadline=None,
-    derandomize=True,
+    derandomize=DERANDOMIZE,
+    print_blob=True,
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )

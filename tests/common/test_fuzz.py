@@ -55,6 +55,11 @@ pytestmark = pytest.mark.skipif(
 )
 
 KEYS = Keys("local")
+
+DERANDOMIZE = not os.environ.get("COLONYPICK_FUZZ_EXPLORE")
+"""The same examples on every run, so a failure in CI reproduces anywhere (a random seed would find
+new cases now and then, and fail a build that changed nothing). `COLONYPICK_FUZZ_EXPLORE=1` draws
+new examples each run to explore; a failure then prints how to reproduce it."""
 QUERYABLES = [e for e in TABLE if e.kind == "queryable"]
 
 SEEDS: dict[str, dict[str, Any]] = {
@@ -441,7 +446,8 @@ def _settings(row: Endpoint) -> settings:
     return settings(
         max_examples=EXAMPLES.get(row.path, DEFAULT_EXAMPLES),
         deadline=None,  # a live service's latency is not the property
-        derandomize=True,  # the same examples on every run: reproducible in CI
+        derandomize=DERANDOMIZE,
+        print_blob=True,
         database=None,
         suppress_health_check=[
             HealthCheck.too_slow,
@@ -506,7 +512,8 @@ OUTSIDE = st.one_of(
 @settings(
     max_examples=25,
     deadline=None,
-    derandomize=True,
+    derandomize=DERANDOMIZE,
+    print_blob=True,
     database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
