@@ -25,6 +25,7 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 import time
 from collections.abc import Iterator
@@ -50,8 +51,9 @@ VISION_WEIGHTS = ROOT / "services" / "vision" / "weights" / "default.pt"
 
 pytestmark = pytest.mark.skipif(
     not (IK_MODEL.exists() and VISION_WEIGHTS.exists())
+    or shutil.which("avr-gcc") is None
     or not Path("/usr/include/simavr/sim_avr.h").exists(),
-    reason="needs the shipped IK model and U-Net weights and simavr for the arm",
+    reason="needs the shipped IK model and U-Net weights, gcc-avr and simavr for the arm",
 )
 
 KEYS = Keys("local")
