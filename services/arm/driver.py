@@ -208,7 +208,7 @@ class ArmDriver:
 
     # ---- reader ----
     def _read_loop(self) -> None:
-        buf = b""
+        reader = protocol.LineReader()
         ser = self._ser
         while self._running and ser is not None:
             try:
@@ -219,33 +219,29 @@ class ArmDriver:
                 return
             if not chunk:
                 continue
-            buf += chunk
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                if not line.strip():
-                    continue
+            for line in reader.feed(chunk):  # bounded: a line without an end is cut as noise
                 try:
                     self._handle_line(line)
                 except Exception:  # a bad line or a callback must not end the reader
                     log.exception("error handling %r", line)
-            if len(buf) > 512:
-                buf = b""  # no line end in sight: noise
 
     def _link_lost(self, reason: str) -> None:
         first = self._down_reason is None
         self._down_reason = reason
         self._synced = False
         self._ready = False
+        if first:
+            # let go of the device at once, before a waiter hears of it: a USB port that
+            # re-enumerates while its old file is still open comes back under another name
+            # (/dev/ttyACM1)
+            ser = self._ser
+            if ser is not None:
+                with contextlib.suppress(Exception):
+                    ser.close()
         self._fail_pending(LinkDown(reason))
         if not first:
             return
         log.warning("arm link down: %s", reason)
-        # let go of the device at once: a USB port that re-enumerates while its old file is
-        # still open comes back under another name (/dev/ttyACM1)
-        ser = self._ser
-        if ser is not None:
-            with contextlib.suppress(Exception):
-                ser.close()
         for cb in list(self.on_disconnect):
             try:
                 cb(reason)
