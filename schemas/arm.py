@@ -10,9 +10,20 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, field_validator
+from pydantic import BaseModel, Field, StrictFloat, field_validator
 
-from colonypick.schemas.common import Message
+from colonypick.schemas.common import (
+    MAX_ITEMS,
+    MAX_JOINTS,
+    MAX_PATH_LEN,
+    MAX_TIMEOUT_S,
+    MAX_VOLUME_UL,
+    PART_CONFIG,
+    Joints,
+    Message,
+    Name,
+    Text,
+)
 
 
 def _finite_joints(v: dict[str, float]) -> dict[str, float]:
@@ -25,18 +36,22 @@ def _finite_joints(v: dict[str, float]) -> dict[str, float]:
 class MoveRequest(Message):
     """Move some or all joints to targets."""
 
-    joints: dict[str, StrictFloat] = Field(
-        min_length=1, description="Target joint positions [rad, m] by URDF joint name."
+    joints: dict[Name, StrictFloat] = Field(
+        min_length=1, max_length=MAX_JOINTS,
+        description="Target joint positions [rad, m] by URDF joint name.",
     )
     duration_s: float | None = Field(
         default=None,
         gt=0,
+        le=MAX_TIMEOUT_S,
         description="Move time [s]; None = as fast as the firmware's speed limits allow.",
     )
     wait: bool = Field(
         default=True, description="Reply only when the motion has finished (or faulted)."
     )
-    timeout_s: float = Field(default=30.0, gt=0, description="Give up waiting after this [s].")
+    timeout_s: float = Field(
+        default=30.0, gt=0, le=MAX_TIMEOUT_S, description="Give up waiting after this [s]."
+    )
 
     _v = field_validator("joints")(_finite_joints)
 
@@ -45,9 +60,9 @@ class MoveReply(Message):
     """What was sent, after the joint map, and where the arm ended."""
 
     accepted: bool = Field(description="The firmware acknowledged the command.")
-    commanded: dict[str, float] = Field(description="Targets as sent [rad, m].")
-    servo_deg: dict[str, float] = Field(description="The same targets in servo degrees.")
-    reached: dict[str, float] | None = Field(
+    commanded: Joints = Field(description="Targets as sent [rad, m].")
+    servo_deg: Joints = Field(description="The same targets in servo degrees.")
+    reached: Joints | None = Field(
         default=None, description="Joints as reported after the motion [rad, m] (with wait)."
     )
     elapsed_s: float = Field(description="Time from command to reply [s].")
@@ -57,9 +72,11 @@ class SyringeRequest(Message):
     """Aspirate or dispense a volume."""
 
     action: Literal["aspirate", "dispense"] = Field(description="Draw liquid in or push it out.")
-    volume_ul: float = Field(gt=0, description="Volume [uL].")
+    volume_ul: float = Field(gt=0, le=MAX_VOLUME_UL, description="Volume [uL].")
     wait: bool = Field(default=True, description="Reply when the plunger has stopped.")
-    timeout_s: float = Field(default=30.0, gt=0, description="Give up waiting after this [s].")
+    timeout_s: float = Field(
+        default=30.0, gt=0, le=MAX_TIMEOUT_S, description="Give up waiting after this [s]."
+    )
 
     @field_validator("volume_ul")
     @classmethod
@@ -73,7 +90,7 @@ class SyringeReply(Message):
     """Plunger position and the volume held after the action."""
 
     plunger_m: float = Field(description="Plunger joint position [m].")
-    held_ul: float = Field(description="Volume in the syringe now [uL].")
+    held_ul: float = Field(ge=0, description="Volume in the syringe now [uL].")
     elapsed_s: float = Field(description="Time from command to reply [s].")
 
 
@@ -81,7 +98,9 @@ class HomeRequest(Message):
     """Go to the home pose."""
 
     wait: bool = Field(default=True, description="Reply when the motion has finished.")
-    timeout_s: float = Field(default=30.0, gt=0, description="Give up waiting after this [s].")
+    timeout_s: float = Field(
+        default=30.0, gt=0, le=MAX_TIMEOUT_S, description="Give up waiting after this [s]."
+    )
 
 
 class StopRequest(Message):
@@ -91,7 +110,7 @@ class StopRequest(Message):
 class JointsReply(Message):
     """Joints after home or stop."""
 
-    joints: dict[str, float] = Field(description="Joints as reported [rad, m].")
+    joints: Joints = Field(description="Joints as reported [rad, m].")
 
 
 class ArmState(Message):
@@ -99,18 +118,21 @@ class ArmState(Message):
 
     stamp: float = Field(description="Unix time of the report [s].")
     connected: bool = Field(description="The serial link is up and synchronised.")
-    joints: dict[str, float] = Field(description="Joints as reached [rad, m].")
-    targets: dict[str, float] = Field(description="Current motion targets [rad, m].")
+    joints: Joints = Field(description="Joints as reached [rad, m].")
+    targets: Joints = Field(description="Current motion targets [rad, m].")
     moving: bool = Field(description="Any channel still moving.")
-    fault: str | None = Field(default=None, description="Active fault, e.g. `device_fault: ...`.")
-    pulse_us: list[int] = Field(default_factory=list, description="Pulse width per channel [us].")
-    held_ul: float = Field(default=0.0, description="Volume in the syringe [uL].")
+    fault: Text | None = Field(default=None, description="Active fault, e.g. `device_fault: ...`.")
+    pulse_us: list[int] = Field(
+        default_factory=list, max_length=MAX_JOINTS, description="Pulse width per channel [us]."
+    )
+    held_ul: float = Field(default=0.0, ge=0, description="Volume in the syringe [uL].")
     stopped: bool = Field(
         default=False, description="Held where it was by arm/stop; the next move or home "
         "releases it.",
     )
-    latched_faults: list[str] = Field(
+    latched_faults: list[Name] = Field(
         default_factory=list,
+        max_length=MAX_ITEMS,
         description="Faults the firmware latched since they were last cleared: watchdog_reset, "
         "uart_overrun, brownout (the arm still works; a lab should know its Uno rebooted).",
     )
@@ -119,10 +141,10 @@ class ArmState(Message):
 class ChannelLimit(BaseModel):
     """The limits of one joint as the arm service enforces them."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = PART_CONFIG
 
-    joint: str = Field(description="URDF joint name.")
-    channel: int = Field(description="Servo channel on the Uno.")
+    joint: Name = Field(description="URDF joint name.")
+    channel: int = Field(ge=0, lt=MAX_JOINTS, description="Servo channel on the Uno.")
     lower: float = Field(description="Lower limit [rad or m].")
     upper: float = Field(description="Upper limit [rad or m].")
 
@@ -130,7 +152,9 @@ class ChannelLimit(BaseModel):
 class ArmInfo(Message):
     """Arm details (in `ServiceInfo.extra` of `arm/info`)."""
 
-    port: str = Field(description="Serial URL in use.")
+    port: str = Field(max_length=MAX_PATH_LEN, description="Serial URL in use.")
     connected: bool = Field(description="Link up.")
-    firmware: str | None = Field(default=None, description="Firmware banner/version.")
-    limits: list[ChannelLimit] = Field(description="Per-joint limits enforced by the service.")
+    firmware: Text | None = Field(default=None, description="Firmware banner/version.")
+    limits: list[ChannelLimit] = Field(
+        max_length=MAX_JOINTS, description="Per-joint limits enforced by the service."
+    )

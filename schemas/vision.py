@@ -9,9 +9,19 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
-from colonypick.schemas.common import Message, PixelPoint
+from colonypick.schemas.common import (
+    MAX_AREA_PX,
+    MAX_COLONIES,
+    MAX_IMAGE_SIDE_PX,
+    MAX_PIXEL_COORD,
+    MAX_TEXT_LEN,
+    PART_CONFIG,
+    Message,
+    PixelPoint,
+    Text,
+)
 
 PickStrategy = Literal["inscribed", "centroid"]
 DishMode = Literal["required", "auto", "off"]
@@ -26,9 +36,9 @@ class SegmentRequest(Message):
         "colonies); "
         "`centroid`: the mask centroid (the paper's).",
     )
-    min_area_px: float = Field(default=12.0, ge=0, description="Smallest pickable colony [px^2].")
+    min_area_px: float = Field(default=12.0, ge=0, le=MAX_AREA_PX, description="Smallest pickable colony [px^2].")
     max_area_px: float | None = Field(
-        default=None, ge=0, description="Largest pickable colony [px^2]; None = no limit."
+        default=None, ge=0, le=MAX_AREA_PX, description="Largest pickable colony [px^2]; None = no limit."
     )
     min_circularity: float = Field(
         default=0.55, ge=0, le=1, description="4*pi*area/perimeter^2 below which it is unpickable."
@@ -36,6 +46,7 @@ class SegmentRequest(Message):
     isolation_px: float = Field(
         default=6.0,
         ge=0,
+        le=MAX_IMAGE_SIDE_PX,
         description="A colony whose edge is closer than this to another colony's edge is "
         "unpickable "
         "[px] (the syringe could touch the neighbour).",
@@ -62,21 +73,23 @@ class SegmentRequest(Message):
 class Dish(BaseModel):
     """The dish found in the image (everything outside is ignored)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = PART_CONFIG
 
     center: PixelPoint = Field(description="Dish centre [px].")
-    radius_px: float = Field(description="Radius of the usable agar region [px].")
+    radius_px: float = Field(
+        ge=0, le=MAX_PIXEL_COORD, description="Radius of the usable agar region [px]."
+    )
 
 
 class Colony(BaseModel):
     """One colony instance found in the image."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = PART_CONFIG
 
-    id: int = Field(description="Instance label in the mask (1..N).")
+    id: int = Field(ge=1, le=MAX_COLONIES, description="Instance label in the mask (1..N).")
     centroid: PixelPoint = Field(description="Mask centroid [px].")
     pick: PixelPoint = Field(description="Chosen pick point [px] by the request's strategy.")
-    area_px: float = Field(description="Mask area [px^2].")
+    area_px: float = Field(ge=0, le=MAX_AREA_PX, description="Mask area [px^2].")
     bbox: tuple[int, int, int, int] = Field(description="Bounding box (x, y, width, height) [px].")
     circularity: float = Field(description="4*pi*area/perimeter^2 (1 for a disc).")
     mean_rgb: tuple[float, float, float] = Field(description="Mean colour inside the mask (0-255).")
@@ -89,7 +102,7 @@ class Colony(BaseModel):
     )
     pickable: bool = Field(description="Passes every filter of the request.")
     reject_reason: str | None = Field(
-        default=None, description="Why it is not pickable (area_small, area_large, circularity, "
+        default=None, max_length=MAX_TEXT_LEN, description="Why it is not pickable (area_small, area_large, circularity, "
         "isolation, edge, low_score)."
     )
 
@@ -97,7 +110,7 @@ class Colony(BaseModel):
 class SegmentTiming(BaseModel):
     """Where the time of one segmentation went [ms]."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = PART_CONFIG
 
     decode_ms: float = Field(description="Image decode [ms].")
     model_ms: float = Field(description="Pre-processing and network [ms].")
@@ -108,12 +121,16 @@ class SegmentTiming(BaseModel):
 class SegmentReply(Message):
     """Colonies found in one image."""
 
-    width: int = Field(description="Width of the input image [px].")
-    height: int = Field(description="Height of the input image [px].")
+    width: int = Field(gt=0, le=MAX_IMAGE_SIDE_PX, description="Width of the input image [px].")
+    height: int = Field(gt=0, le=MAX_IMAGE_SIDE_PX, description="Height of the input image [px].")
     dish: Dish | None = Field(default=None, description="The dish region, if one was found.")
-    colonies: list[Colony] = Field(description="Every colony found (pickable or not).")
-    n_pickable: int = Field(description="How many colonies pass the filters.")
-    model: str = Field(description="Name of the model that produced the mask.")
+    colonies: list[Colony] = Field(
+        max_length=MAX_COLONIES, description="Every colony found (pickable or not)."
+    )
+    n_pickable: int = Field(
+        ge=0, le=MAX_COLONIES, description="How many colonies pass the filters."
+    )
+    model: Text = Field(description="Name of the model that produced the mask.")
     timing: SegmentTiming = Field(description="Latency breakdown.")
     mask_encoding: Literal["image/png"] | None = Field(
         default=None,
