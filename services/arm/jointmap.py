@@ -25,6 +25,8 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from colonypick.services.common.geometry import JointLimitError, check_joint_limits
+
 DEFAULT_CALIBRATION = Path(__file__).resolve().parent / "calibration" / "reference_arm.yaml"
 """The joint map of the reference arm shipped with the package."""
 
@@ -175,24 +177,14 @@ class JointMap(BaseModel):
         Codes: ``invalid_request`` (unknown joint, NaN), ``out_of_limits`` (outside the URDF
         limits or the servo range). Nothing is partially accepted.
         """
+        limits = {name: self.joints[name].effective_limits() for name in self.names}
+        try:
+            check_joint_limits(joints, limits, self.tolerance)
+        except JointLimitError as exc:
+            raise JointMapError(exc.code, exc.message, exc.details) from None
         out: dict[str, float] = {}
         for name, q in joints.items():
-            cal = self.joints.get(name)
-            if cal is None:
-                raise JointMapError(
-                    "invalid_request",
-                    f"unknown joint {name!r}; this arm has {', '.join(self.names)}",
-                    {"joint": name, "known": self.names},
-                )
-            if not math.isfinite(q):
-                raise JointMapError("invalid_request", f"joint {name!r} is {q}", {"joint": name})
-            lo, hi = cal.effective_limits()
-            if q < lo - self.tolerance or q > hi + self.tolerance:
-                raise JointMapError(
-                    "out_of_limits",
-                    f"joint {name!r} = {q:.6g} outside its limits [{lo:.4f}, {hi:.4f}]",
-                    {"joint": name, "value": q, "lower": lo, "upper": hi},
-                )
+            cal = self.joints[name]
             out[name] = min(max(cal.to_servo(q), cal.servo_min_deg), cal.servo_max_deg)
         return out
 

@@ -22,7 +22,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -37,6 +37,61 @@ FloatArray = NDArray[np.float64]
 
 class GeometryError(ValueError):
     """A geometric query without a valid answer (ray parallel to the plane, point behind camera)."""
+
+
+JOINT_LIMIT_TOLERANCE = 1e-4
+"""Default slack on joint limits for rounding [rad or m] (the arm's joint map uses the same)."""
+
+
+class JointLimitError(ValueError):
+    """A joint value outside what the arm allows; ``code`` is the typed error code.
+
+    ``invalid_request`` for an unknown joint or a value that is not a finite number,
+    ``out_of_limits`` for a value outside the joint's limits; ``details`` names the joint, the
+    value and the limits.
+    """
+
+    def __init__(self, code: str, message: str, details: dict[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+        self.details = details or {}
+
+
+def check_joint_limits(
+    joints: Mapping[str, float],
+    limits: Mapping[str, tuple[float, float]],
+    tolerance: float = JOINT_LIMIT_TOLERANCE,
+) -> None:
+    """Refuse `joints` unless every one is known, finite and within its (lower, upper) limits.
+
+    One check for every service that takes joint values (`arm/move` against the joint map's
+    limits, `ik/fk` against the URDF's): nothing is partially accepted, the first offending joint
+    raises `JointLimitError` (see there for the codes and details).
+
+    Args:
+        joints: joint values [rad or m] by URDF joint name.
+        limits: (lower, upper) [rad or m] of every known joint, in the order to list them.
+        tolerance: slack on both limits for rounding [rad or m].
+    """
+    for name, q in joints.items():
+        lim = limits.get(name)
+        if lim is None:
+            known = list(limits)
+            raise JointLimitError(
+                "invalid_request",
+                f"unknown joint {name!r}; this arm has {', '.join(known)}",
+                {"joint": name, "known": known},
+            )
+        if not math.isfinite(q):
+            raise JointLimitError("invalid_request", f"joint {name!r} is {q}", {"joint": name})
+        lo, hi = lim
+        if q < lo - tolerance or q > hi + tolerance:
+            raise JointLimitError(
+                "out_of_limits",
+                f"joint {name!r} = {q:.6g} outside its limits [{lo:.4f}, {hi:.4f}]",
+                {"joint": name, "value": q, "lower": lo, "upper": hi},
+            )
 
 
 def _as_points(points: ArrayLike, dim: int) -> FloatArray:

@@ -6,7 +6,9 @@ from pathlib import Path
 
 from pydantic import Field
 
+from colonypick.schemas.common import MAX_POINTS
 from colonypick.services.common.config import ServiceConfig
+from colonypick.services.common.geometry import JOINT_LIMIT_TOLERANCE
 
 #: The trained model for the reference arm that ships with the package.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "reference_arm"
@@ -36,7 +38,15 @@ class IKConfig(ServiceConfig):
         default=(0.0, 0.0, 1.0),
         description="The tool (syringe) axis in the tip link's frame, for the approach constraint.",
     )
-    max_targets: int = Field(default=100_000, gt=0, description="Most targets in one request.")
+    max_targets: int = Field(
+        default=MAX_POINTS, gt=0, le=MAX_POINTS,
+        description="Most targets in one request (at most the schema's MAX_POINTS).",
+    )
+    limit_tolerance: float = Field(
+        default=JOINT_LIMIT_TOLERANCE, ge=0, le=0.1,
+        description="Slack on the URDF joint limits `ik/fk` and `near` are checked against "
+        "[rad or m] (the arm's joint map uses the same default).",
+    )
     workers: int = Field(default=1, ge=1, description="Handler threads per endpoint.")
 
     def resolved_extra_models(self) -> list[str]:

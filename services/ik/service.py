@@ -30,6 +30,11 @@ from colonypick.schemas.ik import (
 from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
 from colonypick.services.common.config import load_config
+from colonypick.services.common.geometry import (
+    JOINT_LIMIT_TOLERANCE,
+    JointLimitError,
+    check_joint_limits,
+)
 from colonypick.services.common.service import Service, run_service
 from colonypick.services.ik.config import IKConfig
 from colonypick.services.ik.kinematics import Kinematics, KinematicsError
@@ -80,6 +85,8 @@ class IKHandlers:
         camera_link: link reported by ``ik/fk`` besides the tip when no links are asked for.
         approach_axis: the tool axis in the tip frame (approach constraint).
         max_targets: most targets per request.
+        limit_tolerance: slack on the URDF limits that `ik/fk` joints and `near` must keep
+            [rad or m].
     """
 
     def __init__(
@@ -88,6 +95,7 @@ class IKHandlers:
         camera_link: str = "camera_optical",
         approach_axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
         max_targets: int = 100_000,
+        limit_tolerance: float = JOINT_LIMIT_TOLERANCE,
     ):
         if not solvers:
             raise ValueError("at least one solver")
@@ -100,13 +108,29 @@ class IKHandlers:
         self.camera_link = camera_link
         self.approach_axis = approach_axis
         self.max_targets = max_targets
+        self.limit_tolerance = limit_tolerance
+        self.limits = {j.name: (j.lower, j.upper) for j in self.kin.joints}
 
     @classmethod
     def from_config(cls, cfg: IKConfig) -> IKHandlers:
         """Load the configured model folders."""
         solvers = [IKSolver.load(cfg.model, cfg.urdf)]
         solvers += [IKSolver.load(m, cfg.urdf) for m in cfg.resolved_extra_models()]
-        return cls(solvers, cfg.camera_link, cfg.approach_axis, cfg.max_targets)
+        return cls(solvers, cfg.camera_link, cfg.approach_axis, cfg.max_targets,
+                   cfg.limit_tolerance)
+
+    def check_limits(self, joints: dict[str, float]) -> None:
+        """Refuse joints outside their URDF limits as `arm/move` does (`check_joint_limits`).
+
+        Raises:
+            ServiceError: ``invalid_request`` (an unknown joint, not a finite number),
+                ``out_of_limits`` (outside the URDF limits; details name the joint, the value
+                and the limits).
+        """
+        try:
+            check_joint_limits(joints, self.limits, self.limit_tolerance)
+        except JointLimitError as exc:
+            raise ServiceError(exc.code, exc.message, exc.details) from None
 
     # --------------------------------------------------------------------------------- solve
 
@@ -126,6 +150,7 @@ class IKHandlers:
                 "invalid_request", f"near lacks the chain joints {missing}",
                 {"chain_joints": kin.chain_names},
             )
+        self.check_limits(near)
         q = np.array([near[n] for n in kin.chain_names], dtype=float)
         if not np.all(np.isfinite(q)):
             raise ServiceError("invalid_request", "near joints must be finite numbers")
@@ -221,6 +246,7 @@ class IKHandlers:
             raise ServiceError(
                 "invalid_request", f"unknown joints {unknown}", {"joints": kin.joint_names}
             )
+        self.check_limits(req.joints)
         q = np.array([req.joints.get(n, 0.0) for n in kin.joint_names], dtype=float)
         if not np.all(np.isfinite(q)):
             raise ServiceError("invalid_request", "joints must be finite numbers")
