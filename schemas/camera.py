@@ -48,7 +48,8 @@ class CameraIntrinsics(BaseModel):
         description="OpenCV distortion coefficients (k1, k2, p1, p2, k3).",
     )
     rms_px: float | None = Field(
-        default=None, ge=0, description="Reprojection RMS of the calibration that produced these [px]."
+        default=None, ge=0,
+        description="Reprojection RMS of the calibration that produced these [px]."
     )
 
     @field_validator("dist")

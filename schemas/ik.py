@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 import math
+from typing import Literal
 
 from pydantic import BaseModel, Field, field_validator
 
@@ -43,7 +42,8 @@ class SolveRequest(Message):
     )
     tip: Name | None = Field(default=None, description="Tip link; None = the model's tip link.")
     tolerance_m: float = Field(
-        default=1e-4, gt=0, le=MAX_DISTANCE_M, description="A solution is accepted only within this distance [m]."
+        default=1e-4, gt=0, le=MAX_DISTANCE_M,
+        description="A solution is accepted only within this distance [m]."
     )
     approach: Approach | None = Field(default=None, description="Optional orientation constraint.")
     near: Joints | None = Field(
@@ -113,14 +113,18 @@ class FKRequest(Message):
         "`out_of_limits`); missing joints = 0."
     )
     links: list[Name] | None = Field(
-        default=None, max_length=MAX_LINKS, description="Links to report; None = the tip and the camera link."
+        default=None, max_length=MAX_LINKS,
+        description="Links to report; None = the tip and the camera link."
     )
 
 
 class FKReply(Message):
     """Poses in the `base` frame."""
 
-    poses: dict[Name, Pose] = Field(max_length=MAX_LINKS, description="base_T_link for each requested link.")
+    poses: dict[Name, Pose] = Field(
+        max_length=MAX_LINKS,
+        description="base_T_link for each requested link.",
+    )
 
 
 class JointInfo(BaseModel):
@@ -149,4 +153,7 @@ class IKInfo(Message):
     links: list[Name] = Field(
         max_length=MAX_LINKS, description="Links whose pose `ik/fk` can report."
     )
-    metrics: dict[Name, float] = Field(default_factory=dict, max_length=MAX_ITEMS, description="Model evaluation figures.")
+    metrics: dict[Name, float] = Field(
+        default_factory=dict, max_length=MAX_ITEMS,
+        description="Model evaluation figures.",
+    )

@@ -49,7 +49,8 @@ class RunRequest(Message):
         "`plate-1`); None = the config's default.",
     )
     max_colonies: int | None = Field(
-        default=None, ge=1, le=MAX_COLONIES, description="Pick at most this many; None = every pickable colony."
+        default=None, ge=1, le=MAX_COLONIES,
+        description="Pick at most this many; None = every pickable colony."
     )
 
 
@@ -84,9 +85,13 @@ class StatusReply(Message):
     run_id: Name | None = Field(default=None, description="Current or last run.")
     current_colony: int | None = Field(default=None, description="Colony being picked (its id).")
     counts: Counts = Field(default_factory=Counts, description="Progress counts.")
-    reason: Text | None = Field(default=None, description="Why PAUSED or FAULT, or the end message.")
+    reason: Text | None = Field(
+        default=None,
+        description="Why PAUSED or FAULT, or the end message.",
+    )
     missing_services: list[Name] = Field(
-        default_factory=list, max_length=MAX_ITEMS, description="Needed services without a liveliness token."
+        default_factory=list, max_length=MAX_ITEMS,
+        description="Needed services without a liveliness token."
     )
 
 
@@ -143,7 +148,10 @@ class DestinationInfo(Message):
 class DestinationsReply(Message):
     """The destinations asked for (after the retire, for `retire`)."""
 
-    destinations: list[DestinationInfo] = Field(max_length=MAX_ITEMS, description="One per destination asked for.")
+    destinations: list[DestinationInfo] = Field(
+        max_length=MAX_ITEMS,
+        description="One per destination asked for.",
+    )
     retired_wells: int | None = Field(
         default=None, ge=0, description="`retire`: how many used wells the retired plate had."
     )

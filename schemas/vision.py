@@ -36,9 +36,13 @@ class SegmentRequest(Message):
         "colonies); "
         "`centroid`: the mask centroid (the paper's).",
     )
-    min_area_px: float = Field(default=12.0, ge=0, le=MAX_AREA_PX, description="Smallest pickable colony [px^2].")
+    min_area_px: float = Field(
+        default=12.0, ge=0, le=MAX_AREA_PX,
+        description="Smallest pickable colony [px^2].",
+    )
     max_area_px: float | None = Field(
-        default=None, ge=0, le=MAX_AREA_PX, description="Largest pickable colony [px^2]; None = no limit."
+        default=None, ge=0, le=MAX_AREA_PX,
+        description="Largest pickable colony [px^2]; None = no limit."
     )
     min_circularity: float = Field(
         default=0.55, ge=0, le=1, description="4*pi*area/perimeter^2 below which it is unpickable."
@@ -102,7 +106,8 @@ class Colony(BaseModel):
     )
     pickable: bool = Field(description="Passes every filter of the request.")
     reject_reason: str | None = Field(
-        default=None, max_length=MAX_TEXT_LEN, description="Why it is not pickable (area_small, area_large, circularity, "
+        default=None, max_length=MAX_TEXT_LEN,
+        description="Why it is not pickable (area_small, area_large, circularity, "
         "isolation, edge, low_score)."
     )
 

@@ -9,6 +9,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from colonypick.schemas.common import MAX_IMAGE_SIDE_PX
 from colonypick.services.common.config import ServiceConfig
 
 Backend = Literal["device", "replay", "sim"]
@@ -25,8 +26,13 @@ class CameraConfig(ServiceConfig):
     device: int | str = Field(
         default=0, description="VideoCapture index or path/URL (e.g. /dev/video0)."
     )
-    width: int = Field(default=640, gt=0, description="Frame width asked of the device [px].")
-    height: int = Field(default=480, gt=0, description="Frame height asked of the device [px].")
+    width: int = Field(
+        default=640, gt=0, le=MAX_IMAGE_SIDE_PX, description="Frame width asked of the device [px]."
+    )
+    height: int = Field(
+        default=480, gt=0, le=MAX_IMAGE_SIDE_PX,
+        description="Frame height asked of the device [px].",
+    )
     warmup_frames: int = Field(
         default=2,
         ge=0,

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from colonypick.schemas.common import MAX_IMAGE_SIDE_PX
 from colonypick.services.common.config import ServiceConfig
+from colonypick.services.common.images import DEFAULT_MAX_BYTES, DEFAULT_MAX_PIXELS
 from colonypick.services.vision.defaults import INPUT_HEADROOM, Backend
 
 
@@ -35,4 +37,16 @@ class VisionConfig(ServiceConfig):
         description="Serve colonypick/*/vision/segment (one worker for every station).",
     )
     min_side_px: int = Field(default=32, ge=8, description="Smallest accepted image side [px].")
-    max_side_px: int = Field(default=4096, ge=64, description="Largest accepted image side [px].")
+    max_side_px: int = Field(
+        default=4096, ge=64, le=MAX_IMAGE_SIDE_PX, description="Largest accepted image side [px]."
+    )
+    max_pixels: int = Field(
+        default=DEFAULT_MAX_PIXELS, ge=64 * 64, le=MAX_IMAGE_SIDE_PX**2,
+        description="Most pixels (width x height) an image may have, read from its header before "
+        "it is decoded; a larger one is `invalid_request` (reason bad_size) in milliseconds. "
+        "The default, 4096 x 4096, holds the largest frame any supported camera gives.",
+    )
+    max_image_bytes: int = Field(
+        default=DEFAULT_MAX_BYTES, ge=1024, le=1024**3,
+        description="Most bytes of an encoded image payload [bytes].",
+    )

@@ -153,7 +153,7 @@ def evaluate(segmenter: Segmenter, images: Path, cfg: PostConfig, *, masks: Path
     for f in it:
         blob = f.read_bytes()
         t0 = time.perf_counter()
-        img = decode_image(blob)
+        img = decode_image(blob, max_pixels=None, max_bytes=None)  # a local file
         try:
             seg = segmenter.segment(img, cfg, dish_mode)
         except NoDishError:

@@ -17,33 +17,45 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from colonypick.services.common.images import (
+    DEFAULT_MAX_BYTES,
+    DEFAULT_MAX_PIXELS,
+    ImageError,
+    decode_checked,
+)
 from colonypick.services.vision.model import PAD_MULTIPLE
 
 
-def decode_image(blob: bytes) -> np.ndarray:
+def decode_image(
+    blob: bytes,
+    max_pixels: int | None = DEFAULT_MAX_PIXELS,
+    max_bytes: int | None = DEFAULT_MAX_BYTES,
+) -> np.ndarray:
     """Decode encoded image bytes (PNG, JPEG, ...) to RGB uint8 (H, W, 3).
 
-    Raises ValueError with a reason a person can act on: empty, undecodable, not 8-bit, not
-    colour (1 or 2 channels). A 4-channel image loses its alpha.
+    The bytes are measured from their header first (`services/common/images.py`): a payload over
+    `max_bytes`, a format whose size cannot be read up front, or a header stating more than
+    `max_pixels` pixels is refused before anything is decoded (None: no limit).
+
+    Raises ValueError (an `ImageError`, with a ``reason`` and ``details``) with a reason a person
+    can act on: empty, too large, undecodable, not 8-bit, not colour (1 or 2 channels). A
+    4-channel image loses its alpha.
     """
-    if not blob:
-        raise ValueError("empty image payload")
-    arr = np.frombuffer(blob, np.uint8)
-    img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise ValueError("image payload could not be decoded (expected PNG or JPEG bytes)")
+    img = decode_checked(blob, max_pixels, max_bytes)
     if img.dtype != np.uint8:
-        raise ValueError(f"expected an 8-bit image, got {img.dtype}")
+        raise ImageError(f"expected an 8-bit image, got {img.dtype}", "bad_depth",
+                         {"dtype": str(img.dtype)})
     if img.ndim == 2 or img.shape[2] not in (3, 4):
         ch = 1 if img.ndim == 2 else img.shape[2]
-        raise ValueError(f"expected a colour image with 3 channels, got {ch}")
+        raise ImageError(f"expected a colour image with 3 channels, got {ch}", "bad_channels",
+                         {"channels": ch})
     code = cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB
     return np.ascontiguousarray(cv2.cvtColor(img, code))
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    """Read an image file to RGB uint8 (H, W, 3) via :func:`decode_image`."""
-    return decode_image(Path(path).read_bytes())
+    """Read a local image file to RGB uint8 (H, W, 3) via :func:`decode_image`, any size."""
+    return decode_image(Path(path).read_bytes(), max_pixels=None, max_bytes=None)
 
 
 def check_headroom(headroom: float) -> float:

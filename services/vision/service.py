@@ -115,9 +115,10 @@ class VisionHandlers:
 
         t0 = time.perf_counter()
         try:
-            img = decode_image(blob)
-        except ValueError as exc:
-            raise ServiceError("invalid_request", str(exc), {"reason": "bad_image"}) from None
+            img = decode_image(blob, self.cfg.max_pixels, self.cfg.max_image_bytes)
+        except ValueError as exc:  # an ImageError: measured from its header, refused undecoded
+            details = {"reason": "bad_image", **getattr(exc, "details", {})}
+            raise ServiceError("invalid_request", str(exc), details) from None
         decode_ms = 1000 * (time.perf_counter() - t0)
         h, w = img.shape[:2]
         lo, hi = self.cfg.min_side_px, self.cfg.max_side_px
