@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 SCHEMA_VERSION = "1.0"
 """Version of the wire contract. A breaking change to any model bumps the major number."""
@@ -49,8 +49,18 @@ MAX_VERSION_LEN = 32
 
 Name = Annotated[str, Field(max_length=MAX_NAME_LEN)]
 """A name or id (see `MAX_NAME_LEN`)."""
-Text = Annotated[str, Field(max_length=MAX_TEXT_LEN)]
-"""Free text (see `MAX_TEXT_LEN`)."""
+
+
+def _clip_text(v: Any) -> Any:
+    if isinstance(v, str) and len(v) > MAX_TEXT_LEN:
+        return v[: MAX_TEXT_LEN - 3] + "..."
+    return v
+
+
+Text = Annotated[str, BeforeValidator(_clip_text), Field(max_length=MAX_TEXT_LEN)]
+"""Free text for a person in a reply or sample (see `MAX_TEXT_LEN`): a longer one, such as an
+error message quoting a long input, is cut to the limit rather than turning the reply into a
+failure. No request field is free text: a request's strings are names, refused past their limit."""
 Metres = Annotated[float, Field(ge=-MAX_DISTANCE_M, le=MAX_DISTANCE_M)]
 """A coordinate [m] within `MAX_DISTANCE_M`."""
 Pixels = Annotated[float, Field(ge=-MAX_PIXEL_COORD, le=MAX_PIXEL_COORD)]
