@@ -21,8 +21,9 @@ MAX_TEXT_LEN = 4096
 """Free text for a person: error messages, reasons, faults, event names."""
 MAX_PATH_LEN = 1024
 """File paths, serial URLs, host names."""
-MAX_POINTS = 100_000
-"""Lists of points: the targets of one ik/solve and their results (ik's `max_targets`)."""
+MAX_POINTS = 4096
+"""Lists of points: the targets of one ik/solve and their results (ik's `max_targets`). A run asks
+four at a time; 4096 is parsed and refused in well under 100 ms, 100,000 took a second."""
 MAX_JOINTS = 32
 """Joints of one arm: every dict keyed by joint name, per-channel lists."""
 MAX_LINKS = 256

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from colonypick.schemas.common import ErrorReply, Point3, Pose
+from colonypick.schemas.common import MAX_POINTS, ErrorReply, Point3, Pose
 from colonypick.schemas.ik import (
     FKReply,
     FKRequest,
@@ -94,7 +94,7 @@ class IKHandlers:
         solvers: list[IKSolver],
         camera_link: str = "camera_optical",
         approach_axis: tuple[float, float, float] = (0.0, 0.0, 1.0),
-        max_targets: int = 100_000,
+        max_targets: int = MAX_POINTS,
         limit_tolerance: float = JOINT_LIMIT_TOLERANCE,
     ):
         if not solvers:
