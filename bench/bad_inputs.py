@@ -46,7 +46,7 @@ import zenoh  # noqa: E402
 from colonypick.schemas.common import MAX_POINTS, ErrorReply  # noqa: E402
 from colonypick.schemas.endpoints import SERVICES, TABLE  # noqa: E402
 from colonypick.schemas.keys import Keys  # noqa: E402
-from colonypick.services.common.bus import BusConfig, open_session  # noqa: E402
+from colonypick.services.common.bus import BusConfig, BusError, open_session  # noqa: E402
 
 MB = 1024 * 1024
 
@@ -350,6 +350,18 @@ def stop_stack(proc: subprocess.Popen[bytes]) -> None:
             proc.wait()
 
 
+def _session(endpoint: str, station: str, wait_s: float = 60.0) -> zenoh.Session:
+    """A session to `endpoint`, tried again while a stack just started has no router yet."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return open_session(BusConfig(connect=[endpoint], station=station))
+        except BusError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(1.0)
+
+
 def main() -> int:
     """Run every probe, print the table and the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -368,7 +380,7 @@ def main() -> int:
         print(f"started colonypick up --sim on {endpoint} in {tmp.name}", file=sys.stderr)
     keys = Keys(args.station)
     try:
-        with open_session(BusConfig(connect=[endpoint], station=args.station)) as session:
+        with _session(endpoint, args.station) as session:
             deadline = time.monotonic() + 180
             while _tokens(session, keys) != set(SERVICES):
                 if time.monotonic() > deadline:

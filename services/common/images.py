@@ -12,8 +12,8 @@ through :func:`decode_checked`, which refuses, in this order and before anything
 Only then OpenCV decodes it, and a result whose size differs from the header's is refused too.
 Every refusal is an :class:`ImageError` (a `ValueError`) with a ``reason`` and ``details`` for the
 typed error the service answers (`invalid_request`). Pillow's `Image.open` reads the header only;
-pixels are read on `load()`, which is never called here. Pillow and OpenCV are imported when first
-used, so that importing this module stays cheap.
+pixels are read on `load()`, which is never called here. Pillow is imported with this module (so a
+service pays for it at start, not on its first image); OpenCV when first used.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 DEFAULT_MAX_PIXELS = 4096 * 4096
 """Default pixel limit: a 4096 x 4096 frame, the largest side the vision service accepts
@@ -81,8 +82,6 @@ def read_header(blob: bytes, max_bytes: int | None = DEFAULT_MAX_BYTES) -> Image
             f"image payload is {len(blob)} bytes; at most {max_bytes} are accepted",
             "too_large", {"bytes": len(blob), "max_bytes": max_bytes},
         )
-    from PIL import Image
-
     try:
         with Image.open(io.BytesIO(blob), formats=list(FORMATS)) as im:
             width, height = im.size
