@@ -15,6 +15,7 @@ from pydantic import BaseModel, Field, StrictFloat, field_validator
 from colonypick.schemas.common import (
     MAX_ITEMS,
     MAX_JOINTS,
+    MAX_MOVE_S,
     MAX_PATH_LEN,
     MAX_TIMEOUT_S,
     MAX_VOLUME_UL,
@@ -43,7 +44,7 @@ class MoveRequest(Message):
     duration_s: float | None = Field(
         default=None,
         gt=0,
-        le=MAX_TIMEOUT_S,
+        le=MAX_MOVE_S,
         description="Move time [s]; None = as fast as the firmware's speed limits allow.",
     )
     wait: bool = Field(

@@ -43,9 +43,11 @@ MAX_AREA_PX = float(MAX_IMAGE_SIDE_PX * MAX_IMAGE_SIDE_PX)
 """Largest area in pixels [px^2]: a whole image of the largest side."""
 MAX_TIMEOUT_S = 3600.0
 """Longest timeout or duration any request may ask for [s]."""
+MAX_MOVE_S = 600.0
+"""Longest duration of one motion [s]: what the firmware accepts."""
 MAX_VOLUME_UL = 10_000.0
 """Largest syringe volume [uL]: ten times the reference arm's 1 mL syringe."""
-MAX_VERSION_LEN = 32
+MAX_VERSION_LEN = 64
 """Version strings (`schema_version`, the package version)."""
 
 Name = Annotated[str, Field(max_length=MAX_NAME_LEN)]

@@ -70,9 +70,12 @@ def test_busy_while_another_motion_waits(slow: ArmHandlers):
     [
         (MoveRequest(joints={"elbow_pitch": 1.6}), "out_of_limits"),
         (MoveRequest(joints={"base_yaw": 0.2, "gripper": 0.0}), "invalid_request"),
-        # the firmware takes 0..600 s: refused here, not by a nack from the port
-        (MoveRequest(joints={"base_yaw": 0.2}, duration_s=1e9, wait=False), "invalid_request"),
-        (MoveRequest(joints={"base_yaw": 0.2}, duration_s=float("inf")), "invalid_request"),
+        # the firmware takes 0..600 s: refused here, not by a nack from the port (the schema
+        # refuses these too; built unvalidated, they test the handler's own check)
+        (MoveRequest.model_construct(joints={"base_yaw": 0.2}, duration_s=1e9, wait=False),
+         "invalid_request"),
+        (MoveRequest.model_construct(joints={"base_yaw": 0.2}, duration_s=float("inf")),
+         "invalid_request"),
         # it could only ever time out, with the arm still moving
         (MoveRequest(joints={"base_yaw": 0.2}, duration_s=5.0, timeout_s=1.0), "invalid_request"),
     ],
