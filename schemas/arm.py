@@ -90,7 +90,11 @@ class SyringeRequest(Message):
 class SyringeReply(Message):
     """Plunger position and the volume held after the action."""
 
-    plunger_m: float = Field(description="Plunger joint position [m].")
+    plunger_m: float = Field(
+        allow_inf_nan=True,
+        description="Plunger joint position [m]; NaN when not known (a stroke whose reply was "
+        "lost, recovered from `arm/state` by the orchestrator).",
+    )
     held_ul: float = Field(ge=0, description="Volume in the syringe now [uL].")
     elapsed_s: float = Field(description="Time from command to reply [s].")
 
