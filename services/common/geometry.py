@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -43,6 +43,10 @@ JOINT_LIMIT_TOLERANCE = 1e-4
 """Default slack on joint limits for rounding [rad or m] (the arm's joint map uses the same)."""
 
 
+LimitCode = Literal["invalid_request", "out_of_limits"]
+"""The typed error codes (`schemas.common.ErrorCode`) a joint-limit check answers."""
+
+
 class JointLimitError(ValueError):
     """A joint value outside what the arm allows; ``code`` is the typed error code.
 
@@ -51,9 +55,10 @@ class JointLimitError(ValueError):
     value and the limits.
     """
 
-    def __init__(self, code: str, message: str, details: dict[str, Any] | None = None) -> None:
+    def __init__(self, code: LimitCode, message: str, details: dict[str, Any] | None = None
+                 ) -> None:
         super().__init__(message)
-        self.code = code
+        self.code: LimitCode = code
         self.message = message
         self.details = details or {}
 
