@@ -414,6 +414,10 @@ def main() -> int:
     p99 = refused[min(len(refused) - 1, math.ceil(0.99 * len(refused)) - 1)] if refused else 0.0
     alive = all(after[s] is not None and after[s] == before[s] for s in SERVICES) and (
         tokens == set(SERVICES))
+    # a payload over the byte limit has to arrive before it can be counted: its time is the
+    # transfer; the others are what the services spend
+    small = sorted(o.latency_ms for o in outcomes if o.kind in ("typed", "internal")
+                   and len(o.probe.header) + len(o.probe.blob or b"") <= 16 * MB)
     bomb = next(o for o in outcomes if o.probe.what.startswith("PNG bomb"))
     figures = {
         "requests": n,
@@ -423,6 +427,7 @@ def main() -> int:
         "untyped_or_silent": count["untyped"] + count["silent"],
         "refusal_ms_max": round(refused[-1], 1) if refused else None,
         "refusal_ms_p99": round(p99, 1),
+        "refusal_ms_max_up_to_16MiB": round(small[-1], 1) if small else None,
         "png_bomb_ms": round(bomb.latency_ms, 1),
         "endpoints": len({o.probe.endpoint for o in outcomes}),
         "services_alive_same_pid": alive,
@@ -432,7 +437,8 @@ def main() -> int:
     print(f"\n{n} malformed requests to {figures['endpoints']} queryables: "
           f"{figures['typed_pct']}% typed errors, {count['internal']} internal, "
           f"{count['accepted']} accepted, {figures['untyped_or_silent']} untyped or silent; "
-          f"refusals max {figures['refusal_ms_max']} ms, p99 {figures['refusal_ms_p99']} ms "
+          f"refusals max {figures['refusal_ms_max']} ms (of requests up to 16 MiB: "
+          f"{figures['refusal_ms_max_up_to_16MiB']} ms), p99 {figures['refusal_ms_p99']} ms "
           f"(PNG bomb {figures['png_bomb_ms']} ms); every service alive with the same pid: "
           f"{alive}")
     if args.json:

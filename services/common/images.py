@@ -33,6 +33,8 @@ DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 FORMATS: tuple[str, ...] = ("PNG", "JPEG", "BMP", "TIFF", "WEBP", "PPM")
 """Pillow format names whose size is read from the header and that OpenCV decodes."""
 
+Image.init()  # register every format reader now, not on the first image (tens of ms)
+
 
 class ImageError(ValueError):
     """An image refused before (or at) decoding.
