@@ -472,14 +472,14 @@ class Station:
         if decode:
             try:
                 import cv2
-                import numpy as np
+
+                from colonypick.services.common.images import decode_checked
             except ImportError as exc:
                 raise ImportError(
-                    "capture(decode=True) needs OpenCV: pip install 'colonypick[camera]'"
+                    "capture(decode=True) needs OpenCV and Pillow: pip install 'colonypick[camera]'"
                 ) from exc
-            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise ValueError(f"the frame ({header.encoding}) does not decode")
+            # measured from its header before decoding (ImageError, a ValueError, otherwise)
+            bgr = decode_checked(data, flags=cv2.IMREAD_COLOR)
             frame.image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         return frame
 

@@ -181,11 +181,23 @@ def _to_bytes(z: zenoh.ZBytes | None) -> bytes | None:
     return None if z is None else bytes(z.to_bytes())
 
 
+MAX_LOC_LEN = 200
+"""Most characters of a field path echoed in an `invalid_request` (a key can be 1 MB long)."""
+MAX_ERRORS = 20
+"""Most validation errors listed in an `invalid_request`'s details."""
+
+
+def _cut(text: str, n: int = MAX_LOC_LEN) -> str:
+    return text if len(text) <= n else text[: n - 1] + "…"
+
+
 def _format_validation(exc: ValidationError) -> tuple[str, dict[str, Any]]:
+    all_errors = exc.errors(include_url=False, include_context=False, include_input=False)
     errors = [
-        {"loc": ".".join(str(p) for p in e["loc"]), "msg": e["msg"], "type": e["type"]}
-        for e in exc.errors(include_url=False, include_context=False, include_input=False)
-    ]
+        {"loc": _cut(".".join(str(p) for p in e["loc"])), "msg": _cut(e["msg"]),
+         "type": e["type"]}
+        for e in all_errors[:MAX_ERRORS]
+    ]  # fmt: skip
     first = errors[0] if errors else {"loc": "", "msg": str(exc)}
     loc = f"{first['loc']}: " if first["loc"] else ""
     return f"invalid request: {loc}{first['msg']}", {"errors": errors}

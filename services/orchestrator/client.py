@@ -524,10 +524,15 @@ class StationClient:
         """
         import cv2
 
+        from colonypick.services.common.images import ImageError, decode_checked
+
         self._emit("camera.capture.started")
         header, image = self.request(self.ep_capture, CaptureRequest(encoding="image/png"))
         data = image or b""
-        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+        try:  # measured from its header first: a camera's frame is no more trusted than a request
+            decoded: np.ndarray | None = decode_checked(data, flags=cv2.IMREAD_COLOR)
+        except ImageError:
+            decoded = None
         if decoded is None or decoded.shape[:2] != (header.height, header.width):
             self._emit(
                 "camera.capture.failed",

@@ -76,6 +76,26 @@ def test_it_should_refuse_a_wrong_schema_naming_the_field(session):
         served.undeclare()
 
 
+class Named(Message):
+    values: dict[str, float] = Field(description="by name")
+
+
+def test_a_refusal_does_not_echo_a_huge_field_name_back(session):
+    """A 1 MB key, or thousands of bad fields, give a short invalid_request, not a 1 MB one."""
+    served = serve(session, "t/named", Named, lambda req: Sum(total=0))
+    try:
+        many = ",".join(f'"k{i}": "x"' for i in range(5000))
+        for body in ('{"values": {"' + "k" * 1_000_000 + '": "x"}}', '{"values": {' + many + "}}"):
+            replies = list(session.get("t/named", payload=body.encode(), timeout=5))
+            assert len(replies) == 1 and replies[0].err is not None
+            raw = bytes(replies[0].err.payload.to_bytes())
+            err = bus.ErrorReply.model_validate_json(raw)
+            assert err.code == "invalid_request" and len(raw) < 8000
+            assert 1 <= len(err.details["errors"]) <= bus.MAX_ERRORS
+    finally:
+        served.undeclare()
+
+
 def test_a_typed_service_error_and_a_crash_are_distinct_outcomes(session):
     served = serve(session, "t/add", Add, add)
     try:
