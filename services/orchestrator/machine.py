@@ -59,6 +59,40 @@ T = TypeVar("T")
 END_MESSAGE = "nothing found: all samples collected"
 
 
+class _Client(StationClient):
+    """The station client of a run, whose check for a lost stroke outlasts a lost link.
+
+    When a syringe command's reply is lost, `StationClient.syringe` asks `stroke_done` whether
+    the stroke happened before sending it again; that needs a fresh arm/state, which cannot come
+    while the orchestrator's own link is down. Then the answer "cannot be told" sent the stroke
+    a second time once the link was back: a colony drawn twice. Here the check waits (PAUSED,
+    "waiting for arm") until the arm is reachable again and asks once more; only an arm that
+    stayed reachable the whole time without telling its volume leaves it untold.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        cfg: OrchestratorConfig,
+        waits: PickMachine,
+        emit: Callable[..., None],
+    ) -> None:
+        super().__init__(session, cfg, waits, emit)
+        self._run_waits = waits
+
+    def stroke_done(self, action: str, before_ul: float | None, volume_ul: float) -> bool | None:
+        """`StationClient.stroke_done`, asked again once a missing arm is back."""
+        if before_ul is None or before_ul < 0:
+            return None
+        while True:
+            was_missing = bool(self.missing(["arm"]))
+            done = super().stroke_done(action, before_ul, volume_ul)
+            if done is not None or not (was_missing or self.missing(["arm"])):
+                return done
+            logger.info("the arm is out of reach: its %s is judged once it is back", action)
+            self._run_waits.need(["arm"])
+
+
 class RunAborted(Exception):
     """The operator aborted the run."""
 
@@ -102,7 +136,7 @@ class PickMachine:
         self._closing = threading.Event()
         self.events = Emitter(publish, self._context)
         self.emit = self.events.emit
-        self.station = StationClient(session, cfg, self, self.emit)
+        self.station: StationClient = _Client(session, cfg, self, self.emit)
 
     # where it is ----------------------------------------------------------------------------------
 

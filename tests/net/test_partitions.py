@@ -1,0 +1,174 @@
+"""Faults of the network: the station spread over network namespaces as on two machines.
+
+The router in one namespace, the vision worker in a second, camera, ik and arm (the sim backends:
+the firmware in simavr, the rendered camera) in a third and the orchestrator in a fourth, each
+linked to the router's by its own veth pair on a private /30 (`tests/net/netns.py`). Then:
+
+- the link to vision is cut (`ip link set down`) before the run's SEGMENT step: the run pauses
+  "waiting for vision", resumes when the link is back, and every colony is picked once;
+- the orchestrator's own link to the router is cut while it picks (its call in flight, the reply
+  lost): it waits, goes on when the link is back, and no colony is lost, sampled twice or given a
+  second well;
+- the link to vision is slowed (netem delay, where the kernel has it): the run is slower and loses
+  nothing.
+
+Every check is on the journal (the orchestrator's SQLite file) and the events, never on a time.
+They need root and a kernel that allows network namespaces; they skip, saying why, elsewhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from colonypick.services.orchestrator.journal import Journal
+from tests.net.netns import netns_refusal, qdisc_refusal
+from tests.net.stack import NetStack, is_event, is_status
+
+REPO = Path(__file__).resolve().parents[2]
+IK_MODEL = REPO / "services" / "ik" / "models" / "reference_arm" / "model.pt"
+VISION_WEIGHTS = REPO / "services" / "vision" / "weights" / "default.pt"
+
+_REFUSAL = netns_refusal()
+pytestmark = [
+    pytest.mark.skipif(_REFUSAL is not None, reason=_REFUSAL or ""),
+    pytest.mark.skipif(
+        not (IK_MODEL.exists() and VISION_WEIGHTS.exists()),
+        reason="the shipped IK model and U-Net weights are not in this checkout",
+    ),
+    pytest.mark.timeout(240),
+]
+
+COLONIES = 3
+# short call timeouts: a lost reply is noticed in seconds (a sim move takes under one)
+ORCHESTRATOR = {"move_timeout_s": 10.0, "call_timeout_s": 4.0, "segment_timeout_s": 10.0}
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[NetStack]:
+    """The station over its namespaces, up; everything removed afterwards, pass or fail."""
+    st = NetStack(tmp_path, COLONIES, ORCHESTRATOR)
+    try:
+        st.start()
+        yield st
+    except BaseException:
+        print(st.topo.logs())
+        raise
+    finally:
+        st.close()
+
+
+def start_run(st: NetStack) -> tuple[str, int]:
+    """Start a run through the observer; its id and the observer's mark before it."""
+    assert st.observer is not None
+    mark = st.observer.mark()
+    st.observer.send('run {"plate": "netns"}')
+    _, rep = st.observer.wait(lambda ln: ln.get("kind") in ("reply", "error"), 30, mark)
+    assert rep["kind"] == "reply", rep
+    return rep["reply"]["run_id"], mark
+
+
+def wait_end(st: NetStack, run_id: str, since: int, timeout_s: float = 180) -> dict[str, Any]:
+    """The run's final status (DONE or FAULT, as the observer saw it)."""
+    assert st.observer is not None
+    _, line = st.observer.wait(
+        is_status(lambda s: s["run_id"] == run_id and s["state"] in ("DONE", "FAULT")),
+        timeout_s, since,
+    )  # fmt: skip
+    return line["status"]
+
+
+def assert_every_colony_once(st: NetStack, run_id: str, status: dict[str, Any]) -> None:
+    """The journal: every scene colony picked exactly once, each into its own well, none failed.
+
+    And the syringe was never drawn twice: it held nothing before each aspirate (a second
+    aspirate of one colony would leave its volume in the syringe for the next).
+    """
+    assert status["state"] == "DONE", status
+    j = Journal(st.journal_path)
+    try:
+        counts = j.counts(run_id)
+        picks = j.picks(run_id)
+        wells = j.used_wells(st.cfg["orchestrator"]["default_destination"])
+        run = j.run(run_id)
+    finally:
+        j.close()
+    assert run.state == "done", run
+    assert counts["planned"] == counts["pickable"] == COLONIES, counts
+    assert counts["picked"] == COLONIES and counts["failed"] == 0, counts
+    assert [p.outcome for p in picks] == ["picked"] * COLONIES, [(p.colony_id, p.reason)
+                                                                 for p in picks]  # fmt: skip
+    assert len({p.colony_id for p in picks}) == COLONIES
+    assert len({p.slot for p in picks}) == COLONIES and len(wells) == COLONIES
+    assert sorted(w.colony_id for w in wells) == sorted(p.colony_id for p in picks)
+    assert all(p.attempts == 1 for p in picks), [(p.colony_id, p.attempts) for p in picks]
+    # the ground truth: each reached point lies inside its own colony of the scene
+    hit = [st.scene.colony_at(*p.reached_point[:2]) for p in picks if p.reached_point]
+    assert len(hit) == COLONIES and all(c is not None for c in hit), hit
+    assert {c.id for c in hit if c} == {c.id for c in st.scene.colonies}
+    held = [p.held_before_ul for p in picks]
+    assert all(h is not None and abs(h) < 0.5 for h in held), held
+    assert status["counts"]["picked"] == COLONIES
+
+
+def test_vision_cut_off_before_segment_pauses_and_resumes(stack: NetStack) -> None:
+    ob = stack.observer
+    assert ob is not None
+    run_id, mark = start_run(stack)
+    # cut while the frame is taken: the segment request goes out on a dead link
+    i, _ = ob.wait(is_event("camera.capture.started"), 60, mark)
+    stack.topo.cut("v")
+    i, line = ob.wait(
+        lambda ln: ln.get("kind") == "event" and ln["event"]["event"] == "run.pause.completed"
+        and ln["event"]["details"].get("reason", "").startswith("waiting for vision"),
+        60, i,
+    )  # fmt: skip
+    assert line["event"]["state"] == "PAUSED"
+    # nothing was planned, let alone picked, without vision
+    assert not any(e["event"].startswith("pick.") for e in ob.events(mark)[: i - mark])
+    stack.topo.mend("v")
+    ob.wait(is_event("vision.segment.completed"), 90, i)
+    status = wait_end(stack, run_id, i)
+    names = [e["event"] for e in ob.events(mark)]
+    assert "run.resume.completed" in names
+    assert_every_colony_once(stack, run_id, status)
+
+
+@pytest.mark.parametrize("during", ["arm.move.started", "arm.aspirate.started",
+                                    "arm.dispense.started"])  # fmt: skip
+def test_orchestrator_cut_off_while_picking_loses_and_doubles_nothing(
+    stack: NetStack, during: str
+) -> None:
+    ob = stack.observer
+    assert ob is not None
+    run_id, mark = start_run(stack)
+    # the second colony's command is in flight when the cable is pulled: its reply is lost
+    i, _ = ob.wait(is_event("pick.colony.started"), 60, mark)
+    i, _ = ob.wait(is_event("pick.colony.started"), 60, i + 1)
+    i, _ = ob.wait(is_event(during), 60, i)
+    at = stack.log_size("orchestrator")
+    stack.topo.cut("o")
+    # the router loses the orchestrator: its status goes unanswered
+    i, _ = ob.wait(lambda ln: ln.get("kind") == "status" and ln["status"] is None, 60, i)
+    # keep it cut until the orchestrator has lost the arm and has given up on the reply: a
+    # move is sent again once the arm is back; a stroke is judged then (its log says which)
+    stack.wait_log("orchestrator", ["service arm lost"], 60, at)
+    stack.wait_log("orchestrator", ["arm.call.failed", "is judged once it is back"], 60, at)
+    stack.topo.mend("o")
+    status = wait_end(stack, run_id, i)
+    assert_every_colony_once(stack, run_id, status)
+
+
+def test_a_slow_link_to_vision_slows_the_run_and_loses_nothing(stack: NetStack) -> None:
+    why = qdisc_refusal("netem", "delay", "300ms")
+    if why is not None:
+        pytest.skip(why)
+    ob = stack.observer
+    assert ob is not None
+    stack.topo.tc("v", "qdisc", "add", "dev", "{dev}", "root", "netem", "delay", "300ms")
+    run_id, mark = start_run(stack)
+    status = wait_end(stack, run_id, mark)
+    assert_every_colony_once(stack, run_id, status)
