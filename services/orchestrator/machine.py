@@ -59,7 +59,7 @@ T = TypeVar("T")
 END_MESSAGE = "nothing found: all samples collected"
 
 
-class _Client(StationClient):
+class RunClient(StationClient):
     """The station client of a run, whose check for a lost stroke outlasts a lost link.
 
     When a syringe command's reply is lost, `StationClient.syringe` asks `stroke_done` whether
@@ -136,7 +136,7 @@ class PickMachine:
         self._closing = threading.Event()
         self.events = Emitter(publish, self._context)
         self.emit = self.events.emit
-        self.station: StationClient = _Client(session, cfg, self, self.emit)
+        self.station: StationClient = RunClient(session, cfg, self, self.emit)
 
     # where it is ----------------------------------------------------------------------------------
 

@@ -306,6 +306,34 @@ def test_a_lost_aspirate_reply_is_not_answered_by_aspirating_again(harness) -> N
     assert any(e.event == "arm.aspirate.recovered" for e in h.events)
 
 
+def test_a_stroke_whose_reply_is_lost_with_the_arm_out_of_reach_is_judged_when_it_is_back(
+    harness,
+) -> None:
+    # the arm aspirates, then drops out of reach (its token and arm/state gone, as when the
+    # orchestrator's link is down) before the reply comes: whether the stroke happened cannot
+    # be told until the arm is back, and then the syringe's volume says it did; sent again, the
+    # colony would be drawn twice (tests/net: the orchestrator's link cut in its aspirate)
+    world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2)
+    h = harness(world, move_timeout_s=0.5)
+    rep = h.run()
+    assert world.held_reply.wait(timeout=20)
+    h.station.stop("arm")
+    want = "waiting for arm (no liveliness token)"
+    deadline = time.monotonic() + 30
+    while not ((st := h.status()).state == "PAUSED" and st.reason == want):
+        assert time.monotonic() < deadline, st
+        time.sleep(0.05)
+    time.sleep(1.0)  # longer than the 0.5 s the plain check waits for a fresh arm/state
+    assert world.syringe_calls == 2
+    world.release.set()  # the reply goes nowhere
+    h.station.start("arm")
+    st = h.wait_state("DONE")
+    assert st.run_id == rep.run_id and st.counts.picked == 5 and st.counts.failed == 0
+    assert world.syringe_calls == 5  # no aspirate was sent twice
+    assert sorted(_nearest(s, COLONIES)[0] for s in world.samples) == [0, 1, 2, 3, 4]
+    assert any(e.event == "arm.aspirate.recovered" for e in h.events)
+
+
 def test_the_syringe_volume_follows_the_newest_of_reply_and_arm_state(harness) -> None:
     # the volume before a stroke decides whether a lost stroke happened: after a run it is the
     # last reply's, and once some other client moves the syringe, arm/state's newer report
