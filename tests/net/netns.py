@@ -9,6 +9,7 @@ a tag unique to the test run and removed by name in `close` (processes first, by
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 import shutil
@@ -164,16 +165,20 @@ class Topology:
         _ip("-n", self.ns("r"), "link", "set", link.router_dev, "up")
         _ip("-n", link.ns, "link", "set", link.dev, "up")
 
-    def tc(self, side: str, *args: str) -> None:
-        """`tc ARGS` on the router's end of `side`'s link, e.g. a netem delay toward `side`."""
+    def qdisc(self, side: str, kind: str, *args: str, both_ends: bool = False) -> None:
+        """`tc qdisc add ... root KIND ARGS` on the router's end of `side`'s link.
+
+        It shapes what the router sends toward `side`; `both_ends` shapes `side`'s replies too.
+        """
         link = self.links[side]
-        cmd = ["ip", "netns", "exec", self.ns("r"), "tc", *args]
-        proc = subprocess.run(
-            [c.replace("{dev}", link.router_dev) for c in cmd],
-            capture_output=True, text=True, timeout=20,
-        )  # fmt: skip
-        if proc.returncode != 0:
-            raise RuntimeError(f"tc {' '.join(args)}: {proc.stderr.strip()}")
+        ends = [(self.ns("r"), link.router_dev)] + ([(link.ns, link.dev)] if both_ends else [])
+        for ns, dev in ends:
+            proc = subprocess.run(
+                ["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", kind, *args],
+                capture_output=True, text=True, timeout=20,
+            )  # fmt: skip
+            if proc.returncode != 0:
+                raise RuntimeError(f"tc qdisc add {kind} {' '.join(args)}: {proc.stderr.strip()}")
 
     # processes ------------------------------------------------------------------------------------
 
@@ -205,19 +210,15 @@ class Topology:
         """Stop every process (SIGTERM, then SIGKILL), then delete this topology's namespaces."""
         for p in reversed(self.procs):
             if p.popen.poll() is None:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.popen.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
         deadline = time.monotonic() + 10
         for p in reversed(self.procs):
             try:
                 p.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                try:
+                with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.popen.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
                 p.popen.wait(timeout=10)
             p.log.close()
         for name in reversed(self._made):

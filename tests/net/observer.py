@@ -8,7 +8,8 @@ orchestrator/status every 0.2 s; it prints one JSON object per line:
   `{"kind": "status", "status": null}` when the status goes unanswered (once per silence);
 - `{"kind": "reply", "op": ..., "reply": {...}}` or `{"kind": "error", ...}` for a command.
 
-Commands come on stdin, one per line: `run <RunRequest JSON>`, `abort`, `arm` (the latest\narm/state), `quit`.
+Commands come on stdin, one per line: `run <RunRequest JSON>`, `abort`, `arm` (the latest
+arm/state), `quit`.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ from tests.net.netns import ROUTER_PORT, Topology
 REPO = Path(__file__).resolve().parents[2]
 
 # Zenoh's lease (how long a silent link lives) is 10 s by default; 3 s lets a cut show sooner.
-ZENOH_JSON5 = '{transport: {link: {tx: {lease: 3000, keep_alive: 4}}}}\n'
+ZENOH_JSON5 = "{transport: {link: {tx: {lease: 3000, keep_alive: 4}}}}\n"
 
 
 def small_scene(tmp: Path, n: int) -> Path:
@@ -138,9 +138,7 @@ def is_event(name: str, **details: Any) -> Callable[[dict[str, Any]], bool]:
 
 def is_status(pred: Callable[[dict[str, Any]], bool]) -> Callable[[dict[str, Any]], bool]:
     """A predicate for `Observer.wait`: a status line for which `pred(status)` holds."""
-    return lambda ln: ln.get("kind") == "status" and ln["status"] is not None and pred(
-        ln["status"]
-    )
+    return lambda ln: ln.get("kind") == "status" and ln["status"] is not None and pred(ln["status"])
 
 
 class NetStack:

@@ -44,7 +44,7 @@ pytestmark = [
 
 COLONIES = 3
 # short call timeouts: a lost reply is noticed in seconds (a sim move takes under one)
-ORCHESTRATOR = {"move_timeout_s": 10.0, "call_timeout_s": 4.0, "segment_timeout_s": 10.0}
+ORCHESTRATOR = {"move_timeout_s": 10.0, "call_timeout_s": 4.0, "segment_timeout_s": 20.0}
 
 
 @pytest.fixture
@@ -54,11 +54,9 @@ def stack(tmp_path: Path) -> Iterator[NetStack]:
     try:
         st.start()
         yield st
-    except BaseException:
-        print(st.topo.logs())
-        raise
     finally:
         st.close()
+        print(st.topo.logs())  # shown with a failure
 
 
 def start_run(st: NetStack) -> tuple[str, int]:
@@ -114,12 +112,35 @@ def assert_every_colony_once(st: NetStack, run_id: str, status: dict[str, Any]) 
     assert status["counts"]["picked"] == COLONIES
 
 
-def test_vision_cut_off_before_segment_pauses_and_resumes(stack: NetStack) -> None:
+TBF = ("tbf", ("rate", "2mbit", "burst", "32kbit", "latency", "400ms"))  # 2 Mbit/s (sch_tbf)
+NETEM = ("netem", ("delay", "300ms"))  # every packet 300 ms late (sch_netem)
+
+
+def _needs_qdisc(kind: str, args: tuple[str, ...]) -> Any:
+    """A skip mark for a kernel without qdisc `kind` (asked only where namespaces work)."""
+    why = None if _REFUSAL is not None else qdisc_refusal(kind, *args)
+    return pytest.mark.skipif(why is not None, reason=why or "")
+
+
+@pytest.mark.parametrize(
+    "when",
+    [
+        "before-segment",
+        # the frame crawls to vision at 2 Mbit/s, so the cut lands while it is on its way
+        pytest.param("during-segment", marks=_needs_qdisc(*TBF)),
+    ],
+)
+def test_vision_cut_off_at_segment_pauses_and_resumes(stack: NetStack, when: str) -> None:
     ob = stack.observer
     assert ob is not None
+    if when == "during-segment":
+        stack.topo.qdisc("v", TBF[0], *TBF[1])
     run_id, mark = start_run(stack)
-    # cut while the frame is taken: the segment request goes out on a dead link
-    i, _ = ob.wait(is_event("camera.capture.started"), 60, mark)
+    if when == "before-segment":
+        # cut while the frame is taken: the segment request goes out on a dead link
+        i, _ = ob.wait(is_event("camera.capture.started"), 60, mark)
+    else:
+        i, _ = ob.wait(is_event("vision.segment.started"), 60, mark)
     stack.topo.cut("v")
     i, line = ob.wait(
         lambda ln: ln.get("kind") == "event" and ln["event"]["event"] == "run.pause.completed"
@@ -127,8 +148,10 @@ def test_vision_cut_off_before_segment_pauses_and_resumes(stack: NetStack) -> No
         60, i,
     )  # fmt: skip
     assert line["event"]["state"] == "PAUSED"
-    # nothing was planned, let alone picked, without vision
-    assert not any(e["event"].startswith("pick.") for e in ob.events(mark)[: i - mark])
+    # nothing was segmented, planned or picked without vision
+    before = [e["event"] for e in ob.events(mark)[: i - mark]]
+    assert "vision.segment.completed" not in before, before
+    assert not any(e.startswith(("pick.", "run.plan.")) for e in before), before
     stack.topo.mend("v")
     ob.wait(is_event("vision.segment.completed"), 90, i)
     status = wait_end(stack, run_id, i)
@@ -159,16 +182,41 @@ def test_orchestrator_cut_off_while_picking_loses_and_doubles_nothing(
     stack.wait_log("orchestrator", ["arm.call.failed", "is judged once it is back"], 60, at)
     stack.topo.mend("o")
     status = wait_end(stack, run_id, i)
+    # cut off, it paused for the arm (its events went nowhere; its log has them)
+    stack.wait_log("orchestrator", ["run.pause.completed {'reason': 'waiting for arm"], 5, at)
     assert_every_colony_once(stack, run_id, status)
 
 
-def test_a_slow_link_to_vision_slows_the_run_and_loses_nothing(stack: NetStack) -> None:
-    why = qdisc_refusal("netem", "delay", "300ms")
-    if why is not None:
-        pytest.skip(why)
+SLOW = {"netem-delay": (*NETEM, True), "tbf-rate": (*TBF, False)}
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [
+        # vision answers slowly: every packet to it and from it 300 ms late
+        pytest.param("netem-delay", marks=_needs_qdisc(*NETEM)),
+        # the frame crawls to vision at 2 Mbit/s, for kernels without sch_netem
+        pytest.param("tbf-rate", marks=_needs_qdisc(*TBF)),
+    ],
+)
+def test_a_slow_link_to_vision_slows_the_run_and_loses_nothing(stack: NetStack, shape: str) -> None:
+    kind, args, both = SLOW[shape]
     ob = stack.observer
     assert ob is not None
-    stack.topo.tc("v", "qdisc", "add", "dev", "{dev}", "root", "netem", "delay", "300ms")
+    stack.topo.qdisc("v", kind, *args, both_ends=both)
     run_id, mark = start_run(stack)
     status = wait_end(stack, run_id, mark)
     assert_every_colony_once(stack, run_id, status)
+    # the shaping did slow the segment step: a bound the link itself sets, not a timing
+    j = Journal(stack.journal_path)
+    try:
+        run = j.run(run_id)
+    finally:
+        j.close()
+    assert run.image_path is not None
+    if kind == "netem":
+        least = 2 * 0.300  # the request out and the reply back, each 300 ms late
+    else:
+        least = 0.9 * Path(run.image_path).stat().st_size * 8 / 2e6  # the frame at 2 Mbit/s
+    assert run.phase_times["segment"] >= least, (run.phase_times, least)
+    assert not any(e["event"] == "vision.segment.failed" for e in ob.events(mark))
