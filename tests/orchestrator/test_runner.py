@@ -334,6 +334,74 @@ def test_a_stroke_whose_reply_is_lost_with_the_arm_out_of_reach_is_judged_when_i
     assert any(e.event == "arm.aspirate.recovered" for e in h.events)
 
 
+class _Waits:
+    """The run's waits for `RunClient` alone: `need` records and runs `on_need` once."""
+
+    def __init__(self, on_need: Any = None) -> None:
+        self.needed: list[list[str]] = []
+        self.on_need = on_need
+
+    def need(self, services: Any) -> None:
+        self.needed.append(list(services))
+        if self.on_need is not None:
+            self.on_need()
+            self.on_need = None
+
+    def paused(self, reason: str, until: Any) -> None:
+        assert wait_for(until, timeout=5)
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
+def test_run_client_judges_a_stroke_once_the_arm_is_back_and_not_before(router, tmp_path) -> None:
+    from colonypick.schemas.arm import ArmState
+    from colonypick.services.common.bus import publish
+    from colonypick.services.orchestrator.machine import RunClient
+
+    cfg = OrchestratorConfig.model_validate(
+        orchestrator_yaml(tmp_path, router.endpoint, move_timeout_s=0.3)
+    )
+    arm = open_session(router.client_config())
+    orch = open_session(cfg.bus)
+    tokens: list[Any] = []
+    stop = threading.Event()
+
+    def back() -> None:  # the arm comes back: its token, then arm/state saying 2 uL more
+        pub = arm.declare_publisher(client.keys.arm_state)
+        tokens.append(arm.liveliness().declare_token(client.keys.alive("arm")))
+
+        def states() -> None:
+            while not stop.is_set():
+                publish(pub, ArmState(stamp=time.time(), connected=True, joints={}, targets={},
+                                      moving=False, held_ul=2.0))  # fmt: skip
+                stop.wait(0.05)
+
+        threading.Thread(target=states, daemon=True).start()
+        assert wait_for(lambda: not client.missing(["arm"]), timeout=5)
+
+    waits = _Waits(on_need=back)
+    client = RunClient(orch, cfg, waits, lambda *_a, **_k: None)  # type: ignore[arg-type]
+    try:
+        # out of reach: the plain check cannot tell; the run waits for the arm, then asks again
+        assert client.stroke_done("aspirate", 0.0, 2.0) is True
+        assert waits.needed == [["arm"]]
+        # reachable but telling nothing (no fresh arm/state): it stays untold, with no wait
+        stop.set()
+        time.sleep(2.5)  # past arm/state's 2 s freshness
+        assert client.stroke_done("aspirate", 0.0, 2.0) is None
+        assert waits.needed == [["arm"]]
+        # no volume stored before the stroke: nothing to judge by
+        assert client.stroke_done("aspirate", None, 2.0) is None
+    finally:
+        stop.set()
+        client.close()
+        for t in tokens:
+            t.undeclare()
+        orch.close()
+        arm.close()
+
+
 def test_the_syringe_volume_follows_the_newest_of_reply_and_arm_state(harness) -> None:
     # the volume before a stroke decides whether a lost stroke happened: after a run it is the
     # last reply's, and once some other client moves the syringe, arm/state's newer report
