@@ -9,13 +9,15 @@ orchestrator/status every 0.2 s; it prints one JSON object per line:
 - `{"kind": "reply", "op": ..., "reply": {...}}` or `{"kind": "error", ...}` for a command.
 
 Commands come on stdin, one per line: `run <RunRequest JSON>`, `abort`, `arm` (the latest
-arm/state), `quit`.
+arm/state), `cut_on EVENT SKIP DEV` (`ip link set DEV down` in the observer's own namespace,
+at once, on event EVENT after letting SKIP of them pass; a `cut` line says so), `quit`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import threading
 import time
@@ -58,6 +60,7 @@ def main() -> int:
     keys = Keys(args.station)
     stop = threading.Event()
     with open_session(BusConfig(connect=[args.connect], station=args.station)) as session:
+        cut_on: list[tuple[str, int, str]] = []  # (event, how many to let pass, device)
 
         def on_event(sample: object) -> None:
             try:
@@ -65,6 +68,16 @@ def main() -> int:
             except Exception as exc:  # a bad event is worth seeing too
                 say({"kind": "bad_event", "error": str(exc)})
                 return
+            if cut_on and cut_on[0][0] == ev.event:
+                name, skip, dev = cut_on[0]
+                if skip > 0:
+                    cut_on[0] = (name, skip - 1, dev)
+                else:
+                    # at once, in the callback: the command this event announces is in flight
+                    proc = subprocess.run(["ip", "link", "set", dev, "down"], capture_output=True,
+                                          text=True, timeout=20)  # fmt: skip
+                    cut_on.clear()
+                    say({"kind": "cut", "dev": dev, "rc": proc.returncode, "err": proc.stderr})
             say({"kind": "event", "t": time.time(), "event": ev.model_dump(mode="json")})
 
         sub = session.declare_subscriber(keys.orchestrator_events, on_event)
@@ -100,6 +113,10 @@ def main() -> int:
                     st = call(session, keys.orchestrator_control, ControlRequest(action="abort"),
                               StatusReply, timeout_s=10.0)  # fmt: skip
                     say({"kind": "reply", "op": op, "reply": st.model_dump(mode="json")})
+                elif op == "cut_on":  # cut_on EVENT SKIP DEV: take DEV down at that event
+                    name, skip, dev = rest.split()
+                    cut_on[:] = [(name, int(skip), dev)]
+                    say({"kind": "reply", "op": op, "reply": None})
                 elif op == "arm":
                     latest = arm_state.get(max_age_s=2.0)
                     state = None if latest is None else latest[0].model_dump(mode="json")

@@ -135,28 +135,35 @@ def test_vision_cut_off_at_segment_pauses_and_resumes(stack: NetStack, when: str
     assert ob is not None
     if when == "during-segment":
         stack.topo.qdisc("v", TBF[0], *TBF[1])
+    at = stack.log_size("orchestrator")
     run_id, mark = start_run(stack)
     if when == "before-segment":
-        # cut while the frame is taken: the segment request goes out on a dead link
-        i, _ = ob.wait(is_event("camera.capture.started"), 60, mark)
+        # cut while the arm takes the camera over the plate: the segment request goes out on a
+        # dead link
+        i, _ = ob.wait(is_event("run.hover.started"), 60, mark)
     else:
         i, _ = ob.wait(is_event("vision.segment.started"), 60, mark)
     stack.topo.cut("v")
+    # PAUSED, saying why, as `colonypick status` shows it. (Its event may be lost: the router,
+    # closing the dead link with a frame stuck in its send buffer, can stall for the lease and
+    # drop the orchestrator's session for a moment too; the orchestrator's log keeps it.)
     i, line = ob.wait(
-        lambda ln: ln.get("kind") == "event" and ln["event"]["event"] == "run.pause.completed"
-        and ln["event"]["details"].get("reason", "").startswith("waiting for vision"),
+        is_status(lambda s: s["run_id"] == run_id and s["state"] == "PAUSED"
+                  and (s["reason"] or "").startswith("waiting for vision")),
         60, i,
     )  # fmt: skip
-    assert line["event"]["state"] == "PAUSED"
+    assert "vision" in line["status"]["missing_services"]
+    stack.wait_log("orchestrator", ["run.pause.completed {'reason': 'waiting for vision"], 10, at)
     # nothing was segmented, planned or picked without vision
-    before = [e["event"] for e in ob.events(mark)[: i - mark]]
-    assert "vision.segment.completed" not in before, before
-    assert not any(e.startswith(("pick.", "run.plan.")) for e in before), before
+    j = Journal(stack.journal_path)
+    try:
+        counts = j.counts(run_id)
+    finally:
+        j.close()
+    assert counts["found"] == counts["planned"] == counts["picked"] == 0, counts
     stack.topo.mend("v")
-    ob.wait(is_event("vision.segment.completed"), 90, i)
     status = wait_end(stack, run_id, i)
-    names = [e["event"] for e in ob.events(mark)]
-    assert "run.resume.completed" in names
+    stack.wait_log("orchestrator", ["run.resume.completed"], 10, at)
     assert_every_colony_once(stack, run_id, status)
 
 
@@ -167,13 +174,19 @@ def test_orchestrator_cut_off_while_picking_loses_and_doubles_nothing(
 ) -> None:
     ob = stack.observer
     assert ob is not None
-    run_id, mark = start_run(stack)
-    # the second colony's command is in flight when the cable is pulled: its reply is lost
-    i, _ = ob.wait(is_event("pick.colony.started"), 60, mark)
-    i, _ = ob.wait(is_event("pick.colony.started"), 60, i + 1)
-    i, _ = ob.wait(is_event(during), 60, i)
+    # the second colony's command (its move down into the agar, its aspirate, its dispense) is in
+    # flight when the cable is pulled: its reply is lost. The observer pulls it (the router's
+    # end) in the event's own callback, the moment it hears of the command
+    skip = {"arm.move.started": 8, "arm.aspirate.started": 1, "arm.dispense.started": 1}[during]
+    dev = stack.topo.links["o"].router_dev
+    m = ob.mark()
+    ob.send(f"cut_on {during} {skip} {dev}")
+    ob.wait(lambda ln: ln.get("kind") == "reply" and ln["op"] == "cut_on", 10, m)
     at = stack.log_size("orchestrator")
-    stack.topo.cut("o")
+    run_id, mark = start_run(stack)
+    i, cut = ob.wait(lambda ln: ln.get("kind") == "cut", 90, mark)
+    assert cut["rc"] == 0, cut
+    stack.topo.cut("o")  # its other end too, as a pulled cable
     # the router loses the orchestrator: its status goes unanswered
     i, _ = ob.wait(lambda ln: ln.get("kind") == "status" and ln["status"] is None, 60, i)
     # keep it cut until the orchestrator has lost the arm and has given up on the reply: a
