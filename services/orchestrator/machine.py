@@ -57,6 +57,8 @@ logger = logging.getLogger(__name__)
 T = TypeVar("T")
 
 END_MESSAGE = "nothing found: all samples collected"
+# how long a stroke waits for a fresh arm/state to know the volume before it [s]
+FRESH_STATE_WAIT_S = 3.0
 
 
 class RunClient(StationClient):
@@ -67,7 +69,8 @@ class RunClient(StationClient):
     while the orchestrator's own link is down. Then the answer "cannot be told" sent the stroke
     a second time once the link was back: a colony drawn twice. Here the check waits (PAUSED,
     "waiting for arm") until the arm is reachable again and asks once more; only an arm that
-    stayed reachable the whole time without telling its volume leaves it untold.
+    stayed reachable the whole time without telling its volume leaves it untold. Likewise the
+    volume before a stroke waits for a fresh arm/state (`held_ul`).
     """
 
     def __init__(
@@ -79,6 +82,24 @@ class RunClient(StationClient):
     ) -> None:
         super().__init__(session, cfg, waits, emit)
         self._run_waits = waits
+
+    def held_ul(self) -> float | None:
+        """`StationClient.held_ul`, waiting a moment for a fresh arm/state when there is none.
+
+        Right after the arm, or the orchestrator's own link, came back, the volume is not known
+        until the next arm/state (the last stroke's reply is forgotten when the arm goes). A
+        stroke sent then, with no volume before it, could not be judged if its reply were lost:
+        so wait (PAUSED while the arm is missing) up to `FRESH_STATE_WAIT_S` for one.
+        """
+        held = super().held_ul()
+        deadline = time.monotonic() + FRESH_STATE_WAIT_S
+        while held is None and time.monotonic() < deadline:
+            if self.missing(["arm"]):
+                self._run_waits.need(["arm"])
+                deadline = time.monotonic() + FRESH_STATE_WAIT_S
+            time.sleep(0.05)
+            held = super().held_ul()
+        return held
 
     def stroke_done(self, action: str, before_ul: float | None, volume_ul: float) -> bool | None:
         """`StationClient.stroke_done`, asked again once a missing arm is back."""

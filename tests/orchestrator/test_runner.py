@@ -402,6 +402,49 @@ def test_run_client_judges_a_stroke_once_the_arm_is_back_and_not_before(router, 
         arm.close()
 
 
+def test_run_client_waits_for_the_volume_before_a_stroke_when_the_arm_is_back(
+    router, tmp_path
+) -> None:
+    # right after the arm (or the link) came back its volume is not known until the next
+    # arm/state: a stroke sent with no volume before it could not be judged if its reply were lost
+    from colonypick.schemas.arm import ArmState
+    from colonypick.services.common.bus import publish
+    from colonypick.services.orchestrator.machine import RunClient
+
+    cfg = OrchestratorConfig.model_validate(orchestrator_yaml(tmp_path, router.endpoint))
+    arm = open_session(router.client_config())
+    orch = open_session(cfg.bus)
+    stop = threading.Event()
+    tokens: list[Any] = []
+
+    def back() -> None:  # the token first; arm/state only a moment later
+        tokens.append(arm.liveliness().declare_token(client.keys.alive("arm")))
+        pub = arm.declare_publisher(client.keys.arm_state)
+
+        def states() -> None:
+            stop.wait(0.5)
+            while not stop.is_set():
+                publish(pub, ArmState(stamp=time.time(), connected=True, joints={}, targets={},
+                                      moving=False, held_ul=1.5))  # fmt: skip
+                stop.wait(0.05)
+
+        threading.Thread(target=states, daemon=True).start()
+        assert wait_for(lambda: not client.missing(["arm"]), timeout=5)
+
+    waits = _Waits(on_need=back)
+    client = RunClient(orch, cfg, waits, lambda *_a, **_k: None)  # type: ignore[arg-type]
+    try:
+        assert client.held_ul() == pytest.approx(1.5)
+        assert waits.needed == [["arm"]]
+    finally:
+        stop.set()
+        client.close()
+        for t in tokens:
+            t.undeclare()
+        orch.close()
+        arm.close()
+
+
 def test_the_syringe_volume_follows_the_newest_of_reply_and_arm_state(harness) -> None:
     # the volume before a stroke decides whether a lost stroke happened: after a run it is the
     # last reply's, and once some other client moves the syringe, arm/state's newer report
