@@ -4,16 +4,21 @@ The router in one namespace, the vision worker in a second, camera, ik and arm (
 the firmware in simavr, the rendered camera) in a third and the orchestrator in a fourth, each
 linked to the router's by its own veth pair on a private /30 (`tests/net/netns.py`). Then:
 
-- the link to vision is cut (`ip link set down`) before the run's SEGMENT step: the run pauses
+- the link to vision is cut (`ip link set down`) before the run's SEGMENT step, or during it
+  (the frame slowed to 2 Mbit/s by tbf, so that the cut lands while it travels): the run pauses
   "waiting for vision", resumes when the link is back, and every colony is picked once;
-- the orchestrator's own link to the router is cut while it picks (its call in flight, the reply
-  lost): it waits, goes on when the link is back, and no colony is lost, sampled twice or given a
-  second well;
-- the link to vision is slowed (netem delay, where the kernel has it): the run is slower and loses
-  nothing.
+- the orchestrator's own link to the router is cut while it picks, in the very callback of the
+  event that announces its command (the second colony's move into the agar, its aspirate, its
+  dispense), so the command's reply is lost: it pauses "waiting for arm", goes on when the link
+  is back, and no colony is lost, sampled twice or given a second well, the syringe never drawn
+  twice;
+- the link to vision is slowed (netem delay where the kernel has sch_netem, tbf rate where it has
+  sch_tbf; each skips, saying why, without): the segment step takes at least what the link
+  imposes, and nothing is lost.
 
-Every check is on the journal (the orchestrator's SQLite file) and the events, never on a time.
-They need root and a kernel that allows network namespaces; they skip, saying why, elsewhere.
+Every check is on the journal (the orchestrator's SQLite file), the status and events seen from the
+router's namespace, the orchestrator's log and arm/state, never on a time. They need root and a
+kernel that allows network namespaces; they skip, saying why, elsewhere.
 """
 
 from __future__ import annotations
@@ -110,6 +115,13 @@ def assert_every_colony_once(st: NetStack, run_id: str, status: dict[str, Any]) 
     held = [p.held_before_ul for p in picks]
     assert all(h is not None and abs(h) < 0.5 for h in held), held
     assert status["counts"]["picked"] == COLONIES
+    # and after the last colony the syringe is empty again (arm/state, seen by the observer)
+    assert st.observer is not None
+    mark = st.observer.mark()
+    st.observer.send("arm")
+    _, rep = st.observer.wait(lambda ln: ln.get("op") == "arm", 10, mark)
+    assert rep["kind"] == "reply" and rep["reply"] is not None, rep
+    assert abs(rep["reply"]["held_ul"]) < 0.5, rep["reply"]
 
 
 TBF = ("tbf", ("rate", "2mbit", "burst", "32kbit", "latency", "400ms"))  # 2 Mbit/s (sch_tbf)
