@@ -306,6 +306,145 @@ def test_a_lost_aspirate_reply_is_not_answered_by_aspirating_again(harness) -> N
     assert any(e.event == "arm.aspirate.recovered" for e in h.events)
 
 
+def test_a_stroke_whose_reply_is_lost_with_the_arm_out_of_reach_is_judged_when_it_is_back(
+    harness,
+) -> None:
+    # the arm aspirates, then drops out of reach (its token and arm/state gone, as when the
+    # orchestrator's link is down) before the reply comes: whether the stroke happened cannot
+    # be told until the arm is back, and then the syringe's volume says it did; sent again, the
+    # colony would be drawn twice (tests/net: the orchestrator's link cut in its aspirate)
+    world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2)
+    h = harness(world, move_timeout_s=0.5)
+    rep = h.run()
+    assert world.held_reply.wait(timeout=20)
+    h.station.stop("arm")
+    want = "waiting for arm (no liveliness token)"
+    deadline = time.monotonic() + 30
+    while not ((st := h.status()).state == "PAUSED" and st.reason == want):
+        assert time.monotonic() < deadline, st
+        time.sleep(0.05)
+    time.sleep(1.0)  # longer than the 0.5 s the plain check waits for a fresh arm/state
+    assert world.syringe_calls == 2
+    world.release.set()  # the reply goes nowhere
+    h.station.start("arm")
+    st = h.wait_state("DONE")
+    assert st.run_id == rep.run_id and st.counts.picked == 5 and st.counts.failed == 0
+    assert world.syringe_calls == 5  # no aspirate was sent twice
+    assert sorted(_nearest(s, COLONIES)[0] for s in world.samples) == [0, 1, 2, 3, 4]
+    assert any(e.event == "arm.aspirate.recovered" for e in h.events)
+
+
+class _Waits:
+    """The run's waits for `RunClient` alone: `need` records and runs `on_need` once."""
+
+    def __init__(self, on_need: Any = None) -> None:
+        self.needed: list[list[str]] = []
+        self.on_need = on_need
+
+    def need(self, services: Any) -> None:
+        self.needed.append(list(services))
+        if self.on_need is not None:
+            self.on_need()
+            self.on_need = None
+
+    def paused(self, reason: str, until: Any) -> None:
+        assert wait_for(until, timeout=5)
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
+def test_run_client_judges_a_stroke_once_the_arm_is_back_and_not_before(router, tmp_path) -> None:
+    from colonypick.schemas.arm import ArmState
+    from colonypick.services.common.bus import publish
+    from colonypick.services.orchestrator.machine import RunClient
+
+    cfg = OrchestratorConfig.model_validate(
+        orchestrator_yaml(tmp_path, router.endpoint, move_timeout_s=0.3)
+    )
+    arm = open_session(router.client_config())
+    orch = open_session(cfg.bus)
+    tokens: list[Any] = []
+    stop = threading.Event()
+
+    def back() -> None:  # the arm comes back: its token, then arm/state saying 2 uL more
+        pub = arm.declare_publisher(client.keys.arm_state)
+        tokens.append(arm.liveliness().declare_token(client.keys.alive("arm")))
+
+        def states() -> None:
+            while not stop.is_set():
+                publish(pub, ArmState(stamp=time.time(), connected=True, joints={}, targets={},
+                                      moving=False, held_ul=2.0))  # fmt: skip
+                stop.wait(0.05)
+
+        threading.Thread(target=states, daemon=True).start()
+        assert wait_for(lambda: not client.missing(["arm"]), timeout=5)
+
+    waits = _Waits(on_need=back)
+    client = RunClient(orch, cfg, waits, lambda *_a, **_k: None)  # type: ignore[arg-type]
+    try:
+        # out of reach: the plain check cannot tell; the run waits for the arm, then asks again
+        assert client.stroke_done("aspirate", 0.0, 2.0) is True
+        assert waits.needed == [["arm"]]
+        # reachable but telling nothing (no fresh arm/state): it stays untold, with no wait
+        stop.set()
+        time.sleep(2.5)  # past arm/state's 2 s freshness
+        assert client.stroke_done("aspirate", 0.0, 2.0) is None
+        assert waits.needed == [["arm"]]
+        # no volume stored before the stroke: nothing to judge by
+        assert client.stroke_done("aspirate", None, 2.0) is None
+    finally:
+        stop.set()
+        client.close()
+        for t in tokens:
+            t.undeclare()
+        orch.close()
+        arm.close()
+
+
+def test_run_client_waits_for_the_volume_before_a_stroke_when_the_arm_is_back(
+    router, tmp_path
+) -> None:
+    # right after the arm (or the link) came back its volume is not known until the next
+    # arm/state: a stroke sent with no volume before it could not be judged if its reply were lost
+    from colonypick.schemas.arm import ArmState
+    from colonypick.services.common.bus import publish
+    from colonypick.services.orchestrator.machine import RunClient
+
+    cfg = OrchestratorConfig.model_validate(orchestrator_yaml(tmp_path, router.endpoint))
+    arm = open_session(router.client_config())
+    orch = open_session(cfg.bus)
+    stop = threading.Event()
+    tokens: list[Any] = []
+
+    def back() -> None:  # the token first; arm/state only a moment later
+        tokens.append(arm.liveliness().declare_token(client.keys.alive("arm")))
+        pub = arm.declare_publisher(client.keys.arm_state)
+
+        def states() -> None:
+            stop.wait(0.5)
+            while not stop.is_set():
+                publish(pub, ArmState(stamp=time.time(), connected=True, joints={}, targets={},
+                                      moving=False, held_ul=1.5))  # fmt: skip
+                stop.wait(0.05)
+
+        threading.Thread(target=states, daemon=True).start()
+        assert wait_for(lambda: not client.missing(["arm"]), timeout=5)
+
+    waits = _Waits(on_need=back)
+    client = RunClient(orch, cfg, waits, lambda *_a, **_k: None)  # type: ignore[arg-type]
+    try:
+        assert client.held_ul() == pytest.approx(1.5)
+        assert waits.needed == [["arm"]]
+    finally:
+        stop.set()
+        client.close()
+        for t in tokens:
+            t.undeclare()
+        orch.close()
+        arm.close()
+
+
 def test_the_syringe_volume_follows_the_newest_of_reply_and_arm_state(harness) -> None:
     # the volume before a stroke decides whether a lost stroke happened: after a run it is the
     # last reply's, and once some other client moves the syringe, arm/state's newer report
