@@ -17,6 +17,8 @@ SCHEMA_VERSION = "1.0"
 
 MAX_NAME_LEN = 64
 """Names and ids: joints, links, services, stations, plates, destinations, wells, runs, models."""
+MAX_LABEL_LEN = 256
+"""Labels a person types for the journal: the source plate's name ("E. coli K12, LB, 18-12")."""
 MAX_TEXT_LEN = 4096
 """Free text for a person: error messages, reasons, faults, event names."""
 MAX_PATH_LEN = 1024

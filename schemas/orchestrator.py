@@ -9,6 +9,7 @@ from pydantic import Field
 from colonypick.schemas.common import (
     MAX_COLONIES,
     MAX_ITEMS,
+    MAX_LABEL_LEN,
     MAX_NAME_LEN,
     Details,
     Message,
@@ -37,7 +38,7 @@ class RunRequest(Message):
     """Start a picking run."""
 
     plate: str = Field(
-        default="plate", min_length=1, max_length=MAX_NAME_LEN,
+        default="plate", min_length=1, max_length=MAX_LABEL_LEN,
         description="Name of the source plate, for the journal.",
     )
     strategy: PickStrategy = Field(default="inscribed", description="Pick point strategy.")

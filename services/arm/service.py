@@ -387,7 +387,8 @@ def setup(svc: Service, cfg: ArmConfig) -> ArmHandlers:
     svc.answer("move", arm.move)
     svc.answer("syringe", arm.syringe)
     svc.answer("home", arm.home)
-    svc.answer("stop", arm.stop, workers=2)  # a stop must not wait behind a move
+    # a stop must not wait behind a move, nor find its queue full of other callers' stops
+    svc.answer("stop", arm.stop, workers=2, queue_depth=64)
     svc.info_extra = lambda: arm.info().model_dump(mode="json")
     svc.publish_every("state", 1.0 / cfg.state_hz, arm.state)
     return arm

@@ -212,6 +212,34 @@ and a flood costs at most 8 queries' payloads per endpoint.
 """
 
 
+MAX_REQUEST_BYTES = 1024 * 1024
+"""Most bytes of a request's JSON (the payload, or a blob request's header). The largest legal
+request, an ik/solve of `MAX_POINTS` targets, is about 0.4 MB; a bigger one is refused before it
+takes a queue slot or is parsed (parsing 30 MB of JSON took over a second)."""
+MAX_BLOB_BYTES = 64 * 1024 * 1024
+"""Most bytes of a blob request's payload (an image): `vision.max_image_bytes`' default."""
+
+
+def _too_big(query: zenoh.Query, blob: bool) -> ErrorReply | None:
+    """The refusal of a request too large to be worth a queue slot, or None."""
+    payload = query.payload
+    attachment = query.attachment
+    head = len(attachment) if blob and attachment is not None else 0
+    body = len(payload) if payload is not None else 0
+    json_n, blob_n = (head, body) if blob else (body, 0)
+    if json_n > MAX_REQUEST_BYTES:
+        what, n, limit = "request JSON", json_n, MAX_REQUEST_BYTES
+    elif blob_n > MAX_BLOB_BYTES:
+        what, n, limit = "payload", blob_n, MAX_BLOB_BYTES
+    else:
+        return None
+    return ErrorReply(
+        code="invalid_request",
+        message=f"{what} of {n} bytes is over the bus's limit of {limit}",
+        details={"reason": "bad_size", "bytes": n, "limit": limit},
+    )
+
+
 class _Gate:
     """Counts the queries of one queryable that are queued or running; refuses past `depth`.
 
@@ -398,6 +426,17 @@ def _serve(
                 gate.leave()
 
     def on_query(query: zenoh.Query) -> None:
+        # Too large to be honest: refused here, before it holds a slot another caller (arm/stop)
+        # needs, and before a byte of it is copied or parsed.
+        oversized = _too_big(query, blob)
+        if oversized is not None:
+            try:
+                answer_error(query, oversized)
+            except Exception:
+                log.debug("could not refuse an oversized query on %s", key, exc_info=True)
+            finally:
+                query.drop()
+            return
         if not gate.enter():
             # Past the bound: answer here, without reading the payload or queueing anything.
             try:

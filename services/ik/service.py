@@ -85,8 +85,8 @@ class IKHandlers:
         camera_link: link reported by ``ik/fk`` besides the tip when no links are asked for.
         approach_axis: the tool axis in the tip frame (approach constraint).
         max_targets: most targets per request.
-        limit_tolerance: slack on the URDF limits that `ik/fk` joints and `near` must keep
-            [rad or m].
+        limit_tolerance: slack on the URDF limits that `ik/fk` joints must keep [rad or m]
+            (`near` is clipped to the limits).
     """
 
     def __init__(
@@ -150,11 +150,15 @@ class IKHandlers:
                 "invalid_request", f"near lacks the chain joints {missing}",
                 {"chain_joints": kin.chain_names},
             )
-        self.check_limits(near)
         q = np.array([near[n] for n in kin.chain_names], dtype=float)
         if not np.all(np.isfinite(q)):
             raise ServiceError("invalid_request", "near joints must be finite numbers")
-        return q
+        # `near` is a preference, not a motion: a hint past a limit (an arm whose calibrated
+        # home lies a little outside its URDF) is clipped to the limits, never refused
+        free = (-np.inf, np.inf)
+        lo = np.array([self.limits.get(n, free)[0] for n in kin.chain_names], dtype=float)
+        hi = np.array([self.limits.get(n, free)[1] for n in kin.chain_names], dtype=float)
+        return np.clip(q, lo, hi)
 
     def solve(self, req: SolveRequest) -> SolveReply:
         """ik/solve: checked joints for each target (or ``unreachable``)."""

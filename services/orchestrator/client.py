@@ -369,7 +369,9 @@ class StationClient:
                                      blob=blob)  # fmt: skip
                 return call_endpoint(self.session, ep.station, ep.row.path, request, ep.timeout_s)
             except RemoteError as exc:
-                if exc.code == "busy":
+                # Only a full queue (the bus's busy, with its queue_depth) is waited out quietly;
+                # a service's own busy (another motion in progress) is a failure the operator sees.
+                if exc.code == "busy" and "queue_depth" in (exc.error.details or {}):
                     now = time.monotonic()
                     if busy_until is None:
                         busy_until, backoff = now + ep.timeout_s, BUSY_BACKOFF_S
@@ -380,12 +382,13 @@ class StationClient:
                         self._waits.sleep(wait)
                         backoff = min(backoff * 2, self.cfg.retry_wait_s)
                         continue
-                    busy_until = None  # busy for a whole timeout: a transient failure
+                busy_until = None  # busy for a whole timeout, or another outcome: a new run
                 if exc.code not in RETRYABLE:
                     raise
                 transient += 1
                 what = f"{service} answered {exc.code}: {exc.error.message}"
             except (NoReply, CallTimeout) as exc:
+                busy_until = None
                 if done is not None and (rep := done()) is not None:
                     return rep
                 transient += 1

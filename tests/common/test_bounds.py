@@ -24,6 +24,7 @@ from pydantic.fields import FieldInfo
 from colonypick.schemas import arm, camera, ik, orchestrator, vision
 from colonypick.schemas.common import (
     MAX_JOINTS,
+    MAX_LABEL_LEN,
     MAX_NAME_LEN,
     MAX_POINTS,
     MAX_TEXT_LEN,
@@ -110,7 +111,7 @@ def test_every_string_list_and_map_of_every_model_in_the_table_has_a_maximum() -
 
 def test_the_json_schema_export_shows_the_bounds() -> None:
     run = orchestrator.RunRequest.model_json_schema()
-    assert run["properties"]["plate"]["maxLength"] == MAX_NAME_LEN
+    assert run["properties"]["plate"]["maxLength"] == MAX_LABEL_LEN
     solve = ik.SolveRequest.model_json_schema()
     assert solve["properties"]["targets"]["maxItems"] == MAX_POINTS
     move = arm.MoveRequest.model_json_schema()["properties"]["joints"]
@@ -250,11 +251,15 @@ def test_fk_of_base_yaw_1e308_is_out_of_limits_as_arm_move_answers_it(
     assert ei.value.code == "out_of_limits" and ei.value.error.details["joint"] == "elbow_pitch"
 
 
-def test_solve_near_joints_past_their_limits_are_out_of_limits(
+def test_solve_near_joints_past_their_limits_are_a_clipped_hint(
     session: zenoh.Session, ik_service: Any
 ) -> None:
+    """`near` is a preference: past a limit (1e308) it is clipped, and the target is solved
+    within the limits; a non-finite hint is still refused."""
     near = {"base_yaw": 1e308, "shoulder_pitch": 0.0, "elbow_pitch": 0.0, "wrist_pitch": 0.0}
     req = ik.SolveRequest(targets=[Point3(x=0.2, y=0.0, z=0.05)], near=near)
-    with pytest.raises(RemoteError) as ei:
-        call(session, KEYS.ik_solve, req, ik.SolveReply, timeout_s=30)
-    assert ei.value.code == "out_of_limits" and ei.value.error.details["joint"] == "base_yaw"
+    rep = call(session, KEYS.ik_solve, req, ik.SolveReply, timeout_s=30)
+    sol = rep.results[0].solution
+    assert sol is not None
+    fk = call(session, KEYS.ik_fk, ik.FKRequest(joints=sol.joints), ik.FKReply, timeout_s=10)
+    assert fk.poses  # the solution is within the URDF limits: ik/fk accepts it

@@ -96,6 +96,38 @@ def test_a_refusal_does_not_echo_a_huge_field_name_back(session):
         served.undeclare()
 
 
+def test_an_oversized_request_is_refused_before_it_takes_a_slot(session):
+    """A 2 MiB JSON body never reaches the handler nor the queue: with the one slot held by a
+    running query it is still refused as invalid_request (bad_size), not busy."""
+    release, entered, calls = threading.Event(), threading.Event(), []
+
+    def held(req: Named) -> Sum:
+        calls.append(req)
+        entered.set()
+        release.wait(10)
+        return Sum(total=0)
+
+    served = serve(session, "t/held", Named, held, queue_depth=1)
+    try:
+        first = threading.Thread(target=lambda: call(session, "t/held", Named(values={}), Sum,
+                                                     timeout_s=10))
+        first.start()
+        assert entered.wait(5)
+        big = b'{"values": {"k": "' + b"x" * (bus.MAX_REQUEST_BYTES + 1) + b'"}}'
+        replies = list(session.get("t/held", payload=big, timeout=5))
+        err = bus.ErrorReply.model_validate_json(bytes(replies[0].err.payload.to_bytes()))
+        assert err.code == "invalid_request" and err.details["reason"] == "bad_size"
+        with pytest.raises(RemoteError) as exc:  # a normal query finds the slot taken
+            call(session, "t/held", Named(values={}), Sum, timeout_s=5)
+        assert exc.value.code == "busy"
+        release.set()
+        first.join(10)
+        assert len(calls) == 1 and served.in_flight == 0
+    finally:
+        release.set()
+        served.undeclare()
+
+
 def test_a_typed_service_error_and_a_crash_are_distinct_outcomes(session):
     served = serve(session, "t/add", Add, add)
     try:

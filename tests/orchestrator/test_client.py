@@ -144,6 +144,10 @@ def client(router, tmp_path) -> Iterator[Callable[..., Client]]:
         c.close()
 
 
+QUEUE_FULL = {"key": "k", "queue_depth": 8, "in_flight": 8}
+"""The details of the bus's busy: a full queue."""
+
+
 def _png(width: int = 8, height: int = 6) -> bytes:
     ok, buf = cv2.imencode(".png", np.zeros((height, width, 3), np.uint8))
     assert ok
@@ -212,7 +216,7 @@ def test_every_endpoint_sends_busy_again_and_turns_a_typed_error_into_its_failur
     client, method, key, request_type, blob, code, failure, text
 ) -> None:
     c = client()
-    script = Script(ServiceError("busy", "later"), ServiceError(code, "no"))
+    script = Script(ServiceError("busy", "later", QUEUE_FULL), ServiceError(code, "no"))
     c.serve(getattr(c.client.keys, key), request_type, script, blob=blob)
     with pytest.raises(failure) as exc:
         method(c)
@@ -229,6 +233,20 @@ def test_every_endpoint_sends_busy_again_and_turns_a_typed_error_into_its_failur
         assert failed == []
     else:
         assert failed == [{"code": code, "error": "no"}]
+
+
+def test_a_services_own_busy_is_a_failure_the_operator_sees(client) -> None:
+    """busy without the bus's queue details (the arm: another motion in progress) is not waited
+    out quietly: an event per try, retry_wait_s between tries, as any transient failure."""
+    c = client()
+    reply = MoveReply(accepted=True, commanded={"base_yaw": 0.1}, servo_deg={"base_yaw": 90.0},
+                      reached={"base_yaw": 0.1}, elapsed_s=0.1)  # fmt: skip
+    script = Script(ServiceError("busy", "another motion is in progress"), reply)
+    c.serve(c.client.keys.arm_move, MoveRequest, script)
+    assert _move(c) == {"base_yaw": 0.1}
+    assert c.waits.slept == [c.cfg.retry_wait_s]
+    fails = [d for e, d in c.events if e == "arm.call.failed"]
+    assert [f["error"] for f in fails] == ["arm answered busy: another motion is in progress"]
 
 
 def test_unreachable_is_never_sent_again(client) -> None:
@@ -261,9 +279,9 @@ def test_transient_failures_pause_the_run_after_three_in_a_row(client) -> None:
 def test_busy_backs_off_doubling_from_the_hint_up_to_retry_wait(client) -> None:
     c = client(retry_wait_s=0.2)
     reply = FKReply(poses={})
-    hinted = ServiceError("busy", "full", {"retry_after_s": 0.5})
-    script = Script(ServiceError("busy", "full"), ServiceError("busy", "full"), hinted,
-                    ServiceError("busy", "full"), reply)  # fmt: skip
+    hinted = ServiceError("busy", "full", {**QUEUE_FULL, "retry_after_s": 0.5})
+    full = ServiceError("busy", "full", QUEUE_FULL)
+    script = Script(full, full, hinted, full, reply)
     c.serve(c.client.keys.ik_fk, FKRequest, script)
     ep = Endpoint.of(c.cfg.bus.station, "ik/fk", 5.0, colony_failure("ik/fk"))
     assert c.client.request(ep, FKRequest(joints={}, links=[])) == reply
@@ -282,7 +300,7 @@ def test_busy_for_a_whole_timeout_is_a_transient_failure(client) -> None:
     def busy_then_free(_req: FKRequest) -> FKReply:
         calls.append(1)
         if time.monotonic() < free_at:
-            raise ServiceError("busy", "full", {"retry_after_s": 0.05})
+            raise ServiceError("busy", "full", {**QUEUE_FULL, "retry_after_s": 0.05})
         return reply
 
     c.serve(c.client.keys.ik_fk, FKRequest, busy_then_free)

@@ -37,6 +37,10 @@ from tests.vision.test_service import default_vision  # noqa: F401 - the fixture
 
 KEYS = Keys("local")
 
+DECODE_WOULD_TAKE_MS = 2000
+"""Far under what decoding the bomb takes (~8 s) and far over the header check (~5 ms): a refusal
+faster than this was not decoded, on a loaded 2-core machine too."""
+
 
 def _segment(session: zenoh.Session, blob: bytes, **req: Any) -> SegmentReply:
     reply, _ = call_blob(session, KEYS.vision_segment, SegmentRequest(**req), SegmentReply,
@@ -84,11 +88,12 @@ def test_a_20000x20000_png_is_refused_in_milliseconds_and_never_decoded(
         assert err.error.details is not None
         assert err.error.details["reason"] == "bad_size"
         assert err.error.details["cause"] == "too_many_pixels"
-    assert max(times) < 100, times
+    # not a speed target (bench/bad_inputs.py measures that): decoding it takes ~8 s
+    assert max(times) < DECODE_WOULD_TAKE_MS, times
     assert _max_rss_mb() - rss0 < 300  # decoding it would take 1.2 GB
     # one just over the configured limit says its size and the limit
     err, ms = _refusal(session, png_bomb(4097, 4097))
-    assert ms < 100
+    assert ms < DECODE_WOULD_TAKE_MS
     assert err.error.details is not None
     assert err.error.details["width"] == 4097 and err.error.details["max_pixels"] == (
         DEFAULT_MAX_PIXELS)
@@ -111,11 +116,11 @@ def test_a_big_image_within_the_limit_still_segments_and_jpeg_headers_are_measur
     # a real 5000 x 4000 JPEG (20 MP, over the 16.8 MP default): refused from its header
     over = cv2.imencode(".jpg", np.zeros((4000, 5000, 3), np.uint8))[1].tobytes()
     err, ms = _refusal(session, over)
-    assert ms < 100 and err.error.details is not None
+    assert ms < DECODE_WOULD_TAKE_MS and err.error.details is not None
     assert (err.error.details["width"], err.error.details["height"]) == (5000, 4000)
     # a JPEG whose frame header claims 60000 x 60000
     err, ms = _refusal(session, jpeg_with_size(60000, 60000))
-    assert ms < 100 and err.error.details is not None
+    assert ms < DECODE_WOULD_TAKE_MS and err.error.details is not None
     assert err.error.details["cause"] == "too_many_pixels"
 
 
