@@ -113,10 +113,11 @@ class LineReader:
     """Splits the bytes of the serial port into lines, however they arrive in chunks.
 
     `feed(chunk)` returns the complete lines (without their line feed; blank ones dropped) in
-    order. A line that grows past `max_line` bytes without a line feed is noise: what came before
-    its last `$` (where a frame may be starting) is dropped, or all of it, and the line that
+    order, each from its last `$` (a frame starts there: noise before it on the same line is
+    dropped, as the firmware drops it). A line that grows past `max_line` bytes without a line
+    feed is noise: what came before its last `$` is dropped, or all of it, and the line that
     finally ends there comes out as what is left (a fragment `decode` refuses). So memory stays
-    bounded whatever the port sends, and a frame after noise is still found.
+    bounded whatever the port sends, and a frame after noise is always found.
     """
 
     def __init__(self, max_line: int = MAX_LINE) -> None:
@@ -135,6 +136,10 @@ class LineReader:
         start = 0
         while (end := self._buf.find(b"\n", start)) >= 0:
             line = bytes(self._buf[start:end])
+            mark = line.rfind(b"$")
+            if mark > 0:  # a frame starts at its `$`, as the firmware restarts one there
+                self.dropped += mark
+                line = line[mark:]
             if line.strip():
                 lines.append(line)
             start = end + 1

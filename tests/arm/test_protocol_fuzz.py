@@ -169,7 +169,8 @@ def test_the_line_reader_gives_the_same_lines_however_the_bytes_are_chunked(
     parts: list[bytes], cuts: list[int]
 ) -> None:
     stream = b"".join(p if p.endswith(b"\n") else p + b"\n" for p in parts)
-    whole = [line for line in stream.split(b"\n")[:-1] if line.strip()]
+    lines = (line[max(line.rfind(b"$"), 0):] for line in stream.split(b"\n")[:-1])
+    whole = [line for line in lines if line.strip()]
     reader = protocol.LineReader()
     got: list[bytes] = []
     i = 0
@@ -195,9 +196,9 @@ def test_the_line_reader_stays_bounded_and_finds_a_frame_after_noise(
         lines += reader.feed(stream[i : i + chunk])
         assert reader.pending <= 128
     assert lines  # the frame's line always ends the stream
-    # a frame after noise without a line feed is found when the noise was long enough to be
-    # dropped; either way the last line ends with the frame
-    assert lines[-1].endswith(frame.rstrip(b"\n"))
+    # the frame after noise on the same line is found whole, however the bytes arrived
+    assert lines[-1] == frame.rstrip(b"\n")
+    assert protocol.decode(lines[-1]).raw == lines[-1]
 
 
 # the firmware's parser, through simavr ------------------------------------------------------------
