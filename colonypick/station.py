@@ -446,13 +446,19 @@ class Station:
         return self._call(self.keys.arm_stop, StopRequest(), JointsReply, timeout_s)
 
     def capture(
-        self, decode: bool = False, timeout_s: float | None = None, **fields: Any
+        self,
+        decode: bool = False,
+        timeout_s: float | None = None,
+        max_pixels: int = 4096 * 4096,
+        **fields: Any,
     ) -> Frame:
         """Capture one frame from the camera.
 
         Args:
             decode: also decode it to an RGB array (needs OpenCV: the `camera` extra).
             timeout_s: reply timeout [s]; None uses the station's.
+            max_pixels: with `decode`, a frame whose header states more pixels is refused
+                (`ImageError`, a `ValueError`) before it is decoded.
             **fields: the `CaptureRequest` fields: `encoding` ("image/jpeg" | "image/png"),
                 `jpeg_quality`.
 
@@ -479,7 +485,7 @@ class Station:
                     "capture(decode=True) needs OpenCV and Pillow: pip install 'colonypick[camera]'"
                 ) from exc
             # measured from its header before decoding (ImageError, a ValueError, otherwise)
-            bgr = decode_checked(data, flags=cv2.IMREAD_COLOR)
+            bgr = decode_checked(data, max_pixels=max_pixels, flags=cv2.IMREAD_COLOR)
             frame.image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         return frame
 

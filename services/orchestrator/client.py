@@ -532,16 +532,20 @@ class StationClient:
         self._emit("camera.capture.started")
         header, image = self.request(self.ep_capture, CaptureRequest(encoding="image/png"))
         data = image or b""
+        refused = None
         try:  # measured from its header first: a camera's frame is no more trusted than a request
-            decoded: np.ndarray | None = decode_checked(data, flags=cv2.IMREAD_COLOR)
-        except ImageError:
-            decoded = None
+            decoded: np.ndarray | None = decode_checked(
+                data, max_pixels=self.cfg.max_frame_pixels, flags=cv2.IMREAD_COLOR
+            )
+        except ImageError as exc:
+            decoded, refused = None, str(exc)
         if decoded is None or decoded.shape[:2] != (header.height, header.width):
             self._emit(
                 "camera.capture.failed",
-                error="frame does not decode" if decoded is None else "frame size differs",
+                error=refused or ("frame does not decode" if decoded is None
+                                  else "frame size differs"),
                 bytes=len(data),
-            )
+            )  # fmt: skip
             raise Retake("camera frames do not decode")
         return Frame(header, data, decoded)
 

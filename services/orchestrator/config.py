@@ -166,6 +166,11 @@ class OrchestratorConfig(ServiceConfig):
     segment_timeout_s: float = Field(default=30.0, gt=0, description="Timeout of vision [s].")
     move_timeout_s: float = Field(default=40.0, gt=0, description="Timeout of one arm motion [s].")
     capture_retries: int = Field(default=3, ge=1, description="Frames tried before giving up.")
+    max_frame_pixels: int = Field(
+        default=4096 * 4096, ge=1, le=16384 * 16384,
+        description="Most pixels a camera frame's header may state before it is decoded (a "
+        "20 MP camera needs 5472 x 3648); keep vision's max_pixels as large.",
+    )
     retry_wait_s: float = Field(default=0.5, gt=0, description="Wait before retrying a call [s].")
     needed_services: list[str] = Field(
         default_factory=lambda: ["camera", "vision", "ik", "arm"],

@@ -397,12 +397,22 @@ def test_a_frame_is_checked_against_its_header(client) -> None:
     c.serve(c.client.keys.camera_capture, CaptureRequest, script)
     frame = c.client.capture()
     assert frame.image.shape == (6, 8, 3) and frame.data == _png(8, 6)
-    for error in ("frame size differs", "frame does not decode"):
+    for error in ("frame size differs", "could not be decoded"):
         c.events.clear()
         with pytest.raises(Retake):
             c.client.capture()
         assert c.events[-1][0] == "camera.capture.failed"
-        assert c.events[-1][1]["error"] == error
+        assert error in c.events[-1][1]["error"]
+
+
+def test_a_frame_over_max_frame_pixels_is_refused_from_its_header(client) -> None:
+    c = client(max_frame_pixels=47)
+    script = Script((_header(8, 6), _png(8, 6)), (_header(6, 6), _png(6, 6)))
+    c.serve(c.client.keys.camera_capture, CaptureRequest, script)
+    with pytest.raises(Retake):
+        c.client.capture()  # 48 pixels
+    assert "47" in c.events[-1][1]["error"]
+    assert c.client.capture().image.shape == (6, 6, 3)  # 36
 
 
 def test_a_missing_service_pauses_the_run_with_its_name(router, tmp_path) -> None:
