@@ -8,15 +8,20 @@
     DIR/certs/<name>-key.pem       its private key (0600)
     DIR/router.json5               the router: mTLS listener, access control, default deny
     DIR/<name>.json5               one client config per identity (mTLS, its own key pair)
-    DIR/identities.json            the identities and their roles (what `issue` adds to)
+    DIR/identities.json            the identities, their roles and stations (what `issue` adds to)
 
 `issue NAME` adds one identity signed by the same CA and writes `router.json5` again. The access
 control of `router.json5` is generated from the endpoint table (`colonypick.schemas.endpoints`):
 nothing is allowed that `grants` does not list, and a name whose role is not one of `ROLES` gets
 nothing at all (its certificate gets it onto the network, never onto a key).
 
-Every key is written with the station wildcard (`colonypick/*/arm/move`), so one router serves
-several stations. docs/deployment.md, Security for multi-machine labs, shows the files.
+Every identity belongs to one station (`--station`, default `local`): its rules name that
+station's keys only (`colonypick/local/arm/move`), so one router serves several stations and an
+identity of station `b` can neither serve nor ask station `local`'s keys. An identity of station
+`*` (given explicitly) spans every station: a vision worker shared by several stations. Only the
+liveliness tokens of every station may be listed and followed by every listed identity (they say
+which services are alive, nothing more); each identity holds only its own station's token.
+docs/deployment.md, Security for multi-machine labs, shows the files.
 """
 
 from __future__ import annotations
@@ -27,18 +32,23 @@ import json
 import os
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from colonypick.schemas.endpoints import SERVICES, TABLE, Endpoint
-from colonypick.schemas.keys import PREFIX
+from colonypick.schemas.keys import PREFIX, check_station
 
 ROLES: tuple[str, ...] = ("router", "orchestrator", "camera", "vision", "ik", "arm", "operator",
                           "view")
 """The built-in roles; `init` makes one identity of each name by default."""
 
 DEFAULT_IDENTITIES: tuple[str, ...] = ROLES
+
+DEFAULT_STATION = "local"
+"""The station of `init` unless `--station` names another (the services' default station too)."""
+ALL_STATIONS = "*"
+"""The station of an identity that spans every station (never a default: `--station '*'`)."""
 
 MANIFEST = "identities.json"
 CA_KEY = "ca-key.pem"
@@ -64,6 +74,11 @@ _SERVICE_SUBSCRIBES: dict[str, tuple[str, ...]] = {
 }
 # the arm's endpoints that do not move it; every other arm queryable is motion (fails closed)
 ARM_SAFE: tuple[str, ...] = ("stop", "info")
+# what `view` may ask of the orchestrator, beyond `_ALWAYS`: start, control and follow runs. A
+# new orchestrator endpoint is not in it (fails closed): `destinations` (whose `retire` sends the
+# next run to a used plate's A1) is the operator's.
+VIEW_CALLS: tuple[str, ...] = ("orchestrator/run", "orchestrator/control", "orchestrator/status",
+                               "orchestrator/info")
 # what every listed identity may ask: halt the arm, and each service's info and status
 _ALWAYS: tuple[str, ...] = ("arm/stop", "orchestrator/status")
 # who follows the services' liveliness tokens (the others may list them once: `status`)
@@ -93,6 +108,14 @@ def check_host(host: str) -> str:
             raise SecureError(f"invalid --host {host!r}: give a DNS name or an IP address"
                               ) from None
     return host
+
+
+def check_station_name(station: str) -> str:
+    """`station` if it is a station name or `*` (every station)."""
+    try:
+        return check_station(station)
+    except ValueError as exc:
+        raise SecureError(f"invalid --station: {exc}") from None
 
 
 def check_role(role: str | None) -> str | None:
@@ -154,7 +177,7 @@ def grants(role: str | None) -> Grants:
         calls += _paths(queryables)
         subscribes += _paths(publishers)
     elif role == "view":  # start and control runs, watch them
-        calls += _paths(e for e in queryables if e.service == "orchestrator")
+        calls += VIEW_CALLS
         subscribes += ["camera/preview", "orchestrator/events"]
     elif role == "orchestrator":
         calls += _paths(e for e in queryables if e.service != "orchestrator")
@@ -180,39 +203,51 @@ def _in_table_order(paths: Iterable[str]) -> tuple[str, ...]:
     return tuple(e.path for e in TABLE if e.path in wanted)
 
 
-def _k(path: str) -> str:
-    return f"{PREFIX}/*/{path}"
+def _k(path: str, station: str) -> str:
+    return f"{PREFIX}/{station}/{path}"
 
 
-def acl(identities: dict[str, str | None]) -> dict[str, Any]:
+def subject_id(role: str, station: str) -> str:
+    """The id of the subject (and policy) of `role`'s identities of `station`: `ik@local`."""
+    return f"{role}@{station}"
+
+
+def acl(identities: dict[str, str | None], stations: dict[str, str] | None = None,
+        default_station: str = DEFAULT_STATION) -> dict[str, Any]:
     """The router's `access_control` section for `{identity: role}`, default deny.
 
-    Each role with at least one identity is one subject (its identities' certificate common
-    names) with its own rules. How a message passes the router: the caller's `query` comes in
-    (ingress) and goes out to the server (egress); the server's `reply` comes in and goes out to
-    the caller. So a queryable only ever gets queries, and its replies only ever reach anyone,
-    when its identity holds the serve rule of that key: an impostor's declaration, the queries
-    to it and its replies are all denied.
+    `stations` gives each identity's station (else `default_station`). Each (role, station) with
+    at least one identity is one subject (its identities' certificate common names) with its own
+    rules, on that station's keys (`colonypick/<station>/...`; `*`: every station's). How a
+    message passes the router: the caller's `query` comes in (ingress) and goes out to the server
+    (egress); the server's `reply` comes in and goes out to the caller. So a queryable only ever
+    gets queries, and its replies only ever reach anyone, when its identity holds the serve rule
+    of that key: an impostor's declaration, the queries to it and its replies are all denied,
+    and so are those of a service of another station on this station's keys.
     """
+    stations = dict(stations or {})
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
-    by_role: dict[str, list[str]] = {}
+    by_subject: dict[tuple[str, str], list[str]] = {}
     for name, role in sorted(identities.items()):
         if role is not None and role != "router":
-            by_role.setdefault(role, []).append(name)
-    for role in ROLES:
-        names = by_role.get(role)
-        if not names:
-            continue  # a subject with no names must never exist: it could match anyone
+            station = check_station_name(stations.get(name, default_station))
+            by_subject.setdefault((role, station), []).append(name)
+    for (role, station), names in sorted(by_subject.items(),
+                                         key=lambda x: (ROLES.index(x[0][0]), x[0][1])):
+        # a subject with no names must never exist (it could match anyone): none is made here
         g = grants(role)
+        sid = subject_id(role, station)
         mine: list[dict[str, Any]] = []
 
         def rule(what: str, flow: str, messages: list[str], paths: Sequence[str],
-                 role: str = role, mine: list[dict[str, Any]] = mine) -> None:
+                 sid: str = sid, station: str = station, mine: list[dict[str, Any]] = mine
+                 ) -> None:
             if paths:
-                mine.append({"id": f"{role}/{what}", "permission": "allow", "flows": [flow],
-                             "messages": messages, "key_exprs": [_k(p) for p in paths]})
+                mine.append({"id": f"{sid}/{what}", "permission": "allow", "flows": [flow],
+                             "messages": messages,
+                             "key_exprs": [_k(p, station) for p in paths]})
 
         rule("serve", "ingress", ["declare_queryable", "reply"], g.serves)
         rule("serve-asked", "egress", ["query"], g.serves)
@@ -224,13 +259,16 @@ def acl(identities: dict[str, str | None]) -> dict[str, Any]:
         rule("call-answered", "egress", ["reply"], g.calls)
         rule("subscribe", "ingress", ["declare_subscriber"], g.subscribes)
         rule("subscribe-fed", "egress", ["put"], g.subscribes)
+        # which services are alive, of every station: a shared worker's `colonypick/*/alive/...`
+        # token reaches each station's orchestrator, and `status` lists it
+        every = ALL_STATIONS
         rule("liveliness", "ingress",
              ["liveliness_query", *(["declare_liveliness_subscriber"] if g.watches else [])],
-             ["alive/*"])
-        rule("liveliness-fed", "egress", ["liveliness_token"], ["alive/*"])
+             ["alive/*"], station=every)
+        rule("liveliness-fed", "egress", ["liveliness_token"], ["alive/*"], station=every)
         rules += mine
-        subjects.append({"id": role, "cert_common_names": names})
-        policies.append({"id": role, "rules": [r["id"] for r in mine], "subjects": [role]})
+        subjects.append({"id": sid, "cert_common_names": names})
+        policies.append({"id": sid, "rules": [r["id"] for r in mine], "subjects": [sid]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -304,14 +342,14 @@ def tls_section(d: Path, name: str, side: str) -> dict[str, Any]:
     }
 
 
-def router_config(d: Path, identities: dict[str, str | None], listen: str) -> dict[str, Any]:
-    """The router's Zenoh config: mTLS on `listen`, access control from `acl`."""
+def router_config(d: Path, m: Manifest) -> dict[str, Any]:
+    """The router's Zenoh config: mTLS on the manifest's listener, access control from `acl`."""
     return {
         "mode": "router",
-        "listen": {"endpoints": [listen]},
+        "listen": {"endpoints": [m.listen]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"link": {"protocols": ["tls"], "tls": tls_section(d, "router", "listen")}},
-        "access_control": acl(identities),
+        "access_control": acl(m.identities, m.stations, m.station),
     }
 
 
@@ -327,11 +365,25 @@ def client_config(d: Path, name: str, connect: str) -> dict[str, Any]:
 
 @dataclass
 class Manifest:
-    """`DIR/identities.json`: the identities, their roles, the router's names and endpoints."""
+    """`DIR/identities.json`: the identities, their roles and stations, the router's endpoints.
+
+    Attributes:
+        identities: each identity's role (None: it gets nothing).
+        hosts: the names and addresses the clients dial the router by.
+        port: the router's TLS port.
+        station: the station of `init` (what `issue` gives a new identity by default).
+        stations: each identity's station (`*`: every station); one not named is `station`'s.
+    """
 
     identities: dict[str, str | None]
     hosts: list[str]
     port: int
+    station: str = DEFAULT_STATION
+    stations: dict[str, str] = field(default_factory=dict)
+
+    def station_of(self, name: str) -> str:
+        """The station of identity `name`."""
+        return self.stations.get(name, self.station)
 
     @property
     def listen(self) -> str:
@@ -346,22 +398,38 @@ class Manifest:
 
     @classmethod
     def load(cls, d: Path) -> Manifest:
-        """Read `DIR/identities.json`."""
+        """Read `DIR/identities.json`.
+
+        Each identity is `{"role": ..., "station": ...}`. A file of before the stations (each
+        identity only its role, no `station`) is read as `init`'s default station, `local`, for
+        every identity: what the services of such a lab run as unless configured otherwise.
+        """
         path = d / MANIFEST
         try:
             data = json.loads(path.read_text())
-            return cls(dict(data["identities"]), list(data["hosts"]), int(data["port"]))
+            station = check_station_name(str(data.get("station", DEFAULT_STATION)))
+            roles: dict[str, str | None] = {}
+            stations: dict[str, str] = {}
+            for name, v in dict(data["identities"]).items():
+                if isinstance(v, dict):
+                    roles[name] = check_role(v["role"])
+                    stations[name] = check_station_name(str(v.get("station", station)))
+                else:  # the old form: the role alone
+                    roles[name] = check_role(v)
+                    stations[name] = station
+            return cls(roles, list(data["hosts"]), int(data["port"]), station, stations)
         except FileNotFoundError:
             raise SecureError(f"{path} not found: run `colonypick secure init --dir {d}` first"
                               ) from None
-        except (ValueError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError, AttributeError, SecureError) as exc:
             raise SecureError(f"{path} is not a colonypick identities file: {exc}") from exc
 
     def save(self, d: Path) -> None:
         """Write `DIR/identities.json`."""
+        ids = {n: {"role": r, "station": self.station_of(n)} for n, r in self.identities.items()}
         (d / MANIFEST).write_text(json.dumps(
-            {"identities": self.identities, "hosts": self.hosts, "port": self.port}, indent=2)
-            + "\n")
+            {"identities": ids, "station": self.station, "hosts": self.hosts, "port": self.port},
+            indent=2) + "\n")
 
 
 # certificates -------------------------------------------------------------------------------------
@@ -487,30 +555,33 @@ def write_configs(d: Path, m: Manifest) -> list[Path]:
     """`router.json5` from the manifest, and the client config of every identity but router."""
     written = [d / "router.json5"]
     (d / "router.json5").write_text(_json5(
-        router_config(d, m.identities, m.listen),
+        router_config(d, m),
         "made by `colonypick secure`: do not edit, run `colonypick secure issue` instead"))
     for name in m.identities:
         if name == "router":
             continue
         p = d / f"{name}.json5"
         p.write_text(_json5(client_config(d, name, m.connect),
-                            f"identity {name} (role {m.identities[name] or 'none'})"))
+                            f"identity {name} (role {m.identities[name] or 'none'}, station "
+                            f"{m.station_of(name)})"))
         written.append(p)
     return written
 
 
 def init(d: Path, identities: Sequence[str] = DEFAULT_IDENTITIES, *, hosts: Sequence[str] = (),
          port: int = DEFAULT_PORT, roles: dict[str, str] | None = None,
-         force: bool = False) -> Manifest:
+         station: str = DEFAULT_STATION, force: bool = False) -> Manifest:
     """A new CA in `d`, a key pair and certificate per identity, the router and client configs.
 
     An identity named after a role (`ROLES`) has that role; another name has the role `roles`
-    gives it, or none (it gets nothing). `router` is always made (the router needs it).
+    gives it, or none (it gets nothing). `router` is always made (the router needs it). Every
+    identity belongs to `station` (its rules name that station's keys; `*`: every station's).
 
     Raises:
         SecureError: `d` already holds a CA (and not `force`), or a name or role is invalid.
     """
     names = list(dict.fromkeys(["router", *(check_name(n) for n in identities)]))
+    check_station_name(station)
     roles = dict(roles or {})
     for r in roles.values():
         check_role(r)
@@ -531,7 +602,8 @@ def init(d: Path, identities: Sequence[str] = DEFAULT_IDENTITIES, *, hosts: Sequ
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     make_ca(d)
-    m = Manifest({n: roles.get(n, n if n in ROLES else None) for n in names}, list(hosts), port)
+    m = Manifest({n: roles.get(n, n if n in ROLES else None) for n in names}, list(hosts), port,
+                 station, {n: station for n in names})
     for n in names:
         make_cert(d, n, hosts)
     m.save(d)
@@ -539,23 +611,35 @@ def init(d: Path, identities: Sequence[str] = DEFAULT_IDENTITIES, *, hosts: Sequ
     return m
 
 
-def issue(d: Path, name: str, *, role: str | None = None, force: bool = False) -> Manifest:
+def issue(d: Path, name: str, *, role: str | None = None, station: str | None = None,
+          force: bool = False) -> Manifest:
     """Add identity `name` signed by the CA of `d`; write `router.json5` again.
 
-    Its role is `role`, or its name when that is one of `ROLES`, or none (it gets nothing).
+    Its role is `role`, or its name when that is one of `ROLES`, or none (it gets nothing). Its
+    station is `station`, else the station of `init` (`*`: every station). With `force` an
+    existing identity keeps its role and station unless `role` or `station` is given.
 
     Raises:
         SecureError: no CA in `d`, `name` exists already (and not `force`), bad name or role.
     """
     check_name(name)
     check_role(role)
+    if station is not None:
+        check_station_name(station)
     d = d.absolute()
     m = Manifest.load(d)
     if name in m.identities and not force:
         raise SecureError(f"identity {name!r} exists already in {d} (role "
                           f"{m.identities[name] or 'none'}); --force issues it a new key pair")
     _load_ca(d)
-    m.identities[name] = role if role is not None else (name if name in ROLES else None)
+    if name not in m.identities:
+        m.identities[name] = name if name in ROLES else None
+        m.stations[name] = m.station
+    # --force: a new key pair; its role and station stay unless given
+    if role is not None:
+        m.identities[name] = role
+    if station is not None:
+        m.stations[name] = station
     make_cert(d, name, m.hosts)
     m.save(d)
     write_configs(d, m)
@@ -576,6 +660,9 @@ def register(subparsers: Any) -> None:
                    help="a name or address the clients dial the router by (repeatable); the "
                    "first one goes into the client configs")
     q.add_argument("--port", type=int, default=DEFAULT_PORT, help="the router's TLS port")
+    q.add_argument("--station", default=DEFAULT_STATION,
+                   help="the station the identities belong to: their rules name only its keys "
+                   "(default %(default)s; '*' spans every station)")
     q.add_argument("--force", action="store_true", help="replace an existing CA (every old "
                    "certificate stops working)")
     q.set_defaults(func=cmd_init)
@@ -584,13 +671,18 @@ def register(subparsers: Any) -> None:
     q.add_argument("name", help="the identity (the certificate's common name)")
     q.add_argument("--dir", required=True, help="the folder of `secure init`")
     q.add_argument("--role", default=None, choices=ROLES,
-                   help="what it may do (default: its name's role if it is one, else nothing)")
+                   help="what it may do (default: its name's role if it is one, else "
+                   "nothing; with --force: its role so far)")
+    q.add_argument("--station", default=None,
+                   help="the station it belongs to (default: that of `secure init`; '*': every "
+                   "station, e.g. a vision worker shared by several stations)")
     q.add_argument("--force", action="store_true", help="issue an existing identity again")
     q.set_defaults(func=cmd_issue)
 
 
 def _summary(d: Path, m: Manifest) -> str:
     roles = ", ".join(f"{n} ({r or 'no role: nothing allowed'})" for n, r in m.identities.items())
+    roles += f"; station {m.station}"
     return f"{d}: identities {roles}; router {m.listen}, clients dial {m.connect}"
 
 
@@ -604,7 +696,8 @@ def cmd_init(args: Any) -> int:
     t0 = time.monotonic()
     names = [n.strip() for n in args.identities.split(",") if n.strip()]
     try:
-        m = init(Path(args.dir), names, hosts=args.host, port=args.port, force=args.force)
+        m = init(Path(args.dir), names, hosts=args.host, port=args.port, station=args.station,
+                 force=args.force)
     except SecureError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return USAGE
@@ -619,10 +712,12 @@ def cmd_issue(args: Any) -> int:
     from colonypick.services.common.exitcodes import USAGE, ExitCode
 
     try:
-        m = issue(Path(args.dir), args.name, role=args.role, force=args.force)
+        m = issue(Path(args.dir), args.name, role=args.role, station=args.station,
+                  force=args.force)
     except SecureError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return USAGE
-    print(f"issued {args.name} (role {m.identities[args.name] or 'none: nothing allowed'}); "
+    print(f"issued {args.name} (role {m.identities[args.name] or 'none: nothing allowed'}, "
+          f"station {m.station_of(args.name)}); "
           f"{Path(args.dir) / 'router.json5'} written again: restart the router")
     return ExitCode.OK

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import stat
@@ -153,28 +154,94 @@ def test_issue_adds_a_name_that_gets_nothing_unless_given_a_role(tmp_path: Path)
     names = {n for ns in subjects.values() for n in ns}
     assert "dashboard" not in names  # in no subject: the default, deny, is all it gets
     assert (tmp_path / "dashboard.json5").is_file()
-    assert subjects["view"] == ["tablet", "view"]
-    assert subjects["vision"] == ["vision", "vision2"]
+    assert subjects["view@local"] == ["tablet", "view"]
+    assert subjects["vision@local"] == ["vision", "vision2"]
     assert "router" not in names  # the router's own certificate is no client
     assert all(subjects.values())  # a subject without names must never be written
 
 
-def _rules_of(ac: dict, role: str) -> list[dict]:
-    (policy,) = [p for p in ac["policies"] if p["subjects"] == [role]]
+def test_every_identity_belongs_to_a_station_and_its_rules_name_only_that_station(
+        tmp_path: Path) -> None:
+    r = run_cli("secure", "init", "--dir", str(tmp_path), "--station", "b",
+                "--identities", "orchestrator,ik,vision")
+    assert r.returncode == 0, r.stderr
+    assert run_cli("secure", "issue", "ik-local", "--role", "ik", "--station", "local",
+                   "--dir", str(tmp_path)).returncode == 0
+    assert run_cli("secure", "issue", "shared", "--role", "vision", "--station", "*",
+                   "--dir", str(tmp_path)).returncode == 0
+    assert run_cli("secure", "issue", "tablet", "--role", "view",
+                   "--dir", str(tmp_path)).returncode == 0  # the init's station: b
+    m = json.loads((tmp_path / "identities.json").read_text())
+    assert m["station"] == "b"
+    assert m["identities"]["ik-local"] == {"role": "ik", "station": "local"}
+    assert m["identities"]["shared"] == {"role": "vision", "station": "*"}
+    assert m["identities"]["tablet"] == {"role": "view", "station": "b"}
+    secure.issue(tmp_path, "shared", force=True)  # a new key pair keeps its station
+    assert secure.Manifest.load(tmp_path).station_of("shared") == "*"
+    assert _subjects(tmp_path) == {"orchestrator@b": ["orchestrator"], "vision@*": ["shared"],
+                                   "vision@b": ["vision"], "ik@b": ["ik"],
+                                   "ik@local": ["ik-local"], "view@b": ["tablet"]}
+    ac = _config(tmp_path / "router.json5")["access_control"]
+    for role, station in (("ik", "b"), ("ik", "local"), ("vision", "*"), ("orchestrator", "b")):
+        rules = _rules_of(ac, role, station)
+        for r in rules:
+            stations = {k.split("/")[1] for k in r["key_exprs"]}
+            assert stations == ({"*"} if "alive/*" in r["key_exprs"][0] else {station}), r
+    assert _keys(_rules_of(ac, "ik", "local"), "ingress", "declare_queryable", "b") == set()
+    assert _keys(_rules_of(ac, "orchestrator", "b"), "ingress", "query", "local") == set()
+    assert _keys(_rules_of(ac, "vision", "*"), "ingress", "declare_queryable", "*") == {
+        "vision/segment", "vision/info"}
+
+
+def test_an_identities_file_of_before_the_stations_is_read_as_local(tmp_path: Path) -> None:
+    secure.init(tmp_path, ["orchestrator", "ik"])
+    (tmp_path / "identities.json").write_text(json.dumps(  # the old form: name -> role
+        {"identities": {"router": "router", "orchestrator": "orchestrator", "ik": "ik"},
+         "hosts": [], "port": 7447}))
+    m = secure.issue(tmp_path, "ik2", role="ik")
+    assert m.station == "local" and m.station_of("ik") == m.station_of("ik2") == "local"
+    assert _subjects(tmp_path)["ik@local"] == ["ik", "ik2"]
+    saved = json.loads((tmp_path / "identities.json").read_text())
+    assert saved["identities"]["orchestrator"] == {"role": "orchestrator", "station": "local"}
+
+
+@pytest.mark.parametrize("argv", [["init", "--station", "B!"], ["issue", "x", "--station", "a/b"]])
+def test_a_bad_station_is_refused(tmp_path: Path, argv: list[str]) -> None:
+    if argv[0] == "issue":
+        secure.init(tmp_path / "lab", ["orchestrator"])
+    r = run_cli("secure", *argv, "--dir", str(tmp_path / "lab"))
+    assert r.returncode == 64 and "invalid --station" in r.stderr, r.stderr
+    if argv[0] == "issue":
+        assert "x" not in secure.Manifest.load(tmp_path / "lab").identities
+    else:
+        assert not (tmp_path / "lab").exists()
+
+
+def _rules_of(ac: dict, role: str, station: str = "local") -> list[dict]:
+    (policy,) = [p for p in ac["policies"] if p["subjects"] == [f"{role}@{station}"]]
     return [r for r in ac["rules"] if r["id"] in policy["rules"]]
 
 
-def _keys(rules: list[dict], flow: str, message: str) -> set[str]:
-    return {k.removeprefix("colonypick/*/") for r in rules
-            if flow in r["flows"] and message in r["messages"] for k in r["key_exprs"]}
+def _keys(rules: list[dict], flow: str, message: str, station: str | None = None) -> set[str]:
+    """The paths of the rules' keys (`arm/move`); with `station`, only that station's keys."""
+    out = set()
+    for r in rules:
+        if flow in r["flows"] and message in r["messages"]:
+            for k in r["key_exprs"]:
+                prefix, st, path = k.split("/", 2)
+                assert prefix == "colonypick", k
+                if station is None or st == station:
+                    out.add(path)
+    return out
 
 
 def test_the_acl_comes_from_the_endpoint_table() -> None:
     ac = secure.acl({n: n for n in secure.ROLES})
     assert all(r["permission"] == "allow" for r in ac["rules"])  # deny is the default, alone
     paths = {e.path for e in TABLE} | {f"alive/{s}" for s in {e.service for e in TABLE}}
-    for r in ac["rules"]:
-        assert all(k.startswith("colonypick/*/") for k in r["key_exprs"]), r
+    for r in ac["rules"]:  # the station's own keys; only the liveliness of every station
+        assert all(k.startswith("colonypick/local/") or re.fullmatch(r"colonypick/\*/alive/\*", k)
+                   for k in r["key_exprs"]), r
         assert _keys([r], r["flows"][0], r["messages"][0]) <= paths | {"alive/*"}, r
     motion = set(secure.arm_motion())
     assert {"arm/move", "arm/syringe", "arm/home"} <= motion
@@ -195,7 +262,10 @@ def test_the_acl_comes_from_the_endpoint_table() -> None:
         assert {e.path for e in TABLE if e.name == "info"} <= calls
         assert bool(calls & motion) == (role in ("orchestrator", "operator")), role
     view = _keys(_rules_of(ac, "view"), "ingress", "query")
-    assert {"orchestrator/run", "orchestrator/control"} <= view
+    # an explicit list: a new orchestrator endpoint (destinations: `retire`) is not view's
+    assert {p for p in view if p.startswith("orchestrator/")} == {
+        "orchestrator/run", "orchestrator/control", "orchestrator/status", "orchestrator/info"}
+    assert "orchestrator/destinations" in _keys(_rules_of(ac, "operator"), "ingress", "query")
     assert _keys(_rules_of(ac, "view"), "ingress", "declare_subscriber") == {
         "camera/preview", "orchestrator/events"}
     orch = _keys(_rules_of(ac, "orchestrator"), "ingress", "query")
@@ -212,7 +282,12 @@ def test_the_acl_comes_from_the_endpoint_table() -> None:
 
 
 class Lab:
-    """A `secure init` folder (plus `dashboard`, no role) and its router on loopback."""
+    """A `secure init` folder and its router on loopback.
+
+    Beside the default identities of station `local`: `dashboard` (no role), `ik-b` and `orch-b`
+    (the ik and orchestrator of station `b`), `vision-all` (a vision worker of every station),
+    and `arm-p`, `camera-p`, `orchestrator-p`, `vision-p` of station `pubsub`.
+    """
 
     def __init__(self, d: Path, endpoint: str) -> None:
         self.dir = d
@@ -242,6 +317,11 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
     d = tmp_path_factory.mktemp("secure") / "lab"
     assert run_cli("secure", "init", "--dir", str(d)).returncode == 0
     assert run_cli("secure", "issue", "dashboard", "--dir", str(d)).returncode == 0
+    pubsub = [(f"{role}-p", role, "pubsub") for role in ("arm", "camera", "orchestrator", "vision")]
+    for name, role, station in (("ik-b", "ik", "b"), ("orch-b", "orchestrator", "b"),
+                                ("vision-all", "vision", "*"), *pubsub):
+        r = run_cli("secure", "issue", name, "--role", role, "--station", station, "--dir", str(d))
+        assert r.returncode == 0, r.stderr
     port = free_port()
     proc = _start_router(d, port)
     try:
@@ -354,9 +434,9 @@ def test_only_the_arm_publishes_its_state_and_no_one_fakes_a_liveliness_token(la
     keys = Keys("pubsub")  # a station of its own: the module's arm service holds local's tokens
     got: dict[str, list[str]] = {"camera": [], "orchestrator": [], "vision": []}
     alive: list[str] = []
-    with lab.session("arm") as arm, lab.session("dashboard") as dash, \
-            lab.session("vision") as vision, lab.session("camera") as cam, \
-            lab.session("orchestrator") as orch:
+    with lab.session("arm-p") as arm, lab.session("dashboard") as dash, \
+            lab.session("vision-p") as vision, lab.session("camera-p") as cam, \
+            lab.session("orchestrator-p") as orch:
         subs = [s.declare_subscriber(keys.arm_state, lambda x, n=n: got[n].append(
             x.payload.to_string())) for n, s in (("camera", cam), ("orchestrator", orch),
                                                    ("vision", vision))]
@@ -386,13 +466,76 @@ def test_only_the_arm_publishes_its_state_and_no_one_fakes_a_liveliness_token(la
 
 
 def test_one_router_serves_several_stations(lab: Lab) -> None:
-    with lab.session("vision") as vision, lab.session("orchestrator") as orch:
-        q = vision.declare_queryable("colonypick/*/vision/segment",
-                                     lambda x: x.reply(x.key_expr, "vision"))
-        for station in ("local", "b"):
+    """A vision worker of station `*` answers every station; one of `local` only `local`."""
+    every = Keys("*")
+    with lab.session("vision-all") as shared, lab.session("vision") as local_vision, \
+            lab.session("orchestrator") as orch, lab.session("orch-b") as orch_b:
+        q = shared.declare_queryable(every.vision_segment, lambda x: x.reply(x.key_expr, "all"))
+        token = shared.liveliness().declare_token(every.alive("vision"))
+        for s, station in ((orch, "local"), (orch_b, "b")):
             key = Keys(station).vision_segment
-            assert wait_for(lambda key=key: _replies(orch, key) == ["vision"], timeout=10), station
+            assert wait_for(lambda s=s, key=key: _replies(s, key) == ["all"], timeout=10), station
+            # its token is seen alive by each station (local's may list its arm service too)
+            assert wait_for(lambda s=s, station=station: every.alive("vision") in [
+                str(r.ok.key_expr) for r in s.liveliness().get(Keys(station).alive_all,
+                                                               timeout=1.0)
+                if r.ok is not None], timeout=10), station
         q.undeclare()
+        assert wait_for(lambda: _replies(orch, KEYS.vision_segment) == [], timeout=10)
+        # local's own vision worker may not declare every station's key (not even for local:
+        # serve_all_stations needs a `--station '*'` identity); its own key answers local only
+        wide = local_vision.declare_queryable(every.vision_segment,
+                                              lambda x: x.reply(x.key_expr, "wide"))
+        mine = local_vision.declare_queryable(KEYS.vision_segment,
+                                              lambda x: x.reply(x.key_expr, "local"))
+        assert wait_for(lambda: _replies(orch, KEYS.vision_segment) == ["local"], timeout=10)
+        assert _replies(orch_b, Keys("b").vision_segment) == []  # and never b's
+        for x in (wide, mine, token):
+            x.undeclare()
+
+
+def test_an_identity_of_another_station_cannot_serve_this_stations_keys(lab: Lab) -> None:
+    """Station b's ik (same role, other station) never answers the local orchestrator."""
+    asked: list[str] = []
+    b = Keys("b")
+    with lab.session("ik-b") as ik_b, lab.session("ik") as ik, \
+            lab.session("orchestrator") as orch, lab.session("orch-b") as orch_b:
+        def answer(q: zenoh.Query) -> None:
+            if not str(q.key_expr).startswith("colonypick/b/"):  # b's own queries may reach it
+                asked.append(str(q.key_expr))
+            q.reply(q.key_expr, "ik-b")
+
+        impostors = [ik_b.declare_queryable(k, answer)
+                     for k in (KEYS.ik_solve, Keys("*").ik_solve, KEYS.ik_fk)]
+        own = ik_b.declare_queryable(b.ik_solve, answer)
+        real = ik.declare_queryable(KEYS.ik_solve, lambda q: q.reply(q.key_expr, "ik"))
+        # the positive control: ik-b's declarations do reach the router, for its own station
+        assert wait_for(lambda: _replies(orch_b, b.ik_solve) == ["ik-b"], timeout=10)
+        assert wait_for(lambda: _replies(orch, KEYS.ik_solve) == ["ik"], timeout=10)
+        time.sleep(0.5)
+        assert _replies(orch, KEYS.ik_solve) == ["ik"]  # only the real answer
+        real.undeclare()
+        assert wait_for(lambda: _replies(orch, KEYS.ik_solve) == [], timeout=10)  # or none
+        assert _replies(orch, KEYS.ik_fk) == []
+        assert _replies(orch_b, b.ik_solve) == ["ik-b"]  # while b's own still answers b
+        assert asked == []  # the router never passed a local query to station b's ik
+        for x in (*impostors, own):
+            x.undeclare()
+
+
+@needs_simavr
+def test_the_orchestrator_of_another_station_cannot_move_this_stations_arm(
+        lab: Lab, arm: object) -> None:
+    with lab.session("orchestrator") as orch, lab.session("orch-b") as orch_b:
+        assert abs((_move(orch, 0.15).reached or {})["base_yaw"] - 0.15) < 0.02
+        with pytest.raises((NoReply, CallTimeout)):  # dropped by the router
+            call(orch_b, KEYS.arm_move, MoveRequest(joints={"base_yaw": -0.25}, duration_s=0.3),
+                 MoveReply, timeout_s=3)
+        with pytest.raises((NoReply, CallTimeout)):
+            call(orch_b, KEYS.arm_home, Empty(), JointsReply, timeout_s=2)
+        with pytest.raises((NoReply, CallTimeout)):  # nor stop it: station b's arm is its own
+            _joints(orch_b)
+        assert abs(_joints(orch)["base_yaw"] - 0.15) < 0.02  # it never moved for station b
 
 
 @needs_simavr
@@ -488,11 +631,18 @@ def _flows(d: Path, router_cfg: dict, timeout: float, only: str | None = None
     return out
 
 
+FLOW_WAIT_S = 8.0
+"""How long a flow is given to pass: the same for the full rules and for each one taken out."""
+
+
 def test_every_message_the_rules_grant_is_needed(tmp_path: Path) -> None:
-    """The ACL grants nothing it does not need: each message taken out stops its flow."""
+    """The ACL grants nothing it does not need: each message taken out stops its flow.
+
+    A flow is "stopped" only if it did not pass in as long a wait as the full rules are given.
+    """
     secure.init(tmp_path, ["orchestrator", "camera", "vision", "arm"])
     base = _config(tmp_path / "router.json5")
-    assert all(_flows(tmp_path, base, timeout=10).values())
+    assert all(_flows(tmp_path, base, timeout=FLOW_WAIT_S).values())
     used = {(r["id"].split("/", 1)[1], m) for r in base["access_control"]["rules"]
             for m in r["messages"]}
     assert used == set(NEEDED)  # a new kind of grant needs its line here, and its proof
@@ -502,9 +652,9 @@ def test_every_message_the_rules_grant_is_needed(tmp_path: Path) -> None:
         for r in cfg["access_control"]["rules"]:
             if r["id"].split("/", 1)[1] == kind:
                 r["messages"] = [m for m in r["messages"] if m != message] or ["delete"]
-        return _flows(tmp_path, cfg, timeout=1.5, only=flow)[flow]
+        return _flows(tmp_path, cfg, timeout=FLOW_WAIT_S, only=flow)[flow]
 
-    with ThreadPoolExecutor(max_workers=4) as pool:  # each its own router: they mostly wait
+    with ThreadPoolExecutor(max_workers=7) as pool:  # each its own router: they mostly wait
         still = {k: pool.submit(without, *k, flow) for k, flow in NEEDED.items()}
         assert [k for k, f in still.items() if f.result()] == []  # each one stopped its flow
 
@@ -526,8 +676,11 @@ def test_up_secure_runs_the_stack_that_the_operator_sees_and_view_runs(tmp_path:
         stdout=log, stderr=subprocess.STDOUT)
     who = ["--connect", f"tls/localhost:{port}", "--zenoh-config"]
     try:
+        def status(name: str) -> subprocess.CompletedProcess[str]:
+            return run_cli("status", "--json", *who, str(d / f"{name}.json5"), timeout=30)
+
         def live(name: str) -> set[str]:
-            r = run_cli("status", "--json", *who, str(d / f"{name}.json5"), timeout=30)
+            r = status(name)
             if r.returncode != 0:
                 return set()
             return {s["service"] for s in json.loads(r.stdout.splitlines()[-1])["services"]}
@@ -545,7 +698,10 @@ def test_up_secure_runs_the_stack_that_the_operator_sees_and_view_runs(tmp_path:
         assert r.returncode == 2, r.stdout  # no reply: view may not move the arm
         r = run_cli("secure", "issue", "dashboard", "--dir", str(d))
         assert r.returncode == 0
-        assert live("dashboard") == set()  # a new name sees nothing (even before a restart)
+        r = status("dashboard")  # a new name sees nothing (even before a restart)
+        assert r.returncode == 0, r.stderr  # it got onto the network, and asked
+        assert json.loads(r.stdout.splitlines()[-1])["services"] == []  # and no token reached it
+        assert live("operator") == every  # while they are all alive
     finally:
         up.send_signal(signal.SIGTERM)
         up.wait(timeout=60)
