@@ -127,8 +127,6 @@ def test_the_secure_override_runs_every_service_as_its_identity_over_mtls(
     services = _model(profile, override=SECURE, env=env)["services"]
     assert set(services) == set(plain)
     for name, svc in services.items():
-        mounts = [v for v in svc["volumes"] if v["target"] == str(secure_dir)]
-        assert mounts and mounts[0]["source"] == str(secure_dir) and mounts[0]["read_only"], name
         cmd = svc["command"]
         zc = Path(cmd[cmd.index("--zenoh-config") + 1])
         if name == "router":
@@ -139,6 +137,48 @@ def test_the_secure_override_runs_every_service_as_its_identity_over_mtls(
         assert zc == secure_dir / f"{identity}.json5" and zc.is_file(), name
         assert cmd[cmd.index("--connect") + 1] == "tls/router:7447", name
         assert ("--sim" in cmd) == ("--sim" in plain[name]["command"]), name
+    # the plain file's own mounts stay (the orchestrator's runs, the config)
+    assert {v["target"] for v in plain["orchestrator"]["volumes"]} <= {
+        v["target"] for v in services["orchestrator"]["volumes"]}
+
+
+def _identity(name: str, svc: dict) -> str:
+    cmd = svc["command"]
+    return Path(cmd[cmd.index("--zenoh-config") + 1]).stem
+
+
+def _secrets(secure_dir: Path, svc: dict) -> set[Path]:
+    """What `svc` mounts from the secure folder (each at its own path, read-only)."""
+    out = set()
+    for v in svc.get("volumes", []):
+        if Path(v["source"]).is_relative_to(secure_dir) or Path(v["target"]).is_relative_to(
+                secure_dir):
+            assert v["type"] == "bind" and v["source"] == v["target"], v  # the paths hold
+            assert v["read_only"], v
+            out.add(Path(v["source"]))
+    return out
+
+
+@pytest.mark.parametrize("profile", ["sim", "hardware"])
+def test_each_secure_service_mounts_only_its_own_key_and_config(profile: str, secure_dir: Path
+                                                                 ) -> None:
+    """The CA's key and the other identities' keys are in no container."""
+    env = {"COLONYPICK_SECURE_DIR": str(secure_dir)}
+    services = _model(profile, override=SECURE, env=env)["services"]
+    # `operator` (profile "operator", the CLI's identity, run on demand) too
+    services["operator"] = _model("operator", override=SECURE, env=env)["services"]["operator"]
+    keys = set(secure_dir.rglob("*-key.pem")) | {secure_dir / "ca-key.pem"}
+    assert len(keys) > 2
+    for name, svc in services.items():
+        identity = _identity(name, svc)
+        got = _secrets(secure_dir, svc)
+        zc = secure_dir / f"{identity}.json5"
+        tls = json.loads("\n".join(zc.read_text().splitlines()[1:]))["transport"]["link"]["tls"]
+        named = {Path(v) for k, v in tls.items() if isinstance(v, str) and v.startswith("/")}
+        # exactly the CA's certificate, its own key pair and its own config: what its file names
+        assert got == named | {zc}, (name, sorted(map(str, got)))
+        assert got & keys == {secure_dir / "certs" / f"{identity}-key.pem"}, name
+        assert secure_dir / "ca-key.pem" not in got, name
 
 
 def test_the_secure_override_wants_the_folder_named() -> None:
