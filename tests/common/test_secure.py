@@ -278,6 +278,25 @@ def test_the_acl_comes_from_the_endpoint_table() -> None:
         secure._in_table_order(["arm/fly"])
 
 
+def test_a_new_endpoint_is_denied_until_granted(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A new arm endpoint is motion, a new orchestrator endpoint is not view's (fails closed)."""
+    from colonypick.schemas.endpoints import Endpoint
+
+    new = (Endpoint("arm", "fly", "queryable", Empty, Empty),
+           Endpoint("orchestrator", "purge", "queryable", Empty, Empty))
+    monkeypatch.setattr(secure, "TABLE", (*TABLE, *new))
+    assert "arm/fly" in secure.arm_motion()
+    ac = secure.acl({n: n for n in secure.ROLES})
+    for role in ("view", "camera", "vision", "ik", "arm"):
+        assert not _keys(_rules_of(ac, role), "ingress", "query") & {"arm/fly",
+                                                                       "orchestrator/purge"}, role
+    assert {"arm/fly", "orchestrator/purge"} <= _keys(_rules_of(ac, "operator"), "ingress",
+                                                       "query")
+    assert "arm/fly" in _keys(_rules_of(ac, "orchestrator"), "ingress", "query")
+    assert "orchestrator/purge" in _keys(_rules_of(ac, "orchestrator"), "ingress",
+                                         "declare_queryable")  # it serves it, as its own
+
+
 # the network --------------------------------------------------------------------------------------
 
 
