@@ -111,7 +111,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             )
             return USAGE
     if args.secure is not None:
-        problem = secure_problem(args.secure, services)
+        problem = secure_problem(args.secure, services, args.station or "local")
         if problem:
             print(f"error: {problem}", file=sys.stderr)
             return USAGE

@@ -415,12 +415,30 @@ def stack_specs(
     return specs
 
 
-def secure_problem(secure: str | Path, services: Sequence[str]) -> str | None:
-    """What the folder `secure` lacks to run `services` (None: nothing)."""
+def secure_problem(
+    secure: str | Path, services: Sequence[str], station: str = "local"
+) -> str | None:
+    """What the folder `secure` lacks to run `services` of `station` (None: nothing).
+
+    Besides the files, each service's identity must belong to `station` (or to every station,
+    `*`): the router would deny every key of another station's identity without a word.
+    """
+    from colonypick.secure import Manifest, SecureError
+
     d = Path(secure)
     missing = [p.name for p in (d / "router.json5", *(d / f"{n}.json5" for n in services))
                if not p.is_file()]
     if missing:
         return (f"{d} has no {', '.join(missing)}: make it with `colonypick secure init --dir {d}`"
                 " (or add an identity with `colonypick secure issue NAME --dir DIR`)")
+    try:
+        manifest = Manifest.load(d)
+    except SecureError as exc:
+        return str(exc)
+    wrong = [f"{n} ({manifest.station_of(n)})" for n in services
+             if manifest.station_of(n) not in (station, "*")]
+    if wrong:
+        return (f"the identities {', '.join(wrong)} of {d} are not of station {station!r}: run "
+                f"`colonypick up --station {manifest.station} --secure {d}`, or issue them with "
+                f"`colonypick secure issue NAME --dir {d} --station {station} --force`")
     return None

@@ -36,6 +36,7 @@ from colonypick.services.common.bus import (
     call,
     open_session,
 )
+from colonypick.services.common.exitcodes import ExitCode
 from tests.conftest import ROOT, colonypick_cmd, free_port, run_cli, wait_for, wait_serving
 
 KEYS = Keys("local")
@@ -682,6 +683,17 @@ def test_every_message_the_rules_grant_is_needed(tmp_path: Path) -> None:
 
 
 @needs_simavr
+def test_up_secure_refuses_identities_of_another_station(tmp_path: Path) -> None:
+    """A folder made for station local, run as station b: every key would be denied in silence,
+    so up refuses before it starts anything, saying which identities and what to run."""
+    d = tmp_path / "lab"
+    assert run_cli("secure", "init", "--dir", str(d)).returncode == 0
+    out = run_cli("up", "--sim", "--secure", str(d), "--station", "b", "--port", str(free_port()))
+    assert out.returncode == ExitCode.USAGE, out.stderr
+    assert "not of station 'b'" in out.stderr and "orchestrator (local)" in out.stderr
+    assert "--station local" in out.stderr
+
+
 def test_up_secure_runs_the_stack_that_the_operator_sees_and_view_runs(tmp_path: Path) -> None:
     d = tmp_path / "lab"
     t0 = time.monotonic()
