@@ -77,6 +77,10 @@ def pose_from_matrix(m: np.ndarray) -> Pose:
     )
 
 
+NEAR_SLACK = 0.2
+"""How far past its URDF limits [rad or m] a `near` joint is clipped rather than refused."""
+
+
 class IKHandlers:
     """The IK endpoints for one robot.
 
@@ -119,7 +123,7 @@ class IKHandlers:
         return cls(solvers, cfg.camera_link, cfg.approach_axis, cfg.max_targets,
                    cfg.limit_tolerance)
 
-    def check_limits(self, joints: dict[str, float]) -> None:
+    def check_limits(self, joints: dict[str, float], tolerance: float | None = None) -> None:
         """Refuse joints outside their URDF limits as `arm/move` does (`check_joint_limits`).
 
         Raises:
@@ -128,7 +132,8 @@ class IKHandlers:
                 and the limits).
         """
         try:
-            check_joint_limits(joints, self.limits, self.limit_tolerance)
+            check_joint_limits(joints, self.limits,
+                               self.limit_tolerance if tolerance is None else tolerance)
         except JointLimitError as exc:
             raise ServiceError(exc.code, exc.message, exc.details) from None
 
@@ -153,11 +158,15 @@ class IKHandlers:
         q = np.array([near[n] for n in kin.chain_names], dtype=float)
         if not np.all(np.isfinite(q)):
             raise ServiceError("invalid_request", "near joints must be finite numbers")
-        # `near` is a preference, not a motion: a hint past a limit (an arm whose calibrated
-        # home lies a little outside its URDF) is clipped to the limits, never refused
+        # `near` is a preference, not a motion: a hint a little past a limit (an arm whose
+        # calibrated home lies just outside its URDF) is clipped to the limits; one further off
+        # than NEAR_SLACK is no joint value of this arm (1e308) and refused as ik/fk refuses it
         free = (-np.inf, np.inf)
-        lo = np.array([self.limits.get(n, free)[0] for n in kin.chain_names], dtype=float)
-        hi = np.array([self.limits.get(n, free)[1] for n in kin.chain_names], dtype=float)
+        lims = {n: self.limits.get(n, free) for n in kin.chain_names}
+        self.check_limits({n: v for n, v in near.items() if n in self.limits},
+                          tolerance=NEAR_SLACK)  # fmt: skip
+        lo = np.array([lims[n][0] for n in kin.chain_names], dtype=float)
+        hi = np.array([lims[n][1] for n in kin.chain_names], dtype=float)
         return np.clip(q, lo, hi)
 
     def solve(self, req: SolveRequest) -> SolveReply:

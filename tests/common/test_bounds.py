@@ -251,15 +251,23 @@ def test_fk_of_base_yaw_1e308_is_out_of_limits_as_arm_move_answers_it(
     assert ei.value.code == "out_of_limits" and ei.value.error.details["joint"] == "elbow_pitch"
 
 
-def test_solve_near_joints_past_their_limits_are_a_clipped_hint(
+def test_solve_near_a_little_past_a_limit_is_clipped_and_far_past_is_out_of_limits(
     session: zenoh.Session, ik_service: Any
 ) -> None:
-    """`near` is a preference: past a limit (1e308) it is clipped, and the target is solved
-    within the limits; a non-finite hint is still refused."""
-    near = {"base_yaw": 1e308, "shoulder_pitch": 0.0, "elbow_pitch": 0.0, "wrist_pitch": 0.0}
+    """`near` is a preference: a hint just past a limit (a calibrated home outside the URDF) is
+    clipped and the target solved within the limits; 1e308 is no joint value and is refused."""
+    with pytest.raises(RemoteError) as limits:  # the URDF's limits, as ik/fk names them
+        call(session, KEYS.ik_fk, ik.FKRequest(joints={"base_yaw": 1e308}), ik.FKReply,
+             timeout_s=10)
+    hi = limits.value.error.details["upper"]
+    near = {"base_yaw": hi + 0.1, "shoulder_pitch": 0.0, "elbow_pitch": 0.0, "wrist_pitch": 0.0}
     req = ik.SolveRequest(targets=[Point3(x=0.2, y=0.0, z=0.05)], near=near)
     rep = call(session, KEYS.ik_solve, req, ik.SolveReply, timeout_s=30)
     sol = rep.results[0].solution
     assert sol is not None
     fk = call(session, KEYS.ik_fk, ik.FKRequest(joints=sol.joints), ik.FKReply, timeout_s=10)
     assert fk.poses  # the solution is within the URDF limits: ik/fk accepts it
+    far = ik.SolveRequest(targets=req.targets, near={**near, "base_yaw": 1e308})
+    with pytest.raises(RemoteError) as ei:
+        call(session, KEYS.ik_solve, far, ik.SolveReply, timeout_s=30)
+    assert ei.value.code == "out_of_limits" and ei.value.error.details["joint"] == "base_yaw"
