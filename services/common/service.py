@@ -25,7 +25,7 @@ import zenoh
 from pydantic import BaseModel
 
 from colonypick.schemas.common import Empty, ServiceInfo
-from colonypick.schemas.endpoints import lookup
+from colonypick.schemas.endpoints import TABLE, lookup
 from colonypick.schemas.keys import Keys
 from colonypick.services.common import bus
 from colonypick.services.common.config import ServiceConfig
@@ -353,6 +353,12 @@ def run_service(
         else {}
     )
     try:
+        served = {e.name for e in TABLE if e.service == name and e.kind == "queryable"} | {"info"}
+        unknown = sorted(set(config.queue_depths) - served)
+        if unknown:  # a typo would leave the endpoint at the default bound without a word
+            log.error("%s: queue_depths names %s, not endpoints of %s (%s)", name, unknown, name,
+                      ", ".join(sorted(served)))
+            return ExitCode.USAGE
         try:
             session = bus.open_session(config.bus)
         except bus.BusError as exc:

@@ -30,6 +30,7 @@ from colonypick.services.common.bus import (
     serve_blob,
 )
 from colonypick.services.common.config import ConfigError, ServiceConfig, load_config
+from colonypick.services.common.exitcodes import ExitCode
 from colonypick.services.common.service import Service, run_service
 from colonypick.services.ik.config import IKConfig
 from colonypick.services.orchestrator.client import Endpoint, colony_failure
@@ -334,3 +335,14 @@ def test_the_orchestrator_retries_busy_and_succeeds_when_the_worker_frees(
     finally:
         release.set()
         c.close()
+
+
+def test_a_queue_depth_for_an_endpoint_the_service_lacks_is_a_usage_error(
+    router: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`queue_depths: {slove: 2}` (a typo) must not leave solve at the default bound unsaid."""
+    monkeypatch.setenv("COLONYPICK_IK__QUEUE_DEPTHS", '{"slove": 2, "fk": 1}')
+    cfg = load_config(IKConfig, None, "ik", {"bus": router.client_config().model_dump()})
+    ran: list[Service] = []
+    assert run_service("ik", cfg, lambda svc, _c: ran.append(svc)) == ExitCode.USAGE
+    assert ran == []  # refused before a session or an endpoint
