@@ -1,7 +1,8 @@
 # colonypick arm firmware (ATmega328P / Arduino Uno, plain avr-libc) and its simavr harness.
 #
 #   make            firmware: build/colonypick_arm.elf and .hex, prints flash and RAM use
-#   make sim        the simavr harness: build/armsim
+#   make sim        the simavr harness: build/armsim, and build/colonypick_arm_test.elf (the
+#                   firmware with test-only commands, for the simulator only: never flash it)
 #   make flash PORT=/dev/ttyACM0   upload with avrdude (Uno bootloader, 115200 baud)
 #   make clean
 #
@@ -44,7 +45,11 @@ size: $(BUILD)/colonypick_arm.elf
 	  END {printf "flash %d bytes (%.1f%% of 32256)\nram %d bytes (%.1f%% of 2048)\n", \
 	  flash, 100*flash/32256, ram, 100*ram/2048}'
 
-sim: $(BUILD)/armsim
+sim: $(BUILD)/armsim $(BUILD)/colonypick_arm_test.elf
+
+# the simulator's test build: the same firmware plus test-only commands (Z: hang the main loop)
+$(BUILD)/colonypick_arm_test.elf: $(SRC) $(HDR) Makefile | $(BUILD)
+	$(CC) $(CFLAGS) -DCOLONYPICK_TEST_HOOKS $(LDFLAGS) -o $@ $(SRC) -lm
 
 $(BUILD)/armsim: sim/armsim.c Makefile | $(BUILD)
 	$(HOSTCC) $(SIM_CFLAGS) -o $@ sim/armsim.c $(SIM_LDLIBS)

@@ -9,6 +9,8 @@
  * name across restarts; the stock uart_pty part always rewrites one fixed link, this does not).
  * With --pulses, every change of a channel's pulse width is printed as
  *   pulse <ch> <width_us> <sim_time_s>
+ * and the end of every host line handed to the UART as
+ *   rx <sim_time_s>
  * measured from the pin edges in simulated cycles (the timer registers are rewritten at every
  * interrupt and tell nothing). Simulated time is throttled to wall-clock time, so servo speeds and
  * serial latencies are the real ones. SIGINT/SIGTERM end it cleanly (no uart_pty_stop, which
@@ -78,6 +80,11 @@ static void uart_push(void)
 		inq_head = (inq_head + 1) % sizeof(inq);
 		inq_len--;
 		avr_raise_irq(uart_in_irq, c);
+		if (report_pulses && c == '\n') {
+			/* the end of a host line reached the UART: when the host last spoke */
+			printf("rx %.6f\n", (double)avr->cycle / (double)avr->frequency);
+			fflush(stdout);
+		}
 	}
 }
 

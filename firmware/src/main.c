@@ -37,6 +37,12 @@
 #define F_UART_OVERRUN 0x02 /* bytes were lost (receive buffer full or line too long) */
 #define F_STOPPED 0x04 /* held by a stop command until the next move */
 #define F_BROWNOUT 0x08 /* the last reset was a brown-out: servo supply dragged Vcc down */
+#define F_HOST_SILENT 0x10 /* a motion was stopped: no valid frame within the silence timeout */
+
+/* host-silence watchdog: a motion with no valid frame for this long stops where it is */
+#define SILENCE_MS_DEFAULT 1000
+#define SILENCE_MS_MIN 100
+#define SILENCE_MS_MAX 60000L
 
 static const uint8_t ch_pin[NCH] = CH_PINS;
 static const uint16_t ch_pmin[NCH] = CH_PULSE_MIN_US;
@@ -235,6 +241,8 @@ static int32_t amax[NCH];
 static uint8_t moving_mask;
 static uint8_t stream_div; /* frames between status reports, 0 = off */
 static uint8_t stream_cnt;
+static uint16_t silence_limit = SILENCE_MS_DEFAULT / 20; /* in servo frames (20 ms) */
+static uint16_t silence_frames; /* servo frames since the last valid host frame */
 
 static uint16_t pos_to_ticks(uint8_t ch, float p)
 {
@@ -307,6 +315,32 @@ static float plan_channel(float d, float t, float a, float v_cap, float *v_out)
 		return d / v + v / a;
 	}
 	return 2.0f * sqrtf(d / a);
+}
+
+/* Stop every channel where it is, at once, and hold there (the targets become the positions). */
+static void hold_here(void)
+{
+	for (uint8_t i = 0; i < NCH; i++) {
+		target[i] = (int16_t)lroundf(pos[i]);
+		pos[i] = (float)target[i];
+		vel[i] = 0.0f;
+	}
+	moving_mask = 0;
+	flags |= F_STOPPED;
+}
+
+/* Once per servo frame: a motion that has heard no valid host frame for the silence timeout
+ * stops where it is (a host that crashed, hung or lost its cable must not leave the arm
+ * running to a target it can no longer watch). */
+static void silence_tick(void)
+{
+	if (silence_frames < 0xFFFF) {
+		silence_frames++;
+	}
+	if (moving_mask && silence_frames >= silence_limit) {
+		hold_here();
+		flags |= F_HOST_SILENT;
+	}
 }
 
 /* ---- status ---- */
@@ -490,6 +524,10 @@ static void execute(uint16_t seq, char cmd)
 		if (!sel) {
 			break;
 		}
+		if (flags & F_HOST_SILENT) {
+			nack(seq, "silent"); /* stopped for a silent host: it acknowledges (F) first */
+			return;
+		}
 		float t = (float)ms * 0.001f;
 		float tmax = 0.0f;
 		for (uint8_t i = 0; i < NCH; i++) {
@@ -519,13 +557,7 @@ static void execute(uint16_t seq, char cmd)
 		if (*ap) {
 			break;
 		}
-		for (uint8_t i = 0; i < NCH; i++) {
-			target[i] = (int16_t)lroundf(pos[i]);
-			pos[i] = (float)target[i];
-			vel[i] = 0.0f;
-		}
-		moving_mask = 0;
-		flags |= F_STOPPED;
+		hold_here();
 		r_begin(reply, seq, 'A');
 		r_str("H");
 		r_end_send();
@@ -553,11 +585,36 @@ static void execute(uint16_t seq, char cmd)
 		if (*ap) {
 			break;
 		}
-		flags &= (uint8_t)~(F_WDT_RESET | F_UART_OVERRUN | F_BROWNOUT);
+		flags &= (uint8_t)~(F_WDT_RESET | F_UART_OVERRUN | F_BROWNOUT | F_HOST_SILENT);
 		r_begin(reply, seq, 'A');
 		r_str("F");
 		r_end_send();
 		return;
+	case 'W': /* host-silence timeout [ms]; without an argument: report it */
+		if (*ap) {
+			if (!arg_int(&a1) || *ap || a1 < SILENCE_MS_MIN || a1 > SILENCE_MS_MAX) {
+				break;
+			}
+			silence_limit = (uint16_t)((a1 + 19) / 20);
+		}
+		r_begin(reply, seq, 'A');
+		r_str("W");
+		r_int((int32_t)silence_limit * 20);
+		r_end_send();
+		return;
+#ifdef COLONYPICK_TEST_HOOKS
+	case 'Z': /* test builds only: hang the main loop with interrupts on */
+		if (*ap) {
+			break;
+		}
+		r_begin(reply, seq, 'A');
+		r_str("Z");
+		r_end_send();
+		tx_flush();
+		for (;;) {
+			/* the servo and UART interrupts still run; only the 250 ms watchdog ends this */
+		}
+#endif
 	case 'X':
 		if (*ap) {
 			break;
@@ -627,9 +684,11 @@ static void process_line(char *line, uint8_t len)
 		return;
 	}
 	if (have_last && (uint16_t)seq == last_seq && crc == last_crc) {
+		silence_frames = 0;
 		tx_str(reply); /* a retransmission: answer again, do not execute again */
 		return;
 	}
+	silence_frames = 0; /* a valid frame: the host is alive (a retransmission too, above) */
 	char cmd = p[1];
 	ap = p + 2;
 	execute((uint16_t)seq, cmd);
@@ -756,6 +815,7 @@ int main(void)
 		if (frame_flag) {
 			frame_flag = 0;
 			motion_tick();
+			silence_tick();
 			if (stream_div && ++stream_cnt >= stream_div) {
 				stream_cnt = 0;
 				r_begin(stream, 0, 'S');

@@ -7,6 +7,12 @@ does not execute it twice), notices a firmware reset by its banner and then send
 speeds again, and reports a lost port as `LinkDown`. A command in flight when the firmware resets
 or the port disappears is never sent again: nobody can prove it was not executed.
 
+The firmware stops a motion that hears no valid frame for its host-silence timeout (``W``, sent
+at every connection): while a motion runs, the driver's keep-alive thread asks for a status
+whenever nothing was written for `keepalive_s`, so only a host that is really gone (crashed,
+hung, cable pulled) trips it. When it trips anyway, the wait for the move (or the next move)
+raises `HostSilence`, with the reason.
+
 Positions here are servo angles in centidegrees; the joint map turns URDF units into them.
 """
 
@@ -45,6 +51,17 @@ class FirmwareReset(LinkError):
     """The firmware rebooted while a command was in flight; its effect is unknown."""
 
 
+class HostSilence(LinkError):
+    """The firmware's host-silence watchdog stopped the arm: no frame came within its timeout.
+
+    ``status`` is the firmware's status at the stop (``None`` when the refusal of a move told).
+    """
+
+    def __init__(self, message: str, status: Status | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+
+
 class Nack(LinkError):
     """The firmware refused a command; ``code`` is its nack code (see `protocol.NACK_CODES`)."""
 
@@ -75,7 +92,18 @@ class ArmDriver:
         stream_hz: int = 25,
         limits: dict[int, tuple[int, int]] | None = None,
         speeds: dict[int, tuple[int, int]] | None = None,
+        silence_timeout_ms: int = 1000,
+        keepalive_s: float | None = None,
     ) -> None:
+        if not (100 <= silence_timeout_ms <= 60000):
+            raise ValueError(f"silence_timeout_ms = {silence_timeout_ms}: 100..60000 ms")
+        self.silence_timeout_ms = silence_timeout_ms
+        """The firmware's host-silence timeout, sent at every connection (``W``)."""
+        self.keepalive_s = silence_timeout_ms / 4000 if keepalive_s is None else keepalive_s
+        """Longest quiet spell on the port while a motion runs [s]: well under the timeout."""
+        self.silence_timeout_applied_ms: int | None = None
+        """What the firmware took (None: a firmware without the host-silence watchdog)."""
+        self.keepalive_polls = 0
         self.url = url
         self.baudrate = baudrate
         self.reply_timeout_s = reply_timeout_s
@@ -113,6 +141,10 @@ class ArmDriver:
         self._reply_status_index = 0
         self._seq = random.randint(1, 0xFFFE)
         self._down_reason: str | None = "not connected"
+        self._motion_active = False  # an M was acked and no status since says every channel idle
+        self._last_write = 0.0
+        self._keepalive: threading.Thread | None = None
+        self._generation = 0
 
     # ---- connection ----
     @property
@@ -147,6 +179,12 @@ class ArmDriver:
         self._running = True
         self._reader = threading.Thread(target=self._read_loop, name="arm-serial", daemon=True)
         self._reader.start()
+        self._generation += 1
+        self._keepalive = threading.Thread(
+            target=self._keepalive_loop, args=(self._generation,), name="arm-keepalive",
+            daemon=True,
+        )
+        self._keepalive.start()
         deadline = time.monotonic() + timeout_s
         last: Exception | None = None
         while time.monotonic() < deadline:
@@ -179,6 +217,13 @@ class ArmDriver:
         for ch, (v, a) in sorted(self.speeds.items()):
             self.request("V", ch, v, a)
         self.request("R", self.stream_hz)
+        try:
+            reply = self.request("W", self.silence_timeout_ms)
+            self.silence_timeout_applied_ms = int(reply.args[1])
+        except Nack as exc:
+            if exc.code != "cmd":
+                raise
+            self.silence_timeout_applied_ms = None  # an older firmware: no such watchdog
         self.channels = [
             protocol.parse_channel(self.request("C", ch)) for ch in range(len(self.channels))
         ]
@@ -194,6 +239,10 @@ class ArmDriver:
         if self._reader is not None and self._reader is not threading.current_thread():
             self._reader.join(timeout=1.0)
         self._reader = None
+        if self._keepalive is not None and self._keepalive is not threading.current_thread():
+            self._keepalive.join(timeout=1.0)
+        self._keepalive = None
+        self._motion_active = False
         self._synced = False
         if self._down_reason is None:
             self._down_reason = "closed"
@@ -224,6 +273,25 @@ class ArmDriver:
                     self._handle_line(line)
                 except Exception:  # a bad line or a callback must not end the reader
                     log.exception("error handling %r", line)
+
+    def _keepalive_loop(self, generation: int) -> None:
+        """While a motion runs, never let the port stay quiet for `keepalive_s`."""
+        period = max(0.01, min(0.05, self.keepalive_s / 4))
+        while self._running and self._generation == generation:
+            time.sleep(period)
+            if not (self._motion_active and self._linked()):
+                continue
+            if time.monotonic() - self._last_write < self.keepalive_s:
+                continue
+            if not self._req_lock.acquire(blocking=False):
+                continue  # a request is under way: its frames keep the link alive
+            try:
+                self.keepalive_polls += 1
+                self._request("S", (), None, None)
+            except (LinkError, protocol.ProtocolError) as exc:
+                log.debug("keep-alive status failed: %s", exc)
+            finally:
+                self._req_lock.release()
 
     def _link_lost(self, reason: str) -> None:
         first = self._down_reason is None
@@ -279,6 +347,8 @@ class ArmDriver:
             if self._pending_seq is not None and frame.seq == self._pending_seq:
                 if frame.kind == "S":
                     self._set_status(frame)
+                if frame.kind == "A" and self._pending_cmd == "M":
+                    self._motion_active = True  # keep the link alive until a status says idle
                 self._pending_reply = frame
                 self._reply_status_index = self._status_count
                 self._cond.notify_all()
@@ -292,6 +362,8 @@ class ArmDriver:
             log.debug("%s", exc)
             return
         with self._cond:
+            if not st.moving:
+                self._motion_active = False
             self._status = st
             self._status_time = time.monotonic()
             self._status_count += 1
@@ -410,6 +482,7 @@ class ArmDriver:
             raise LinkDown(self._down_reason or "not connected")
         try:
             ser.write(data)
+            self._last_write = time.monotonic()
             self.frames_sent += 1
         except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
             # TypeError/AttributeError: the port was closed under the write (link lost)
@@ -442,8 +515,30 @@ class ArmDriver:
         args: list[int] = [max(0, int(duration_ms))]
         for ch, pos in sorted(targets_cdeg.items()):
             args += [int(ch), int(pos)]
-        reply = self.request("M", *args)
+        try:
+            reply = self.request("M", *args)
+        except Nack as exc:
+            if exc.code == "silent":
+                self._host_silence(None)
+            raise
         return int(reply.args[1])
+
+    def _host_silence(self, st: Status | None) -> None:
+        """Acknowledge a stop by the host-silence watchdog (``F``) and raise `HostSilence`."""
+        with contextlib.suppress(LinkError):
+            self.request("F")  # told once: the next move may run
+        where = ""
+        if st is not None:
+            where = (
+                f"; it holds at {list(st.current_cdeg)} cdeg, short of its targets "
+                f"{list(st.target_cdeg)}"
+            )
+        raise HostSilence(
+            "the firmware's host-silence watchdog stopped the arm: no frame from the host within "
+            f"{self.silence_timeout_applied_ms or self.silence_timeout_ms} ms while it moved"
+            + where,
+            st,
+        )
 
     def stop(self) -> Status:
         """Hold every channel where it is, at once; returns the status after the stop."""
@@ -485,7 +580,8 @@ class ArmDriver:
         """Wait for a status report newer than ``after_index`` with no channel moving.
 
         Polls with ``S`` when no report streams in. Raises `LinkTimeout` after ``timeout_s``,
-        `LinkDown` if the link drops.
+        `LinkDown` if the link drops, `HostSilence` if the firmware stopped the motion because
+        the host went quiet (the flag is then acknowledged, so the next move may run).
         """
         deadline = time.monotonic() + timeout_s
         poll_after = max(0.1, 3.0 / self.stream_hz) if self.stream_hz else 0.05
@@ -496,6 +592,8 @@ class ArmDriver:
                         raise LinkDown(self._down_reason)
                     st = self._status
                     if st is not None and self._status_count > after_index and not st.moving:
+                        if st.host_silent:
+                            break
                         return st
                     left = deadline - time.monotonic()
                     if left <= 0:
@@ -503,4 +601,6 @@ class ArmDriver:
                     if time.monotonic() - self._status_time > poll_after:
                         break
                     self._cond.wait(min(left, poll_after))
+            if st is not None and self._status_count > after_index and not st.moving:
+                self._host_silence(st)  # raises (outside the condition: it sends F)
             self.status()

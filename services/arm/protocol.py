@@ -24,6 +24,7 @@ NACK_CODES: dict[str, str] = {
     "args": "missing or malformed arguments",
     "channel": "no such channel (or named twice)",
     "limit": "outside the channel's limits",
+    "silent": "held after the host-silence watchdog stopped a motion: clear it with F first",
 }
 """What each nack code of the firmware means."""
 
@@ -31,6 +32,7 @@ FLAG_WDT_RESET = 0x01
 FLAG_UART_OVERRUN = 0x02
 FLAG_STOPPED = 0x04
 FLAG_BROWNOUT = 0x08
+FLAG_HOST_SILENT = 0x10
 
 _FRAME_RE = re.compile(rb"\$([0-9]{1,5}) ([A-Z])((?: [!-#%-)+-~]+)*)\*([0-9A-F]{2})")
 """A whole frame: its tokens are printable ASCII without space, `$` or `*` (as `encode` writes)."""
@@ -176,6 +178,11 @@ class Status:
         """Held by a stop command."""
         return bool(self.flags & FLAG_STOPPED)
 
+    @property
+    def host_silent(self) -> bool:
+        """The firmware's host-silence watchdog stopped a motion (latched until ``F``)."""
+        return bool(self.flags & FLAG_HOST_SILENT)
+
     def fault_names(self) -> list[str]:
         """Latched faults, by name."""
         names = []
@@ -185,6 +192,8 @@ class Status:
             names.append("uart_overrun")
         if self.flags & FLAG_BROWNOUT:
             names.append("brownout")
+        if self.flags & FLAG_HOST_SILENT:
+            names.append("host_silent")
         return names
 
 

@@ -95,6 +95,8 @@ class BuildResult:
     sim: Path | None
     flash_bytes: int
     ram_bytes: int
+    test_elf: Path | None = None
+    """The simulator-only build with test commands (``Z``: hang the main loop); never flash it."""
 
     def summary(self) -> str:
         """Flash and RAM use as a person reads it."""
@@ -147,6 +149,7 @@ def build(with_sim: bool = True, directory: Path | None = None) -> BuildResult:
         sim=(out / "armsim") if with_sim else None,
         flash_bytes=flash,
         ram_bytes=ram,
+        test_elf=(out / "colonypick_arm_test.elf") if with_sim else None,
     )
 
 
@@ -155,7 +158,8 @@ class SimArm:
 
     Use as a context manager. ``port`` is the pty path (or ``link`` when given: a symlink that
     survives restarts, so a driver can reconnect to a restarted sim). With ``pulses=True`` the
-    harness's measured pulse widths are kept in `pulses` (channel -> (width_us, sim_time_s)).
+    harness's measured pulse widths are kept in `pulses` (channel -> (width_us, sim_time_s)),
+    and the simulated time of the newest host line in `last_rx_s`.
 
     On Linux the harness gets SIGTERM when the thread that started it ends (PR_SET_PDEATHSIG),
     so a killed service leaves no sim behind: start it from a thread that lives as long as it.
@@ -184,6 +188,9 @@ class SimArm:
         self.pulses: dict[int, tuple[float, float]] = {}
         self.pulse_log: list[tuple[int, float, float]] = []
         self.keep_log = False
+        self.last_rx_s: float | None = None
+        """Simulated time [s] at which the end of the newest host line reached the UART."""
+        self.rx_count = 0
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None
 
@@ -240,6 +247,10 @@ class SimArm:
                     self.pulses[ch] = (us, t)
                     if self.keep_log:
                         self.pulse_log.append((ch, us, t))
+            elif len(parts) == 2 and parts[0] == "rx":
+                with self._lock:
+                    self.last_rx_s = float(parts[1])
+                    self.rx_count += 1
 
     def start_log(self) -> None:
         """Start keeping every change of a pulse width in `pulse_log` (cleared first)."""
@@ -252,6 +263,11 @@ class SimArm:
         with self._lock:
             self.keep_log = False
             return list(self.pulse_log)
+
+    def last_rx(self) -> tuple[int, float | None]:
+        """(host lines seen, simulated time [s] of the newest) (needs ``pulses=True``)."""
+        with self._lock:
+            return self.rx_count, self.last_rx_s
 
     def pulse_us(self, channel: int) -> float | None:
         """The last measured pulse width of ``channel`` [us], None before the first pulse."""
