@@ -8,10 +8,10 @@ speeds again, and reports a lost port as `LinkDown`. A command in flight when th
 or the port disappears is never sent again: nobody can prove it was not executed.
 
 The firmware stops a motion that hears no valid frame for its host-silence timeout (``W``, sent
-at every connection): while a motion runs, the driver's keep-alive thread asks for a status
-whenever nothing was written for `keepalive_s`, so only a host that is really gone (crashed,
-hung, cable pulled) trips it. When it trips anyway, the wait for the move (or the next move)
-raises `HostSilence`, with the reason.
+at every connection): while a motion runs, the driver's keep-alive thread sends a frame (a ping
+while the status streams, else a status request) whenever nothing was written for `keepalive_s`,
+so only a host that is really gone (crashed, hung, cable pulled) trips it. When it trips anyway,
+the wait for the move (or the next move) raises `HostSilence`, with the reason.
 
 Positions here are servo angles in centidegrees; the joint map turns URDF units into them.
 """
@@ -287,7 +287,9 @@ class ArmDriver:
                 continue  # a request is under way: its frames keep the link alive
             try:
                 self.keepalive_polls += 1
-                self._request("S", (), None, None)
+                # a ping while the status streams (a polled status would interleave with the
+                # stream's); without a stream, a status also tells when the motion is over
+                self._request("P" if self.stream_hz else "S", (), None, None)
             except (LinkError, protocol.ProtocolError) as exc:
                 log.debug("keep-alive status failed: %s", exc)
             finally:

@@ -48,6 +48,9 @@ def test_it_sends_a_boot_banner_after_a_reset(sim):
 
 def test_a_repeated_seq_is_answered_again_not_executed_again(sim):
     s = raw_port(sim)
+    # this host pauses on purpose: a host-silence timeout longer than its pauses
+    s.write(protocol.encode(39, "W", 5000))
+    assert protocol.decode(s.readline()).args == ("W", "5000")
     move = protocol.encode(40, "M", 2000, 0, 4500)  # 45 deg in 2 s
     s.write(move)
     first = s.readline()
