@@ -12,9 +12,13 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
+from colonypick.schemas.arm import MoveRequest
 from colonypick.services.arm import protocol
+from colonypick.services.arm.config import ArmConfig
 from colonypick.services.arm.driver import ArmDriver, HostSilence, Nack
+from colonypick.services.arm.service import ArmHandlers
 from colonypick.services.arm.simavr import BuildResult, SimArm
+from colonypick.services.common.bus import ServiceError
 
 from .conftest import needs_toolchain
 
@@ -193,3 +197,19 @@ def test_the_flashed_firmware_has_no_hang_command(driver: ArmDriver) -> None:
         driver.request("Z")
     assert e.value.code == "cmd"
     assert driver.status().fault_names() == []
+
+
+def test_the_service_answers_a_silence_stop_as_a_device_fault_and_serves_on(sim: SimArm) -> None:
+    ctl = ArmHandlers(ArmConfig(port=sim.port))
+    ctl.start()
+    try:
+        assert ctl.driver is not None
+        ctl.driver.keepalive_s = 1e9  # the host stalls: its keep-alive says nothing
+        with pytest.raises(ServiceError) as e:
+            ctl.move(MoveRequest(joints={"base_yaw": 1.2}, duration_s=3.0))
+        assert e.value.code == "device_fault" and "host-silence watchdog" in str(e.value)
+        ctl.driver.keepalive_s = 0.25
+        rep = ctl.move(MoveRequest(joints={"base_yaw": 0.0}, duration_s=2.0))  # longer than 1 s
+        assert rep.reached is not None and rep.reached["base_yaw"] == pytest.approx(0.0, abs=1e-3)
+    finally:
+        ctl.close()
