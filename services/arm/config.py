@@ -51,6 +51,11 @@ class ArmConfig(ServiceConfig):
     )
     reply_timeout_s: float = Field(default=0.2, gt=0, description="Wait per frame try [s].")
     retries: int = Field(default=3, ge=0, description="Retransmissions of an unanswered frame.")
+    silence_timeout_ms: int = Field(
+        default=1000, ge=100, le=60000,
+        description="The firmware stops a motion when no frame came from the host for this long "
+        "[ms]; the driver keeps the link alive at a quarter of it.",
+    )
     connect_timeout_s: float = Field(default=5.0, gt=0, description="Sync by ping for [s].")
     reconnect_interval_s: float = Field(default=0.5, gt=0, description="Retry a lost port [s].")
     stale_status_s: float = Field(

@@ -86,6 +86,7 @@ class ArmHandlers:
             retries=self.cfg.retries,
             stream_hz=self.cfg.stream_hz,
             limits=self.map.firmware_limits(),
+            silence_timeout_ms=self.cfg.silence_timeout_ms,
         )
         self.driver.on_disconnect.append(self._on_disconnect)
         self.driver.on_reset.append(self._on_reset)

@@ -196,16 +196,18 @@ def test_the_flashed_firmware_has_no_hang_command(driver: ArmDriver) -> None:
 
 
 def test_the_service_answers_a_silence_stop_as_a_device_fault_and_serves_on(sim: SimArm) -> None:
-    ctl = ArmHandlers(ArmConfig(port=sim.port))
+    ctl = ArmHandlers(ArmConfig(port=sim.port, silence_timeout_ms=400))  # the config's timeout
     ctl.start()
     try:
         assert ctl.driver is not None
+        assert ctl.driver.silence_timeout_applied_ms == 400
         ctl.driver.keepalive_s = 1e9  # the host stalls: its keep-alive says nothing
         with pytest.raises(ServiceError) as e:
             ctl.move(MoveRequest(joints={"base_yaw": 1.2}, duration_s=3.0))
         assert e.value.code == "device_fault" and "host-silence watchdog" in str(e.value)
-        ctl.driver.keepalive_s = 0.25
-        rep = ctl.move(MoveRequest(joints={"base_yaw": 0.0}, duration_s=2.0))  # longer than 1 s
+        assert "400 ms" in str(e.value)
+        ctl.driver.keepalive_s = 0.1
+        rep = ctl.move(MoveRequest(joints={"base_yaw": 0.0}, duration_s=2.0))  # 5x the timeout
         assert rep.reached is not None and rep.reached["base_yaw"] == pytest.approx(0.0, abs=1e-3)
     finally:
         ctl.close()
