@@ -48,7 +48,8 @@ def test_one_cdeg_past_either_soft_limit_of_every_channel_is_refused_and_nothing
     driver, sim, joint_map
 ):
     assert wait_for(lambda: None not in _pulses(sim).values(), 5.0)
-    before, pulses = driver.status(), _pulses(sim)
+    before = driver.status()
+    pulses = {ch: driver.channels[ch].pulse_us(before.current_cdeg[ch]) for ch in range(5)}
     sim.start_log()
     limits = joint_map.firmware_limits()
     for ch in range(5):
