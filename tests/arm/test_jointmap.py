@@ -133,3 +133,56 @@ def test_a_huge_value_is_refused_with_a_readable_message():
     with pytest.raises(JointMapError) as e:
         JointMap.load().check({"base_yaw": 1e308})
     assert e.value.code == "out_of_limits" and len(str(e.value)) < 120
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_both_sides_of_every_joint_limit_are_refused_just_past_and_accepted_on(name):
+    jm = JointMap.load()
+    lo, hi = jm.joints[name].effective_limits()
+    tol = jm.tolerance
+    limits = jm.firmware_limits()
+    ch = jm.joints[name].channel
+    for q in (lo - 2 * tol, lo - 0.01, lo - 1.0, hi + 2 * tol, hi + 0.01, hi + 1.0):
+        with pytest.raises(JointMapError) as e:
+            jm.check({name: q})
+        assert e.value.code == "out_of_limits", q
+        assert e.value.details["joint"] == name
+        with pytest.raises(JointMapError):
+            jm.to_cdeg({name: q})  # refused, never clamped onto the limit
+        # one joint past its limit refuses a request whose other joints are fine
+        with pytest.raises(JointMapError):
+            jm.check({**{n: jm.joints[n].home for n in NAMES}, name: q})
+    for q in (lo, hi, lo - tol / 2, hi + tol / 2, (lo + hi) / 2):
+        (cdeg,) = jm.to_cdeg({name: q}).values()
+        assert limits[ch][0] <= cdeg <= limits[ch][1], q
+    # the limits map to the two ends of the firmware's range, lower to lower
+    assert jm.to_cdeg({name: lo})[ch] == limits[ch][0]
+    assert jm.to_cdeg({name: hi})[ch] == limits[ch][1]
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_a_narrowed_servo_range_holds_on_both_sides_for_either_sign(sign):
+    cal = JointCalibration(channel=0, offset_deg=90.0, sign=sign, scale=180 / math.pi,
+                           lower=-1.5708, upper=1.5708, servo_min_deg=20.0, servo_max_deg=170.0)
+    jm = JointMap(joints={"j": cal})
+    lo, hi = cal.effective_limits()
+    assert sorted(math.degrees(v) * sign for v in (lo, hi)) == pytest.approx([-70.0, 80.0])
+    for q in (lo - 3 * jm.tolerance, hi + 3 * jm.tolerance):
+        with pytest.raises(JointMapError) as e:
+            jm.check({"j": q})
+        assert e.value.code == "out_of_limits"
+    servo = sorted(jm.check({"j": q})["j"] for q in (lo, hi))
+    assert servo == pytest.approx([20.0, 170.0])
+    assert jm.firmware_limits() == {0: (2000, 17000)}
+
+
+def test_the_syringe_stroke_both_ways():
+    jm = JointMap.load()
+    # empty (plunger at its lower limit) and full (its upper limit) are both allowed ...
+    assert jm.to_cdeg({"syringe_plunger": 0.0}) == {4: 0}
+    assert jm.to_cdeg({"syringe_plunger": 0.02}) == {4: 7200}
+    # ... and 0.3 mm past either end is refused (a stroke past empty or past full)
+    for q in (-0.0003, 0.0203):
+        with pytest.raises(JointMapError) as e:
+            jm.check({"syringe_plunger": q})
+        assert e.value.code == "out_of_limits"
