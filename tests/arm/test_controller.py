@@ -2,20 +2,28 @@
 
 from __future__ import annotations
 
+import math
 import threading
-import time
 from collections.abc import Iterator
 
 import pytest
 
 from colonypick.schemas.arm import HomeRequest, MoveRequest, SyringeRequest
 from colonypick.services.arm.config import ArmConfig
+from colonypick.services.arm.driver import ArmDriver
 from colonypick.services.arm.service import ArmHandlers
 from colonypick.services.arm.simavr import SimArm
 from colonypick.services.common.bus import ServiceError
 from tests.arm.conftest import needs_toolchain
+from tests.conftest import wait_for
 
 pytestmark = needs_toolchain
+
+
+def _moving(drv: ArmDriver, channel: int) -> bool:
+    """Whether the newest status shows ``channel`` moving away from where it was told to go."""
+    st = drv.last_status
+    return st is not None and st.moving and st.current_cdeg[channel] != st.target_cdeg[channel]
 
 
 @pytest.fixture
@@ -39,30 +47,40 @@ def test_a_firmware_reset_during_a_move_is_a_device_fault(slow: ArmHandlers):
     assert slow.driver is not None
     drv = slow.driver
 
-    def reboot_soon() -> None:
-        time.sleep(0.3)
-        drv.reboot()
+    def reboot_once_moving() -> None:
+        # reboot once the move is under way (waited for, not slept: on a loaded machine a fixed
+        # delay may fall before the move or after it)
+        if wait_for(lambda: _moving(drv, 1), timeout=10, interval=0.01):
+            drv.reboot()
 
-    threading.Thread(target=reboot_soon).start()
+    rebooter = threading.Thread(target=reboot_once_moving)
+    rebooter.start()
     with pytest.raises(ServiceError) as e:
         slow.move(MoveRequest(joints={"shoulder_pitch": 1.2}))
+    rebooter.join(timeout=15)
     assert e.value.code == "device_fault"
     # the service keeps serving: its settings were restored after the banner
-    deadline = time.monotonic() + 3
-    while time.monotonic() < deadline and drv.channels[0].vmax_cdeg_s != 6000:
-        time.sleep(0.05)
+    assert wait_for(lambda: drv.channels[0].vmax_cdeg_s == 6000, timeout=10)
     home = slow.home(HomeRequest())
     assert home.joints["shoulder_pitch"] == pytest.approx(0.0, abs=1e-3)
 
 
 def test_busy_while_another_motion_waits(slow: ArmHandlers):
-    t = threading.Thread(target=lambda: slow.move(MoveRequest(joints={"wrist_pitch": 1.0})))
+    assert slow.driver is not None
+    drv = slow.driver
+    first: list[object] = []
+    t = threading.Thread(
+        target=lambda: first.append(slow.move(MoveRequest(joints={"wrist_pitch": 1.0})))
+    )
     t.start()
-    time.sleep(0.2)
+    # the first motion is under way (the arm moves towards it), not a fixed time later
+    assert wait_for(lambda: _moving(drv, 3), timeout=10, interval=0.01)
     with pytest.raises(ServiceError) as e:
         slow.move(MoveRequest(joints={"wrist_pitch": -1.0}))
     assert e.value.code == "busy"
-    t.join()
+    t.join(timeout=15)
+    assert len(first) == 1 and first[0].accepted  # type: ignore[attr-defined]
+    assert drv.status().target_cdeg[3] == 9000 + round(math.degrees(1.0) * 100)
 
 
 @pytest.mark.parametrize(
@@ -95,8 +113,9 @@ def test_a_move_that_outlasts_its_timeout_is_stopped_not_left_running(slow: ArmH
     with pytest.raises(ServiceError) as e:
         slow.move(MoveRequest(joints={"base_yaw": -1.5}, timeout_s=0.4))  # 86 deg at 60 deg/s
     assert e.value.code == "device_fault" and "stopped" in str(e.value)
-    time.sleep(0.2)
-    st = slow.driver.status()
+    drv = slow.driver
+    assert wait_for(lambda: not drv.status().moving, timeout=10)
+    st = drv.status()
     assert not st.moving and st.stopped
     assert 1000 < st.current_cdeg[0] < 8500 and st.target_cdeg[0] == st.current_cdeg[0]
 

@@ -234,6 +234,12 @@ def publish_state(session, keys, joints, stop_evt):
     return t
 
 
+def arm_state_seen(cam, joints) -> bool:
+    """Whether the sim camera's newest arm state (of the last 10 s) has exactly ``joints``."""
+    latest = cam.backend._state.get(10.0)
+    return latest is not None and dict(latest[0].joints) == joints
+
+
 def test_sim_without_arm_state_is_not_ready(bus_config, client):
     svc, sess, _ = start(bus_config, client, backend="sim", arm_state_max_age_s=0.5)
     try:
@@ -245,11 +251,12 @@ def test_sim_without_arm_state_is_not_ready(bus_config, client):
 
 
 def test_sim_without_ik_is_not_ready(bus_config, client):
-    svc, sess, _ = start(bus_config, client, backend="sim", fk_timeout_s=0.5)
+    svc, sess, cam = start(bus_config, client, backend="sim", fk_timeout_s=0.5)
     evt = threading.Event()
     t = publish_state(client, svc.keys, dict(HOVER), evt)
     try:
-        time.sleep(0.3)
+        # once the camera holds an arm state, what it lacks is ik/fk (waited for, not slept)
+        assert wait_for(lambda: arm_state_seen(cam, dict(HOVER)), timeout=10)
         with pytest.raises(bus.RemoteError) as err:
             capture(client, svc.keys)
         assert err.value.error.code == "not_ready"
@@ -273,7 +280,7 @@ def test_sim_renders_the_scene_from_the_camera_link_pose(bus_config, client, kin
     try:
         # the camera's own session must route ik/fk to the client's queryable before it renders
         assert wait_for(lambda: fk_routed(sess, svc.keys), timeout=10)
-        time.sleep(0.3)
+        assert wait_for(lambda: arm_state_seen(cam, joints), timeout=10)
         hdr, img = capture(client, svc.keys, timeout_s=10)
         assert hdr.source == "sim" and hdr.joints == joints and hdr.intrinsics is not None
         pcam = PinholeCamera.from_intrinsics(hdr.intrinsics)
@@ -294,7 +301,7 @@ def test_sim_renders_the_scene_from_the_camera_link_pose(bus_config, client, kin
         assert math.hypot(u0 - 319.5, v0 - 239.5) < 20
         # turn the base: the plate moves in the picture
         joints["base_yaw"] = 0.15
-        time.sleep(0.3)
+        assert wait_for(lambda: arm_state_seen(cam, joints), timeout=10)
         hdr2, img2 = capture(client, svc.keys, timeout_s=10)
         assert hdr2.joints["base_yaw"] == pytest.approx(0.15)
         assert np.abs(img2.astype(int) - img.astype(int)).mean() > 5
