@@ -130,7 +130,7 @@ def test_targets_a_quarter_millimetre_outside_are_unreachable_at_a_tenth_of_a_mi
 
 def test_targets_on_and_just_inside_the_edge_are_solved_within_the_tolerance(handlers, solver):
     kin = solver.kin
-    r, p = _reach(kin)
+    _r, p = _reach(kin)
     inside = [p * (1 - 0.001), p * (1 - 0.01)]
     for u in _directions()[::2]:
         edge = _support(kin, u)

@@ -56,9 +56,10 @@ def _nearest(cols: list[ColonyProps], x: float, y: float) -> ColonyProps | None:
     return min(near, key=lambda c: math.hypot(c.centroid[0] - x, c.centroid[1] - y), default=None)
 
 
-def _run(colonies: list[tuple[float, float, int]]) -> tuple[DishRegion, list[ColonyProps]]:
+def _run(colonies: list[tuple[float, float, int]]) -> list[ColonyProps]:
+    """What post-processing finds on a plate of ``colonies``, with the empty plate's dish."""
     img, prob = _plate(colonies)
-    return DISH, postprocess(prob, img, PostConfig(), DISH).colonies
+    return postprocess(prob, img, PostConfig(), DISH).colonies
 
 
 # where the colony's centre sits relative to the usable disc's edge, in colony radii: -0.7 mostly
@@ -68,7 +69,7 @@ def _run(colonies: list[tuple[float, float, int]]) -> tuple[DishRegion, list[Col
 def test_a_colony_straddling_the_rim_is_never_pickable(r, across):
     edge = DISH.radius_px
     colonies = _on_circle(edge + across * r, r)
-    dish, cols = _run(colonies)
+    cols = _run(colonies)
     assert not any(c.pickable for c in cols)
     for x, y, _r in colonies:
         c = _nearest(cols, x, y)
@@ -84,7 +85,7 @@ def test_a_colony_just_inside_the_rim_is_pickable(r):
     margin = PostConfig().edge_margin_px
     colonies = _on_circle(edge - margin - r - 3, r)  # its outer edge 3 px inside the margin
     colonies.append((DISH.u, DISH.v, r))  # and one in the middle
-    _dish_found, cols = _run(colonies)
+    cols = _run(colonies)
     for x, y, _r in colonies:
         c = _nearest(cols, x, y)
         assert c is not None and c.pickable, (x, y, c and c.reject_reason)
@@ -97,7 +98,7 @@ def test_the_same_colonies_moved_onto_the_rim_become_unpickable_one_by_one():
     inside = _on_circle(edge - r - 8, r)
     moved = [(DISH.u + (edge - 0.5 * r) * math.cos(a), DISH.v + (edge - 0.5 * r) * math.sin(a), r)
              if i % 2 else inside[i] for i, a in enumerate(ANGLES)]
-    _dish_found, cols = _run(moved)
+    cols = _run(moved)
     for i, (x, y, _r) in enumerate(moved):
         c = _nearest(cols, x, y)
         assert c is not None
