@@ -7,12 +7,19 @@ accepted and reached; no accepted target gives a pulse outside the channel's pul
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator
+
 import pytest
 
+from colonypick.schemas.arm import MoveReply, MoveRequest, SyringeReply, SyringeRequest
 from colonypick.services.arm import protocol
 from colonypick.services.arm.driver import ArmDriver, Nack
+from colonypick.services.arm.jointmap import JointMap
 from colonypick.services.arm.simavr import SimArm
+from colonypick.services.common.bus import RemoteError, call
 from tests.arm.conftest import needs_toolchain
+from tests.arm.test_service import K, Running
 from tests.conftest import wait_for
 
 pytestmark = needs_toolchain
@@ -122,3 +129,54 @@ def test_soft_limits_set_by_the_host_hold_on_both_sides_and_cannot_pass_the_hard
         back = _config(driver, ch)
         assert (back.lo, back.hi) == (lo, hi)  # a refused L changed nothing
     driver.stop()
+
+
+@pytest.fixture
+def service(router, session, built, tmp_path) -> Iterator[Running]:
+    """The arm service on the test's router, driving the firmware in simavr."""
+    r = Running(router, session, built, tmp_path)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def test_arm_move_over_the_bus_refuses_just_past_either_limit_and_reaches_both(service, session):
+    assert service.ctl is not None and service.ctl.driver is not None
+    drv = service.ctl.driver
+    jm = JointMap.load()
+    past = {n: (0.01 if jm.joints[n].type == "revolute" else 0.0003) for n in jm.names}
+    before, sent = drv.status(), drv.frames_sent
+    for name in jm.names:
+        lo, hi = jm.joints[name].effective_limits()
+        for q in (lo - past[name], hi + past[name]):
+            with pytest.raises(RemoteError) as e:
+                call(session, K.arm_move, MoveRequest(joints={name: q}), MoveReply, 10)
+            assert e.value.error.code == "out_of_limits", (name, q)
+    st = drv.status()
+    assert st.target_cdeg == before.target_cdeg and not st.moving
+    # the ten refused moves sent no frame to the port (refused before the firmware): only this
+    # test's status request and at most a poll of the service's went out
+    assert drv.frames_sent - sent <= 3
+    for side in (0, 1):
+        target = {n: jm.joints[n].effective_limits()[side] for n in jm.names}
+        rep = call(session, K.arm_move, MoveRequest(joints=target), MoveReply, 30)
+        assert rep.accepted and rep.reached is not None
+        for n, q in target.items():
+            tol = math.radians(0.02) if jm.joints[n].type == "revolute" else 2e-6
+            assert rep.reached[n] == pytest.approx(q, abs=tol), (side, n)
+
+
+def test_the_syringe_volume_over_the_bus_both_ways(service, session):
+    def syringe(action: str, ul: float) -> SyringeReply:
+        req = SyringeRequest(action=action, volume_ul=ul)  # type: ignore[arg-type]
+        return call(session, K.arm_syringe, req, SyringeReply, 20)
+
+    full = syringe("aspirate", 1000.0)  # exactly the capacity: 20 mm of a 1 ml syringe
+    assert full.held_ul == pytest.approx(1000.0, abs=1.0)
+    for action in ("aspirate", "dispense"):
+        if action == "dispense":
+            assert syringe("dispense", 1000.0).held_ul == pytest.approx(0.0, abs=1.0)
+        with pytest.raises(RemoteError) as e:
+            syringe(action, 6.0)  # past full, then past empty, by more than the 5 uL slack
+        assert e.value.error.code == "out_of_limits", action
