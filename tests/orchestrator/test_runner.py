@@ -170,7 +170,8 @@ def test_undecodable_frames_are_captured_again(harness) -> None:
     st = h.wait_state("DONE")
     assert st.counts.picked == 5
     fails = [e for e in h.events if e.event == "camera.capture.failed"]
-    assert len(fails) == 2 and fails[0].details["error"] == "frame does not decode"
+    assert len(fails) == 2  # refused from its header, before decoding, saying why
+    assert "image payload could not be decoded" in fails[0].details["error"]
 
 
 def test_a_device_fault_marks_the_colony_and_waits_for_resume(harness) -> None:
