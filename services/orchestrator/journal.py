@@ -13,16 +13,22 @@ Tables:
   and the next claim starts a new, empty one.
 - `wells`: every well (slot) of a destination's plate that a pick has claimed, across runs and
   restarts. A well is claimed in the transaction that gives the pick its slot, so a crash never
-  frees or double-books one; it is freed only when its pick fails before its sample (nothing can
-  have been dispensed then).
+  frees or double-books one; it is freed only when its pick fails before its sample (`pending`,
+  `approach`, `aspirating`: nothing can have been dispensed then). A pick that fails once
+  `sampled` or later keeps its well: a dispense may have put the sample there.
 
-A pick goes `pending -> approach -> aspirate -> sampled -> done`. What a restarted orchestrator
-does follows from the phase stored before each motion: a pick that crashed before its sample is
-redone from the approach; one that crashed after the sample resumes at the dispense with the slot
-it already had; one marked `done` is never touched again. A pick that crashed while aspirating
-(`aspirate`: the command sent, its reply not yet stored) is decided by the syringe: the volume
-held before the command is stored with the phase, and the arm's state tells whether it has grown
-by the aspirated volume since. So no colony is sampled twice and none is lost.
+A pick goes `pending -> approach -> aspirating -> sampled -> dispensing -> dispensed -> done`.
+`aspirating` and `dispensing` are intents, written before the stroke is sent, each with the
+syringe volume read just before it (`held_before_ul`, `dispense_before_ul`); `sampled` and
+`dispensed` are written once the stroke's reply came. A restarted orchestrator decides from the
+phase and the arm's syringe volume now: an intent whose volume has moved by the stroke happened
+(go on), one whose volume has not did not (send it again, safely); a pick before its aspirate is
+redone from the approach, one `sampled` goes on to its dispense with the slot it already had, one
+`dispensed` only lifts the needle and closes; one `done` is never touched again. So no colony is
+drawn twice or dispensed twice, and no well gets two colonies.
+
+Schema 2 added `dispensing` / `dispensed` and `picks.dispense_before_ul`; a journal of schema 1
+opens as it is (the column is added, its `aspirate` phase reads as `aspirating`).
 All lengths are metres, angles radians, times Unix seconds.
 """
 
@@ -43,13 +49,19 @@ from typing import Any
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 RUN_ACTIVE_STATES = ("created", "running", "paused", "fault")
 """Run states a restarted orchestrator resumes."""
 RUN_FINAL_STATES = ("done", "aborted", "failed")
 
-PICK_PHASES = ("pending", "approach", "aspirate", "sampled", "done")
+PICK_PHASES = (
+    "pending", "approach", "aspirating", "sampled", "dispensing", "dispensed", "done",
+)  # fmt: skip
+# phases after which the pick's well may hold its sample: a failed pick keeps its well
+WELL_HELD_PHASES = ("sampled", "dispensing", "dispensed", "done")
+# the phase names of schema 1, read (and accepted from callers) as their schema-2 names
+PHASE_ALIASES = {"aspirate": "aspirating"}
 PICK_OUTCOMES = ("picked", "failed", "skipped")
 
 _DDL = """
@@ -97,6 +109,7 @@ CREATE TABLE IF NOT EXISTS picks (
     started_s REAL,
     finished_s REAL,
     held_before_ul REAL,
+    dispense_before_ul REAL,
     PRIMARY KEY (run_id, colony_id),
     FOREIGN KEY (run_id, colony_id) REFERENCES detections(run_id, colony_id)
 );
@@ -193,6 +206,7 @@ class PickRecord:
     started_s: float | None = None
     finished_s: float | None = None
     held_before_ul: float | None = None  # syringe volume when the aspirate was sent [uL]
+    dispense_before_ul: float | None = None  # syringe volume when the dispense was sent [uL]
     destination: str | None = None  # the named destination the slot belongs to
     well: str | None = None  # the slot's name: A1..H12 on a 96-well plate, S1.. on a dish
 
@@ -248,11 +262,25 @@ class Journal:
         for col in ("destination TEXT", "well TEXT", "generation INTEGER"):
             if col.split()[0] not in cols:  # written before destinations were named
                 self._db.execute(f"ALTER TABLE picks ADD COLUMN {col}")
+        if "dispense_before_ul" not in cols:  # schema 1: no dispense intent
+            self._db.execute("ALTER TABLE picks ADD COLUMN dispense_before_ul REAL")
         with self._tx() as db:
+            for old, new in PHASE_ALIASES.items():  # schema 1's names of the same phases
+                db.execute("UPDATE picks SET phase=? WHERE phase=?", (new, old))
             db.execute(
                 "INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)",
                 (str(SCHEMA_VERSION),),
             )
+            db.execute(
+                "UPDATE meta SET value=? WHERE key='schema_version' AND CAST(value AS INTEGER) < ?",
+                (str(SCHEMA_VERSION), SCHEMA_VERSION),
+            )
+
+    def schema_version(self) -> int:
+        """The schema version the journal file is at (after this opening's migration)."""
+        with self._lock:
+            row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        return int(row[0])
 
     def close(self) -> None:
         """Close the database connection."""
@@ -478,6 +506,7 @@ class Journal:
             started_s=r["started_s"],
             finished_s=r["finished_s"],
             held_before_ul=r["held_before_ul"],
+            dispense_before_ul=r["dispense_before_ul"],
             destination=r["destination"],
             well=r["well"],
         )
@@ -587,11 +616,17 @@ class Journal:
         compute_s: float | None = None,
         phase_time: tuple[str, float] | None = None,
         held_before_ul: float | None = None,
+        dispense_before_ul: float | None = None,
     ) -> None:
         """Store what was measured on an unfinished pick; `phase` only moves forward.
 
-        `phase_time` is (phase name, seconds) and adds to that phase's time.
+        `phase_time` is (phase name, seconds) and adds to that phase's time. `held_before_ul` /
+        `dispense_before_ul` are the syringe volumes read just before the aspirate / dispense was
+        sent [uL], stored with its intent (`aspirating` / `dispensing`). `aspirate` is accepted
+        as schema 1's name of `aspirating`.
         """
+        if phase is not None:
+            phase = PHASE_ALIASES.get(phase, phase)
         with self._tx() as db:
             r = _open_pick(db, run_id, colony_id, "phase, outcome, phase_times")
             sets: list[str] = []
@@ -614,9 +649,13 @@ class Journal:
                 if value is not None:
                     sets.append(f"{name}=?")
                     vals.append(json.dumps(list(value) if not isinstance(value, dict) else value))
-            if held_before_ul is not None:
-                sets.append("held_before_ul=?")
-                vals.append(float(held_before_ul))
+            for name, vol in (
+                ("held_before_ul", held_before_ul),
+                ("dispense_before_ul", dispense_before_ul),
+            ):
+                if vol is not None:
+                    sets.append(f"{name}=?")
+                    vals.append(float(vol))
             if compute_s is not None:
                 sets.append("compute_s=COALESCE(compute_s, 0) + ?")
                 vals.append(float(compute_s))
@@ -634,16 +673,20 @@ class Journal:
     def finish_pick(
         self, run_id: str, colony_id: int, outcome: str, reason: str | None = None
     ) -> None:
-        """Close a pick as picked, failed or skipped (with the reason); only once."""
+        """Close a pick as picked, failed or skipped (with the reason); only once.
+
+        `picked` needs the pick `dispensed`. A failed or skipped pick frees its well only before
+        its sample (see `WELL_HELD_PHASES`): a well that may hold a sample is never given again.
+        """
         if outcome not in PICK_OUTCOMES:
             raise JournalError(f"unknown outcome {outcome!r}")
         with self._tx() as db:
             r = _open_pick(db, run_id, colony_id, "outcome, phase, destination, generation, slot")
-            if outcome == "picked" and r["phase"] != "sampled":
+            if outcome == "picked" and r["phase"] != "dispensed":
                 raise JournalError(f"colony {colony_id} cannot be picked from phase {r['phase']}")
             phase = "done" if outcome == "picked" else r["phase"]
-            # A failed pick frees its slot unless something was put there.
-            keep_slot = outcome == "picked" or r["phase"] == "sampled"
+            # A failed pick frees its slot only if nothing can have been put there.
+            keep_slot = outcome == "picked" or r["phase"] in WELL_HELD_PHASES
             if not keep_slot and r["destination"] is not None and r["slot"] is not None:
                 db.execute(
                     "DELETE FROM wells WHERE destination=? AND generation=? AND slot=?"

@@ -11,7 +11,11 @@ DISPENSE) -> DONE, with PAUSED and FAULT from anywhere:
   next free well of the run's named destination (claimed in the journal, across runs).
 
 Every step is written to the journal before and after its motion, so a restarted orchestrator
-resumes where the last one stopped (see `journal.py`). The calls to the other services, and what
+resumes where the last one stopped (see `journal.py`). Each syringe stroke is exactly-once: its
+intent (`aspirating` / `dispensing`, with the volume read just before) is journalled before it is
+sent and its outcome (`sampled` / `dispensed`) once its reply came; a resumed pick with an intent
+and no outcome asks the arm's syringe volume whether the stroke happened, and a stroke is never
+sent without a known volume before it. The calls to the other services, and what
 their failures become, are `client.py`'s; here a failed colony is recorded and the run goes on,
 a device fault or `RunFault` waits in FAULT for the operator's resume (which homes the arm) or
 abort, and an operator's pause waits in PAUSED between steps.
@@ -20,6 +24,8 @@ abort, and an operator's pause waits in PAUSED between steps.
 from __future__ import annotations
 
 import logging
+import os
+import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -59,6 +65,44 @@ T = TypeVar("T")
 END_MESSAGE = "nothing found: all samples collected"
 # how long a stroke waits for a fresh arm/state to know the volume before it [s]
 FRESH_STATE_WAIT_S = 3.0
+
+
+TEST_KILL_ENV = "COLONYPICK_TEST_KILL_FILE"
+"""TEST ONLY: names a file of kill points for `test_kill_point`; never set it in production."""
+
+
+def test_kill_point(name: str) -> None:
+    """TEST ONLY: SIGKILL this process at the named point of a pick, when a test armed it.
+
+    Inert unless the environment variable `COLONYPICK_TEST_KILL_FILE` names a file (only the
+    exactly-once tests set it; no config or deployment does). Its first line is the armed point,
+    `name` or `name@delay_s`: at that point the line is removed from the file (so the restarted
+    orchestrator goes on to the next one) and the process SIGKILLs itself, at once or, with a
+    delay, from a timer thread while the run goes on (so the kill lands inside the command that
+    follows, e.g. while a stroke is on the wire).
+    """
+    path = os.environ.get(TEST_KILL_ENV)
+    if not path:
+        return
+    try:
+        lines = [ln.strip() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    except OSError:
+        return
+    if not lines or lines[0].split("@")[0] != name:
+        return
+    point, _, delay = lines[0].partition("@")
+    tmp = Path(path + ".tmp")
+    with open(tmp, "w") as f:
+        f.write("".join(ln + "\n" for ln in lines[1:]))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    logger.warning("TEST ONLY: SIGKILL at %s%s", point, f" in {delay} s" if delay else "")
+    if not delay:
+        os.kill(os.getpid(), signal.SIGKILL)
+    timer = threading.Timer(float(delay), os.kill, (os.getpid(), signal.SIGKILL))
+    timer.daemon = True
+    timer.start()
 
 
 class RunClient(StationClient):
@@ -549,22 +593,25 @@ class PickMachine:
         self.journal.update_pick(run_id, cid, compute_s=compute, phase_time=("compute", compute))
         q_above, q_sample, q_slot_above, q_slot = (s.joints for s in sol)
 
-        if rec.phase == "aspirate" and self._aspirated(rec):
-            # crashed between the aspirate command and its journal entry, and the syringe
-            # shows it happened: the colony is sampled, where the arm still is
-            reached = st.current_joints()
-            tip = st.fk(reached, self.cfg.tip_link)[:3, 3]
-            self.journal.update_pick(
-                run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
-                reached_point=[float(v) for v in tip],
-            )  # fmt: skip
-            self.emit("pick.sample.recovered", colony=cid, reached_point=[float(v) for v in tip])
-        elif rec.phase in ("pending", "approach", "aspirate"):
-            if rec.phase != "aspirate":
+        phase = rec.phase
+        if phase == "aspirating":
+            # the aspirate intent is stored, its outcome is not: the syringe tells
+            if self._stroke_happened(rec, "aspirate"):
+                reached = st.current_joints()
+                tip = [float(v) for v in st.fk(reached, self.cfg.tip_link)[:3, 3]]
+                self.journal.update_pick(
+                    run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
+                    reached_point=tip,
+                )  # fmt: skip
+                self.emit("pick.sample.recovered", colony=cid, reached_point=tip)
+                phase = "sampled"
+        if phase in ("pending", "approach", "aspirating"):
+            if phase == "pending":
                 self.journal.update_pick(
                     run_id, cid, phase="approach", joints_sent=arm_joints(q_sample),
                     target=rec.target,
                 )  # fmt: skip
+                test_kill_point("approach.journalled")
             t0 = time.perf_counter()
             self._set_state("APPROACH")
             st.move(q_above)
@@ -572,47 +619,100 @@ class PickMachine:
             self.journal.update_pick(run_id, cid, phase_time=("approach", time.perf_counter() - t0))
             t0 = time.perf_counter()
             self._set_state("SAMPLE")
-            held = st.held_ul()
-            self.journal.update_pick(
-                run_id, cid, phase="aspirate", held_before_ul=-1.0 if held is None else held
-            )
+            held = self._held_before(cid, "aspirate")
+            test_kill_point("aspirate.before_intent")
+            self.journal.update_pick(run_id, cid, phase="aspirating", held_before_ul=held)
+            test_kill_point("aspirate.intent")
             st.syringe("aspirate", self.cfg.aspirate_ul)
-            tip = st.fk(reached, self.cfg.tip_link)[:3, 3]
+            test_kill_point("aspirate.sent")
+            tip = [float(v) for v in st.fk(reached, self.cfg.tip_link)[:3, 3]]
             self.journal.update_pick(
                 run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
-                reached_point=[float(v) for v in tip],
-                phase_time=("sample", time.perf_counter() - t0),
+                reached_point=tip, phase_time=("sample", time.perf_counter() - t0),
             )  # fmt: skip
-            self.emit("pick.sample.completed", colony=cid, reached_point=[float(v) for v in tip])
-        t0 = time.perf_counter()
-        self._set_state("RETRACT")
-        st.move(q_above)
-        self.journal.update_pick(run_id, cid, phase_time=("retract", time.perf_counter() - t0))
-        t0 = time.perf_counter()
+            test_kill_point("sampled")
+            self.emit("pick.sample.completed", colony=cid, reached_point=tip)
+            phase = "sampled"
+        if phase == "dispensing":
+            if self._stroke_happened(rec, "dispense"):
+                self.journal.update_pick(run_id, cid, phase="dispensed")
+                self.emit("pick.dispense.recovered", colony=cid, well=rec.well)
+                phase = "dispensed"
+        if phase in ("sampled", "dispensing"):
+            t0 = time.perf_counter()
+            if phase == "sampled":
+                self._set_state("RETRACT")
+                st.move(q_above)
+                self.journal.update_pick(
+                    run_id, cid, phase_time=("retract", time.perf_counter() - t0)
+                )
+                t0 = time.perf_counter()
+            self._set_state("DISPENSE")
+            st.move(q_slot_above)
+            st.move(q_slot)
+            held = self._held_before(cid, "dispense")
+            test_kill_point("dispense.before_intent")
+            self.journal.update_pick(run_id, cid, phase="dispensing", dispense_before_ul=held)
+            test_kill_point("dispense.intent")
+            st.syringe("dispense", self.cfg.dispense_ul)
+            test_kill_point("dispense.sent")
+            self.journal.update_pick(
+                run_id, cid, phase="dispensed", phase_time=("dispense", time.perf_counter() - t0)
+            )
+            test_kill_point("dispensed")
+            phase = "dispensed"
+        # dispensed: the needle comes up out of the well, and the pick is closed
         self._set_state("DISPENSE")
         st.move(q_slot_above)
-        st.move(q_slot)
-        st.syringe("dispense", self.cfg.dispense_ul)
-        st.move(q_slot_above)
-        self.journal.update_pick(run_id, cid, phase_time=("dispense", time.perf_counter() - t0))
+        test_kill_point("lifted")
         self.journal.finish_pick(run_id, cid, "picked")
+        test_kill_point("done")
         self.emit(
             "pick.colony.completed", colony=cid, slot=rec.slot, destination=destination,
             well=rec.well,
         )  # fmt: skip
 
-    def _aspirated(self, rec: PickRecord) -> bool:
-        """Whether the aspirate sent before a crash happened.
+    def _held_before(self, colony_id: int, action: str) -> float:
+        """The syringe volume [uL] just before a stroke, to store with its intent.
 
-        False when that cannot be told: then it is redone, as a pick that crashed before its
-        sample is.
+        A stroke is never sent without it: were the orchestrator to crash before the stroke's
+        reply, nothing else could tell whether it happened. RunFault when arm/state gives none.
         """
-        done = self.station.stroke_done("aspirate", rec.held_before_ul, self.cfg.aspirate_ul)
-        if done is None:
-            logger.warning(
-                "colony %d: cannot tell whether its aspirate happened; redoing it", rec.colony_id
+        held = self.station.held_ul()
+        if held is None:
+            raise RunFault(
+                f"colony {colony_id}: the syringe volume is unknown (no arm/state); its {action} "
+                "is not sent until it is"
             )
-        return bool(done)
+        return held
+
+    def _stroke_happened(self, rec: PickRecord, action: str) -> bool:
+        """Whether the `action` stroke whose intent a crashed orchestrator stored has happened.
+
+        Judged from the volume stored with the intent and the arm's volume now (moved by at
+        least half the stroke the right way: it happened; not moved: it did not, and is sent
+        again). An intent stored without a volume (a journal of schema 1 whose arm/state was
+        missing) is taken as not happened, as before. RunFault when the arm is reachable but
+        tells no volume: guessing could draw a colony twice or lose its sample.
+        """
+        before = rec.held_before_ul if action == "aspirate" else rec.dispense_before_ul
+        volume = self.cfg.aspirate_ul if action == "aspirate" else self.cfg.dispense_ul
+        if before is None or before < 0:
+            logger.warning(
+                "colony %d: its %s intent has no volume; sending it again", rec.colony_id, action
+            )
+            return False
+        done = self.station.stroke_done(action, before, volume)
+        if done is None:
+            raise RunFault(
+                f"colony {rec.colony_id}: cannot tell whether its {action} happened (no syringe "
+                "volume on arm/state); check the arm, then resume"
+            )
+        logger.info(
+            "colony %d: its %s before the restart %s", rec.colony_id, action,
+            "happened" if done else "did not happen; sending it",
+        )  # fmt: skip
+        return done
 
     def _fail_colony(self, run_id: str, colony_id: int, reason: str) -> None:
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import sqlite3
 import subprocess
 import sys
 import textwrap
@@ -49,6 +50,8 @@ def _pick_through(j: Journal, cid: int) -> None:
         joints_reached={"base_yaw": 0.1001},
         reached_point=[0.2, 0.0, 0.01],
     )
+    j.update_pick("r1", cid, phase="dispensing", dispense_before_ul=2.0)
+    j.update_pick("r1", cid, phase="dispensed")
     j.finish_pick("r1", cid, "picked")
 
 
@@ -122,6 +125,9 @@ def test_next_pick_resumes_the_interrupted_one_first(tmp_path: Path) -> None:
     j.update_pick("r1", 2, phase="sampled")
     nxt = j.next_pick("r1")
     assert nxt is not None and nxt.colony_id == 2 and nxt.phase == "sampled"
+    with pytest.raises(JournalError, match="cannot be picked from phase sampled"):
+        j.finish_pick("r1", 2, "picked")  # not dispensed yet
+    j.update_pick("r1", 2, phase="dispensed")
     j.finish_pick("r1", 2, "picked")
     nxt = j.next_pick("r1")
     assert nxt is not None and nxt.colony_id == 3 and nxt.phase == "pending"
@@ -140,7 +146,8 @@ CRASHER = textwrap.dedent(
     j.plan("r1", [1, 2, 3])
     j.set_run_state("r1", "running")
     j.begin_pick("r1", 1); j.update_pick("r1", 1, phase="approach")
-    j.update_pick("r1", 1, phase="sampled"); j.finish_pick("r1", 1, "picked")
+    j.update_pick("r1", 1, phase="sampled"); j.update_pick("r1", 1, phase="dispensed")
+    j.finish_pick("r1", 1, "picked")
     j.begin_pick("r1", 2); j.update_pick("r1", 2, phase="approach")
     j.update_pick("r1", 2, phase="sampled")
     os.kill(os.getpid(), signal.SIGKILL)
@@ -163,10 +170,12 @@ def test_a_killed_writer_loses_nothing_and_the_run_resumes(tmp_path: Path) -> No
     assert picks[2].outcome is None and picks[2].phase == "sampled" and picks[2].slot == 1
     nxt = j.next_pick("r1")
     assert nxt is not None and nxt.colony_id == 2
+    j.update_pick("r1", 2, phase="dispensed")
     j.finish_pick("r1", 2, "picked")
     _ = j.begin_pick("r1", 3)
     j.update_pick("r1", 3, phase="approach")
     j.update_pick("r1", 3, phase="sampled")
+    j.update_pick("r1", 3, phase="dispensed")
     j.finish_pick("r1", 3, "picked")
     j.set_run_state("r1", "done", "nothing found: all samples collected")
     assert j.unfinished_run("local") is None
@@ -207,8 +216,67 @@ def test_a_journal_from_before_the_aspirate_phase_opens_and_gains_its_column(
     j.begin_pick("r", 1, n_slots=1)
     j.update_pick("r", 1, phase="aspirate", held_before_ul=20.0)
     rec = j.pick("r", 1)
-    assert rec.phase == "aspirate" and rec.held_before_ul == 20.0
+    assert rec.phase == "aspirating" and rec.held_before_ul == 20.0
     with pytest.raises(JournalError, match="cannot be picked"):
         j.finish_pick("r", 1, "picked")  # the sample is not known to be taken
     with pytest.raises(JournalError, match="cannot go back"):
         j.update_pick("r", 1, phase="approach")
+
+
+WELLS = ["A1", "A2", "A3", "A4"]
+
+
+@pytest.mark.parametrize(
+    ("phases", "kept"),
+    [
+        ([], False),
+        (["approach"], False),
+        (["approach", "aspirating"], False),  # the syringe may hold it, the well does not
+        (["approach", "aspirating", "sampled"], True),
+        (["approach", "aspirating", "sampled", "dispensing"], True),
+        (["approach", "aspirating", "sampled", "dispensing", "dispensed"], True),
+    ],
+)
+def test_a_failed_pick_keeps_its_well_once_it_may_hold_the_sample(
+    tmp_path: Path, phases: list[str], kept: bool
+) -> None:
+    j = _planned(tmp_path, 2)
+    assert j.begin_pick("r1", 1, destination="plate", wells=WELLS).well == "A1"
+    for ph in phases:
+        j.update_pick("r1", 1, phase=ph)
+    j.finish_pick("r1", 1, "failed", "arm fault")
+    assert [w.well for w in j.used_wells("plate")] == (["A1"] if kept else [])
+    # the next colony never gets a well that may hold colony 1's sample
+    assert j.begin_pick("r1", 2, destination="plate", wells=WELLS).well == ("A2" if kept else "A1")
+    j.finish_pick("r1", 2, "skipped", "aborted")
+    assert [w.well for w in j.used_wells("plate")] == (["A1"] if kept else [])
+
+
+def test_a_journal_of_schema_1_opens_and_its_interrupted_pick_resumes(tmp_path: Path) -> None:
+    path = tmp_path / "v1.sqlite"
+    j = _planned(tmp_path, 2)
+    j.close()
+    (tmp_path / "journal.sqlite").rename(path)
+    # as schema 1 left it: no dispense column, the intent named `aspirate`, version 1
+    db = sqlite3.connect(path)
+    db.execute("ALTER TABLE picks DROP COLUMN dispense_before_ul")
+    db.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
+    db.execute(
+        "UPDATE picks SET phase='aspirate', held_before_ul=0.0, slot=0, attempts=1"
+        " WHERE colony_id=1"
+    )
+    db.commit()
+    db.close()
+    j = Journal(path)
+    assert j.schema_version() == 2
+    nxt = j.next_pick("r1")
+    assert nxt is not None and nxt.colony_id == 1
+    assert nxt.phase == "aspirating" and nxt.held_before_ul == 0.0 and nxt.dispense_before_ul is None
+    assert j.begin_pick("r1", 1).slot == 0  # it keeps its slot
+    for ph, vol in (("sampled", None), ("dispensing", 2.0), ("dispensed", None)):
+        j.update_pick("r1", 1, phase=ph, dispense_before_ul=vol)
+    assert j.pick("r1", 1).dispense_before_ul == 2.0
+    j.finish_pick("r1", 1, "picked")
+    assert j.next_pick("r1").colony_id == 2  # type: ignore[union-attr]
+    j.close()
+    assert Journal(path).schema_version() == 2  # opening again changes nothing

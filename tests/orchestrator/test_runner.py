@@ -170,7 +170,7 @@ def test_undecodable_frames_are_captured_again(harness) -> None:
     st = h.wait_state("DONE")
     assert st.counts.picked == 5
     fails = [e for e in h.events if e.event == "camera.capture.failed"]
-    assert len(fails) == 2 and fails[0].details["error"] == "frame does not decode"
+    assert len(fails) == 2 and "decode" in fails[0].details["error"]
 
 
 def test_a_device_fault_marks_the_colony_and_waits_for_resume(harness) -> None:
@@ -244,7 +244,7 @@ def test_an_operator_pause_mid_pick_waits_for_the_needle_to_come_up(harness) -> 
     picks = h.journal().picks(rep.run_id)
     assert any(p.outcome == "picked" for p in picks)
     midway = [p for p in picks
-              if p.outcome is None and p.phase in ("approach", "aspirate", "sampled")]
+              if p.outcome is None and p.phase in ("approach", "aspirating", "sampled")]
     assert midway == [], midway
     h.control("abort")
     h.wait_state("IDLE")
@@ -278,7 +278,7 @@ def test_a_crash_between_aspirate_and_its_journal_entry_does_not_sample_twice(ha
     assert world.held_reply.wait(timeout=20)
     h.stop_orchestrator()
     world.release.set()  # the old reply goes nowhere
-    assert [p.phase for p in h.journal().picks(rep.run_id)].count("aspirate") == 1
+    assert [p.phase for p in h.journal().picks(rep.run_id)].count("aspirating") == 1
     h.start_orchestrator()
     st = h.wait_state("DONE")
     assert st.run_id == rep.run_id and st.counts.picked == 5

@@ -1,0 +1,189 @@
+"""Exactly-once sampling and dispensing: the orchestrator SIGKILLed at every phase of a pick.
+
+The real stack in simulation (the router, the rendered camera, vision's U-Net, the IK model and
+the arm with the real firmware in simavr, so the syringe volume is the firmware's) runs under a
+supervisor; only the orchestrator dies. A test-only hook (`COLONYPICK_TEST_KILL_FILE`, see
+`machine.test_kill_point`) makes it SIGKILL itself at named points of a pick, one after another:
+the restarted orchestrator resumes the run from the journal and goes on to the next point. The
+points are before and after each journal write and each command of the pick (the aspirate and
+dispense intents, the strokes, their outcomes, the needle lifted, the pick closed), and twice
+while a stroke is on the wire. Then, from the journal and from every arm/state the firmware
+published: each colony was drawn once and dispensed once, into a well no other colony got, no
+well was claimed twice, and the syringe is empty at the end.
+"""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from colonypick.schemas.arm import ArmState
+from colonypick.schemas.common import Empty
+from colonypick.schemas.keys import Keys
+from colonypick.schemas.orchestrator import RunReply, RunRequest, StatusReply
+from colonypick.services.common.bus import BusConfig, CallError, call, decode_sample, open_session
+from colonypick.services.orchestrator.journal import Journal
+from colonypick.services.orchestrator.machine import TEST_KILL_ENV
+from colonypick.stack.demo import station_config
+from colonypick.stack.supervisor import Supervisor, free_port, stack_specs
+from tests.orchestrator.test_stack import IK_MODEL, VISION_WEIGHTS, small_scene
+
+pytestmark = pytest.mark.skipif(
+    not (IK_MODEL.exists() and VISION_WEIGHTS.exists()),
+    reason="the shipped IK model and U-Net weights are not in this checkout",
+)
+
+# In the order a pick reaches them; each is armed once the one before it has fired, and fires
+# the next time a (restarted) orchestrator reaches it. The comments say where each one lands.
+KILL_POINTS = [
+    # colony 1: every point a chain of resumes reaches, one kill each
+    "approach.journalled",  # phase approach, the arm not moved
+    "aspirate.before_intent",  # the needle in the colony, no intent yet: redone
+    "aspirate.intent",  # the intent stored, the stroke not sent: the volume says so, sent again
+    "aspirate.sent",  # drawn, `sampled` not stored: the volume says so, not drawn again
+    "dispense.before_intent",  # over the well, no dispense intent yet
+    "dispense.intent",  # the intent stored, the stroke not sent: dispensed now
+    "dispense.sent",  # dispensed, `dispensed` not stored: not dispensed again
+    "lifted",  # the needle up, the pick not closed
+    "done",  # closed, the next colony not begun
+    # colony 2: while each stroke is on the wire (the firmware finishes it)
+    "aspirate.intent@0.15",
+    "dispense.intent@0.15",
+    # colony 3: right after each outcome is stored
+    "sampled",
+    "dispensed",
+]
+N_COLONIES = 3
+
+
+class Log(io.StringIO):
+    """The supervisor's output, written from its threads."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.lock = threading.Lock()
+
+    def write(self, s: str) -> int:
+        with self.lock:
+            return super().write(s)
+
+
+def _status(session, keys) -> StatusReply | None:
+    try:
+        return call(session, keys.orchestrator_status, Empty(), StatusReply, timeout_s=1.0)
+    except CallError:
+        return None
+
+
+def _wait(pred, timeout_s: float, what: str, log: Log):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}:\n{log.getvalue()[-4000:]}")
+
+
+def _strokes(trace: list[ArmState]) -> list[tuple[float, np.ndarray]]:
+    """(volume change [uL], joints at rest after it) for each change of the resting volume."""
+    out: list[tuple[float, np.ndarray]] = []
+    last: float | None = None
+    for s in trace:
+        if s.moving or not s.connected:
+            continue
+        held = round(s.held_ul, 2)
+        if last is not None and abs(held - last) > 0.05:
+            q = np.array([v for k, v in sorted(s.joints.items()) if k != "syringe_plunger"])
+            out.append((held - last, q))
+        last = held
+    return out
+
+
+def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once(
+    tmp_path: Path,
+) -> None:
+    from colonypick.sim.scene import load_scene
+
+    scene_path = small_scene(tmp_path, N_COLONIES)
+    scene = load_scene(scene_path)
+    cfg = station_config(scene, str(scene_path), tmp_path, str(tmp_path / "runs"))
+    cfg["orchestrator"].update(retry_wait_s=0.2)
+    cfg_path = tmp_path / "station.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    kill_file = tmp_path / "kill-points"
+    kill_file.write_text("".join(p + "\n" for p in KILL_POINTS))
+    port = free_port()
+    specs = stack_specs(port, config=str(cfg_path), sim=True)
+    for spec in specs:
+        if spec.name == "orchestrator":
+            # test only, and for the orchestrator only: never in a real config
+            spec.env = {**spec.env, TEST_KILL_ENV: str(kill_file)}
+    log = Log()
+    sup = Supervisor(specs, out=log, backoff_initial_s=0.1, backoff_max_s=0.2, stop_grace_s=5)
+    keys = Keys("local")
+    trace: list[ArmState] = []
+
+    def on_state(sample) -> None:
+        trace.append(decode_sample(sample, ArmState)[0])
+
+    try:
+        sup.start()
+        with open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"])) as session:
+            sub = session.declare_subscriber(keys.arm_state, on_state)
+            _wait(lambda: _status(session, keys) and not _status(session, keys).missing_services,
+                  240, "the stack", log)  # fmt: skip
+            _wait(lambda: trace, 30, "arm/state", log)
+            assert trace[-1].held_ul == pytest.approx(0.0, abs=0.05)  # an empty syringe
+            run = call(session, keys.orchestrator_run, RunRequest(), RunReply, timeout_s=10)
+
+            def finished() -> StatusReply | None:
+                s = _status(session, keys)
+                if s is None or s.run_id != run.run_id:
+                    return None
+                return s if s.state in ("DONE", "FAULT") else None
+
+            done = _wait(finished, 400, "the end of the run", log)
+            time.sleep(0.5)  # the last arm/state reports
+            sub.undeclare()
+    finally:
+        sup.stop()
+    text = log.getvalue()
+    assert done.state == "DONE", (done, text[-4000:])
+    # every kill point fired, each in its own orchestrator process
+    assert kill_file.read_text().strip() == "", (kill_file.read_text(), text[-4000:])
+    assert text.count("orchestrator exited with -9") == len(KILL_POINTS)
+    assert sup.restarts("orchestrator") == len(KILL_POINTS)
+
+    j = Journal(cfg["orchestrator"]["journal_path"])
+    picks = j.picks(run.run_id)
+    assert len(picks) == N_COLONIES, [(p.colony_id, p.outcome, p.reason) for p in picks]
+    assert all(p.outcome == "picked" and p.phase == "done" for p in picks), [
+        (p.colony_id, p.outcome, p.reason) for p in picks
+    ]
+    # each pick inside its own colony of the scene (the scene is the ground truth)
+    hit = [scene.colony_at(p.reached_point[0], p.reached_point[1]) for p in picks]
+    assert all(c is not None for c in hit) and len({c.id for c in hit}) == N_COLONIES
+    # each into its own well, and no other well of the plate claimed (none given twice)
+    wells = [p.well for p in picks]
+    assert len(set(wells)) == N_COLONIES
+    dest = cfg["orchestrator"]["default_destination"]
+    assert sorted(w.well for w in j.used_wells(dest)) == sorted(wells)
+
+    # the firmware's syringe: one draw and one dispense per colony, alternating, never two
+    # samples at once, each draw at another colony and each dispense over another well
+    vol = float(cfg["orchestrator"].get("aspirate_ul", 2.0))
+    strokes = _strokes(trace)
+    assert [round(d / vol) for d, _ in strokes] == [1, -1] * N_COLONIES, [d for d, _ in strokes]
+    assert max(s.held_ul for s in trace) <= vol + 0.1
+    for sign in (1, -1):
+        qs = [q for d, q in strokes if np.sign(d) == sign]
+        gaps = [np.linalg.norm(a - b) for i, a in enumerate(qs) for b in qs[i + 1 :]]
+        assert min(gaps) > 1e-3, gaps
+    assert trace[-1].held_ul == pytest.approx(0.0, abs=0.05)  # the syringe empty at the end
