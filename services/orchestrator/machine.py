@@ -594,17 +594,16 @@ class PickMachine:
         q_above, q_sample, q_slot_above, q_slot = (s.joints for s in sol)
 
         phase = rec.phase
-        if phase == "aspirating":
-            # the aspirate intent is stored, its outcome is not: the syringe tells
-            if self._stroke_happened(rec, "aspirate"):
-                reached = st.current_joints()
-                tip = [float(v) for v in st.fk(reached, self.cfg.tip_link)[:3, 3]]
-                self.journal.update_pick(
-                    run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
-                    reached_point=tip,
-                )  # fmt: skip
-                self.emit("pick.sample.recovered", colony=cid, reached_point=tip)
-                phase = "sampled"
+        # an intent stored, its outcome not: the syringe tells whether the stroke happened
+        if phase == "aspirating" and self._stroke_happened(rec, "aspirate"):
+            reached = st.current_joints()
+            tip = [float(v) for v in st.fk(reached, self.cfg.tip_link)[:3, 3]]
+            self.journal.update_pick(
+                run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
+                reached_point=tip,
+            )  # fmt: skip
+            self.emit("pick.sample.recovered", colony=cid, reached_point=tip)
+            phase = "sampled"
         if phase in ("pending", "approach", "aspirating"):
             if phase == "pending":
                 self.journal.update_pick(
@@ -633,11 +632,10 @@ class PickMachine:
             test_kill_point("sampled")
             self.emit("pick.sample.completed", colony=cid, reached_point=tip)
             phase = "sampled"
-        if phase == "dispensing":
-            if self._stroke_happened(rec, "dispense"):
-                self.journal.update_pick(run_id, cid, phase="dispensed")
-                self.emit("pick.dispense.recovered", colony=cid, well=rec.well)
-                phase = "dispensed"
+        if phase == "dispensing" and self._stroke_happened(rec, "dispense"):
+            self.journal.update_pick(run_id, cid, phase="dispensed")
+            self.emit("pick.dispense.recovered", colony=cid, well=rec.well)
+            phase = "dispensed"
         if phase in ("sampled", "dispensing"):
             t0 = time.perf_counter()
             if phase == "sampled":

@@ -271,7 +271,8 @@ def test_a_journal_of_schema_1_opens_and_its_interrupted_pick_resumes(tmp_path: 
     assert j.schema_version() == 2
     nxt = j.next_pick("r1")
     assert nxt is not None and nxt.colony_id == 1
-    assert nxt.phase == "aspirating" and nxt.held_before_ul == 0.0 and nxt.dispense_before_ul is None
+    assert nxt.phase == "aspirating" and nxt.held_before_ul == 0.0
+    assert nxt.dispense_before_ul is None
     assert j.begin_pick("r1", 1).slot == 0  # it keeps its slot
     for ph, vol in (("sampled", None), ("dispensing", 2.0), ("dispensed", None)):
         j.update_pick("r1", 1, phase=ph, dispense_before_ul=vol)

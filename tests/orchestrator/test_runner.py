@@ -665,8 +665,13 @@ def test_a_run_and_a_resume_at_once_start_one_run_thread(router, tmp_path) -> No
             # no service is up: the one run thread waits for them and stays alive
             threads = [t for t in threading.enumerate() if t.name == f"run:{run_id}"]
             assert len(threads) == 1, f"round {n}: {len(threads)} run threads"
-            started = [e for e in events if e.event == "run.start.started" and e.run_id == run_id]
-            assert len(started) == 1, f"round {n}: started {len(started)} times"
+            # the run thread emits its start on its own: wait for it, then count (under load a
+            # count taken at once could see none yet)
+            def started(rid: str = run_id) -> list[Event]:
+                return [e for e in events if e.event == "run.start.started" and e.run_id == rid]
+
+            assert wait_for(lambda: started(), timeout=10), f"round {n}: never started"
+            assert len(started()) == 1, f"round {n}: started {len(started())} times"
             ran = answers["run"]
             assert ran == "busy" or (ran.run_id == run_id and ran.resumed), ran
             with pytest.raises(RuntimeError, match="in progress"):
