@@ -81,6 +81,7 @@ class World:
     # moved, the orchestrator has not heard it (a crash in between can be staged)
     hold_aspirate: int | None = None
     lose_held_aspirate: bool = False  # ...and that aspirate never reached the syringe
+    state_muted: bool = False  # no arm/state while set: the arm is up but tells no volume
     syringe_calls: int = 0  # aspirate commands received
     held_reply: threading.Event = field(default_factory=threading.Event)
     release: threading.Event = field(default_factory=threading.Event)
@@ -164,7 +165,11 @@ class Station:
 
     def _publish_state(self) -> None:
         while not self._stop.is_set():
-            if "arm" in self.doubles and self.doubles["arm"].token is not None:
+            if (
+                "arm" in self.doubles
+                and self.doubles["arm"].token is not None
+                and not self.world.state_muted
+            ):
                 with self.world.lock:
                     j, held = dict(self.world.joints), self.world.held_ul
                 bus.publish(

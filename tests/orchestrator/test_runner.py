@@ -476,6 +476,33 @@ def test_an_aspirate_that_never_reached_the_syringe_is_redone_after_a_crash(harn
     assert world.syringe_calls == 6  # the lost one, then its redo
 
 
+def test_an_aspirate_that_cannot_be_judged_after_a_crash_faults_instead_of_guessing(
+    harness,
+) -> None:
+    # the journal says `aspirating`, the arm is up but publishes no arm/state: taking it as done
+    # could journal a colony sampled with no sample, redoing it could draw it twice; so FAULT,
+    # and judge again once the operator resumes (the volume is known again by then)
+    world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2)
+    h = harness(world)
+    rep = h.run()
+    assert world.held_reply.wait(timeout=20)
+    h.stop_orchestrator()
+    world.state_muted = True
+    world.release.set()
+    h.start_orchestrator()
+    st = h.wait_state("FAULT", timeout_s=40)
+    assert "cannot tell whether its aspirate happened" in (st.reason or ""), st
+    picks = {p.colony_id: p for p in h.journal().picks(rep.run_id)}
+    assert [p.phase for p in picks.values()].count("aspirating") == 1
+    assert world.syringe_calls == 2  # not sent again
+    world.state_muted = False
+    h.control("resume")
+    st = h.wait_state("DONE", timeout_s=60)
+    assert st.run_id == rep.run_id and st.counts.picked == 5
+    assert world.syringe_calls == 5  # the judged one was not sent again
+    assert sorted(_nearest(s, COLONIES)[0] for s in world.samples) == [0, 1, 2, 3, 4]
+
+
 def test_bad_requests_get_typed_errors_and_the_service_keeps_serving(harness) -> None:
     h = harness()
     replies = list(h.session.get(h.station.keys.orchestrator_run, payload=b'{"max_colonies": 0}',
