@@ -243,8 +243,7 @@ def test_an_operator_pause_mid_pick_waits_for_the_needle_to_come_up(harness) -> 
     # the colony being sampled was finished (dispensed, needle up over its well) before pausing
     picks = h.journal().picks(rep.run_id)
     assert any(p.outcome == "picked" for p in picks)
-    midway = [p for p in picks
-              if p.outcome is None and p.phase in ("approach", "aspirating", "sampled")]
+    midway = [p for p in picks if p.outcome is None and p.phase != "pending"]
     assert midway == [], midway
     h.control("abort")
     h.wait_state("IDLE")
