@@ -26,7 +26,7 @@ import yaml
 from colonypick.schemas.arm import ArmState
 from colonypick.schemas.common import Empty
 from colonypick.schemas.keys import Keys
-from colonypick.schemas.orchestrator import RunReply, RunRequest, StatusReply
+from colonypick.schemas.orchestrator import Event, RunReply, RunRequest, StatusReply
 from colonypick.services.common.bus import BusConfig, CallError, call, decode_sample, open_session
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.services.orchestrator.machine import TEST_KILL_ENV
@@ -129,14 +129,19 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
     sup = Supervisor(specs, out=log, backoff_initial_s=0.1, backoff_max_s=0.2, stop_grace_s=5)
     keys = Keys("local")
     trace: list[ArmState] = []
+    events: list[Event] = []
 
     def on_state(sample) -> None:
         trace.append(decode_sample(sample, ArmState)[0])
+
+    def on_event(sample) -> None:
+        events.append(decode_sample(sample, Event)[0])
 
     try:
         sup.start()
         with open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"])) as session:
             sub = session.declare_subscriber(keys.arm_state, on_state)
+            ev_sub = session.declare_subscriber(keys.orchestrator_events, on_event)
             _wait(lambda: _status(session, keys) and not _status(session, keys).missing_services,
                   240, "the stack", log)  # fmt: skip
             _wait(lambda: trace, 30, "arm/state", log)
@@ -152,6 +157,7 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
             done = _wait(finished, 400, "the end of the run", log)
             time.sleep(0.5)  # the last arm/state reports
             sub.undeclare()
+            ev_sub.undeclare()
     finally:
         sup.stop()
     text = log.getvalue()
@@ -187,3 +193,10 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
         gaps = [np.linalg.norm(a - b) for i, a in enumerate(qs) for b in qs[i + 1 :]]
         assert min(gaps) > 1e-3, gaps
     assert trace[-1].held_ul == pytest.approx(0.0, abs=0.05)  # the syringe empty at the end
+    # the strokes sent, as the orchestrators announced them just before sending (a dispense of
+    # an empty syringe moves nothing, so the volume alone could not show one sent twice)
+    names = [e.event for e in events]
+    assert names.count("arm.aspirate.started") == N_COLONIES, names
+    assert names.count("arm.dispense.started") == N_COLONIES, names
+    # and the strokes whose outcome a killed orchestrator never stored were judged, not resent
+    assert names.count("pick.sample.recovered") >= 1 and names.count("pick.dispense.recovered") >= 1
