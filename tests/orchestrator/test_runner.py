@@ -244,8 +244,7 @@ def test_an_operator_pause_mid_pick_waits_for_the_needle_to_come_up(harness) -> 
     # the colony being sampled was finished (dispensed, needle up over its well) before pausing
     picks = h.journal().picks(rep.run_id)
     assert any(p.outcome == "picked" for p in picks)
-    midway = [p for p in picks
-              if p.outcome is None and p.phase in ("approach", "aspirate", "sampled")]
+    midway = [p for p in picks if p.outcome is None and p.phase != "pending"]
     assert midway == [], midway
     h.control("abort")
     h.wait_state("IDLE")
@@ -279,7 +278,7 @@ def test_a_crash_between_aspirate_and_its_journal_entry_does_not_sample_twice(ha
     assert world.held_reply.wait(timeout=20)
     h.stop_orchestrator()
     world.release.set()  # the old reply goes nowhere
-    assert [p.phase for p in h.journal().picks(rep.run_id)].count("aspirate") == 1
+    assert [p.phase for p in h.journal().picks(rep.run_id)].count("aspirating") == 1
     h.start_orchestrator()
     st = h.wait_state("DONE")
     assert st.run_id == rep.run_id and st.counts.picked == 5
@@ -477,6 +476,33 @@ def test_an_aspirate_that_never_reached_the_syringe_is_redone_after_a_crash(harn
     assert world.syringe_calls == 6  # the lost one, then its redo
 
 
+def test_an_aspirate_that_cannot_be_judged_after_a_crash_faults_instead_of_guessing(
+    harness,
+) -> None:
+    # the journal says `aspirating`, the arm is up but publishes no arm/state: taking it as done
+    # could journal a colony sampled with no sample, redoing it could draw it twice; so FAULT,
+    # and judge again once the operator resumes (the volume is known again by then)
+    world = World(colonies=list(COLONIES), move_s=0.02, hold_aspirate=2)
+    h = harness(world)
+    rep = h.run()
+    assert world.held_reply.wait(timeout=20)
+    h.stop_orchestrator()
+    world.state_muted = True
+    world.release.set()
+    h.start_orchestrator()
+    st = h.wait_state("FAULT", timeout_s=40)
+    assert "cannot tell whether its aspirate happened" in (st.reason or ""), st
+    picks = {p.colony_id: p for p in h.journal().picks(rep.run_id)}
+    assert [p.phase for p in picks.values()].count("aspirating") == 1
+    assert world.syringe_calls == 2  # not sent again
+    world.state_muted = False
+    h.control("resume")
+    st = h.wait_state("DONE", timeout_s=60)
+    assert st.run_id == rep.run_id and st.counts.picked == 5
+    assert world.syringe_calls == 5  # the judged one was not sent again
+    assert sorted(_nearest(s, COLONIES)[0] for s in world.samples) == [0, 1, 2, 3, 4]
+
+
 def test_bad_requests_get_typed_errors_and_the_service_keeps_serving(harness) -> None:
     h = harness()
     replies = list(h.session.get(h.station.keys.orchestrator_run, payload=b'{"max_colonies": 0}',
@@ -666,8 +692,13 @@ def test_a_run_and_a_resume_at_once_start_one_run_thread(router, tmp_path) -> No
             # no service is up: the one run thread waits for them and stays alive
             threads = [t for t in threading.enumerate() if t.name == f"run:{run_id}"]
             assert len(threads) == 1, f"round {n}: {len(threads)} run threads"
-            started = [e for e in events if e.event == "run.start.started" and e.run_id == run_id]
-            assert len(started) == 1, f"round {n}: started {len(started)} times"
+            # the run thread emits its start on its own: wait for it, then count (under load a
+            # count taken at once could see none yet)
+            def started(rid: str = run_id) -> list[Event]:
+                return [e for e in events if e.event == "run.start.started" and e.run_id == rid]
+
+            assert wait_for(lambda: started(), timeout=10), f"round {n}: never started"
+            assert len(started()) == 1, f"round {n}: started {len(started())} times"
             ran = answers["run"]
             assert ran == "busy" or (ran.run_id == run_id and ran.resumed), ran
             with pytest.raises(RuntimeError, match="in progress"):
