@@ -145,6 +145,20 @@ class RunClient(StationClient):
             held = super().held_ul()
         return held
 
+    def fresh_held_ul(self, after: float) -> float | None:
+        """The syringe volume [uL] of an arm/state received after `after` (`time.monotonic()`).
+
+        Waits up to `FRESH_STATE_WAIT_S` for one; None when none came.
+        """
+        deadline = time.monotonic() + FRESH_STATE_WAIT_S
+        while time.monotonic() < deadline:
+            at = self._arm_state.received_at()
+            latest = self._arm_state.get(max_age_s=FRESH_STATE_WAIT_S)
+            if at is not None and at > after and latest is not None:
+                return float(latest[0].held_ul)
+            time.sleep(0.02)
+        return None
+
     def stroke_done(self, action: str, before_ul: float | None, volume_ul: float) -> bool | None:
         """`StationClient.stroke_done`, asked again once a missing arm is back."""
         if before_ul is None or before_ul < 0:
@@ -201,7 +215,7 @@ class PickMachine:
         self._closing = threading.Event()
         self.events = Emitter(publish, self._context)
         self.emit = self.events.emit
-        self.station: StationClient = RunClient(session, cfg, self, self.emit)
+        self.station: RunClient = RunClient(session, cfg, self, self.emit)
 
     # where it is ----------------------------------------------------------------------------------
 
@@ -554,6 +568,8 @@ class PickMachine:
         except JournalError as exc:
             raise ColonyFailed("out_of_limits", str(exc)) from exc
         assert rec.target is not None and rec.slot is not None
+        if rec.phase in ("pending", "approach"):
+            self._check_syringe_empty(cid)
         tx, ty, _tz = rec.target
         agar = self.cfg.agar_z_m
         above = (tx, ty, agar + self.cfg.approach_height_m)
@@ -669,6 +685,22 @@ class PickMachine:
             "pick.colony.completed", colony=cid, slot=rec.slot, destination=destination,
             well=rec.well,
         )  # fmt: skip
+
+    def _check_syringe_empty(self, colony_id: int) -> None:
+        """RunFault unless the syringe is empty before a colony's first stroke.
+
+        A pick that failed after its aspirate (a fault on the way to its well) leaves its sample
+        in the syringe: drawing the next colony on top of it would put two colonies in one well.
+        The run waits in FAULT until the operator has emptied it (and resumes). The volume is
+        read from an arm/state that arrived after this check began (one from before a fault's
+        homing may predate the last stroke); with none, the stroke's own check decides.
+        """
+        held = self.station.fresh_held_ul(time.monotonic())
+        if held is not None and held > 0.5 * self.cfg.aspirate_ul:
+            raise RunFault(
+                f"the syringe holds {held:.1f} uL (the sample of a pick that failed after its "
+                f"aspirate) before colony {colony_id}: empty it, then resume"
+            )
 
     def _held_before(self, colony_id: int, action: str) -> float:
         """The syringe volume [uL] just before a stroke, to store with its intent.

@@ -191,6 +191,36 @@ def test_a_device_fault_marks_the_colony_and_waits_for_resume(harness) -> None:
     assert failed[0].reason.startswith("device_fault")
 
 
+def test_a_sample_left_in_the_syringe_by_a_failed_pick_is_never_drawn_over(harness) -> None:
+    """A fault after the first colony's aspirate (its retract, move 4) fails that pick with its
+    sample still in the syringe: the next colony is not drawn on top of it; the run waits in FAULT
+    until the operator has emptied the syringe, then picks the rest."""
+    world = World(colonies=list(COLONIES), fault_on_move=4)
+    h = harness(world)
+    rep = h.run()
+    assert h.wait_state("FAULT").reason.startswith("device_fault")
+    assert world.held_ul > 0  # the failed pick's sample
+    h.control("resume")
+    st = h.wait_state("FAULT")
+    assert "the syringe holds" in st.reason and "empty it" in st.reason
+    assert world.syringe_calls == 1  # nothing drawn on top of the sample
+    def faults() -> list[str]:
+        return [e.details["reason"] for e in list(h.events) if e.event == "run.fault.started"]
+
+    n = len(faults())
+    h.control("resume")  # not emptied yet: the same refusal, a fault again
+    assert wait_for(lambda: len(faults()) == n + 1, timeout=20)
+    assert "the syringe holds" in faults()[-1] and world.syringe_calls == 1
+    with world.lock:
+        world.held_ul = 0.0  # the operator empties it
+    h.control("resume")
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 4 and st.counts.failed == 1
+    assert world.syringe_calls == 5
+    failed = [p for p in h.journal().picks(rep.run_id) if p.outcome == "failed"]
+    assert failed[0].reason.startswith("device_fault")
+
+
 def test_it_pauses_while_a_service_is_gone_and_resumes_when_it_is_back(harness) -> None:
     h = harness(World(colonies=list(COLONIES), move_s=0.1))
     h.run()
