@@ -68,6 +68,12 @@ PAUSE_AFTER = 3
 BUSY_BACKOFF_S = 0.02
 
 
+STROKE_DONE = 0.9
+"""Share of a stroke the syringe must have moved for an interrupted stroke to count as done."""
+STROKE_NOT_DONE = 0.1
+"""Share of a stroke under which an interrupted stroke counts as not done (sent again)."""
+
+
 class ColonyFailed(Exception):
     """The colony cannot be picked; the run goes on. `code` is the error class."""
 
@@ -471,18 +477,26 @@ class StationClient:
     def stroke_done(self, action: str, before_ul: float | None, volume_ul: float) -> bool | None:
         """Whether a syringe stroke sent when it held `before_ul` has happened.
 
-        It has when the volume moved by half the stroke or more the right way, once the plunger
-        is at rest (it finishes a stroke begun before a crash). None when that cannot be told
-        (no volume stored, no fresh arm/state).
+        Once the plunger is at rest (it finishes a stroke begun before a crash): True when the
+        volume moved by at least `STROKE_DONE` of the stroke the right way, False when by at most
+        `STROKE_NOT_DONE`. None when that cannot be told: no volume stored, no fresh arm/state of
+        a connected arm, or a stroke stopped part-way.
         """
         if before_ul is None or before_ul < 0:
             return None
         deadline = time.monotonic() + min(self.cfg.move_timeout_s, 10.0)
         while True:
             latest = self._arm_state.get(max_age_s=2.0)
-            if latest is not None and not latest[0].moving:
+            # a state of an arm whose link is down repeats the last volume it heard: no verdict
+            if latest is not None and latest[0].connected and not latest[0].moving:
                 moved = (float(latest[0].held_ul) - before_ul) * (1 if action == "aspirate" else -1)
-                return moved >= 0.5 * volume_ul
+                if moved <= STROKE_NOT_DONE * volume_ul:
+                    return False
+                if moved >= STROKE_DONE * volume_ul:
+                    return True
+                # a stroke stopped part-way (the host-silence watchdog): neither sending it again
+                # (a second draw) nor taking it as done (a short sample) is honest
+                return None
             if time.monotonic() >= deadline:
                 return None
             time.sleep(0.1)

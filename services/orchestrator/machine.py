@@ -546,6 +546,7 @@ class PickMachine:
                 self._fault_wait(run_id, reason, pick.colony_id)
             except RunFault as exc:
                 self._fault_wait(run_id, str(exc), pick.colony_id)
+                self._after_fault_homing(run_id, pick.colony_id)
 
     def _pick_one(
         self,
@@ -719,11 +720,12 @@ class PickMachine:
     def _stroke_happened(self, rec: PickRecord, action: str) -> bool:
         """Whether the `action` stroke whose intent a crashed orchestrator stored has happened.
 
-        Judged from the volume stored with the intent and the arm's volume now (moved by at
-        least half the stroke the right way: it happened; not moved: it did not, and is sent
-        again). An intent stored without a volume (a journal of schema 1 whose arm/state was
-        missing) is taken as not happened, as before. RunFault when the arm is reachable but
-        tells no volume: guessing could draw a colony twice or lose its sample.
+        Judged from the volume stored with the intent and the arm's volume now (`stroke_done`:
+        moved by 90 % of the stroke the right way: it happened; by 10 % or less: it did not, and
+        is sent again; in between: unknown). An intent stored without a volume (a journal of
+        schema 1 whose arm/state was missing) is taken as not happened, as before. RunFault
+        when the arm is reachable but tells no volume: guessing could draw a colony twice or
+        lose its sample.
         """
         before = rec.held_before_ul if action == "aspirate" else rec.dispense_before_ul
         volume = self.cfg.aspirate_ul if action == "aspirate" else self.cfg.dispense_ul
@@ -736,13 +738,32 @@ class PickMachine:
         if done is None:
             raise RunFault(
                 f"colony {rec.colony_id}: cannot tell whether its {action} happened (no syringe "
-                "volume on arm/state); check the arm, then resume"
+                "volume on arm/state, or a stroke stopped part-way); check the arm, then resume"
             )
         logger.info(
             "colony %d: its %s before the restart %s", rec.colony_id, action,
             "happened" if done else "did not happen; sending it",
         )  # fmt: skip
         return done
+
+    def _after_fault_homing(self, run_id: str, colony_id: int) -> None:
+        """Fail a colony that was mid-stroke when its run faulted, keeping its well.
+
+        The homing of a fault's resume brings the plunger home (empty) too: an open intent can
+        no longer be judged from the volume (`aspirating` would read as not done and be drawn
+        twice) and a held sample is gone. So such a colony is failed, never stroked again; its
+        well stays used where it may hold the sample (`WELL_HELD_PHASES`).
+        """
+        try:
+            phase = self.journal.pick(run_id, colony_id).phase
+        except JournalError:
+            return
+        if phase in ("aspirating", "sampled", "dispensing"):
+            self._fail_colony(
+                run_id, colony_id,
+                f"device_fault: the run faulted with the pick {phase}; the homing after it emptied "
+                "the syringe, so its stroke is not sent again",
+            )  # fmt: skip
 
     def _fail_colony(self, run_id: str, colony_id: int, reason: str) -> None:
         try:

@@ -198,19 +198,18 @@ def test_a_sample_left_in_the_syringe_by_a_failed_pick_is_never_drawn_over(harne
     world = World(colonies=list(COLONIES), fault_on_move=4)
     h = harness(world)
     rep = h.run()
-    assert h.wait_state("FAULT").reason.startswith("device_fault")
-    assert world.held_ul > 0  # the failed pick's sample
-    h.control("resume")
-    st = h.wait_state("FAULT")
-    assert "the syringe holds" in st.reason and "empty it" in st.reason
-    assert world.syringe_calls == 1  # nothing drawn on top of the sample
+
     def faults() -> list[str]:
         return [e.details["reason"] for e in list(h.events) if e.event == "run.fault.started"]
 
-    n = len(faults())
-    h.control("resume")  # not emptied yet: the same refusal, a fault again
-    assert wait_for(lambda: len(faults()) == n + 1, timeout=20)
-    assert "the syringe holds" in faults()[-1] and world.syringe_calls == 1
+    assert wait_for(lambda: len(faults()) == 1, timeout=30)
+    assert faults()[0].startswith("device_fault")
+    assert world.held_ul > 0  # the failed pick's sample
+    for n in (2, 3):  # resumed, and resumed again before the syringe was emptied
+        h.control("resume")
+        assert wait_for(lambda n=n: len(faults()) == n, timeout=30)
+        assert "the syringe holds" in faults()[-1] and "empty it" in faults()[-1]
+        assert world.syringe_calls == 1  # nothing drawn on top of the sample
     with world.lock:
         world.held_ul = 0.0  # the operator empties it
     h.control("resume")
@@ -527,9 +526,20 @@ def test_an_aspirate_that_cannot_be_judged_after_a_crash_faults_instead_of_guess
     assert world.syringe_calls == 2  # not sent again
     world.state_muted = False
     h.control("resume")
+    # the resume's homing brings the real arm's plunger home: the open intent can no longer be
+    # judged, so that colony is failed and never drawn again; here (the double's home leaves the
+    # plunger) its sample is still in the syringe, and no colony is drawn on top of it
+    assert wait_for(lambda: any("the syringe holds" in (e.details.get("reason") or "")
+                                for e in list(h.events) if e.event == "run.fault.started"),
+                    timeout=40)  # fmt: skip
+    failed = [p for p in h.journal().picks(rep.run_id) if p.outcome == "failed"]
+    assert len(failed) == 1 and "not sent again" in (failed[0].reason or "")
+    with world.lock:
+        world.held_ul = 0.0  # the operator empties it
+    h.control("resume")
     st = h.wait_state("DONE", timeout_s=60)
-    assert st.run_id == rep.run_id and st.counts.picked == 5
-    assert world.syringe_calls == 5  # the judged one was not sent again
+    assert st.run_id == rep.run_id and st.counts.picked == 4 and st.counts.failed == 1
+    assert world.syringe_calls == 5  # the unjudged one was not sent again
     assert sorted(_nearest(s, COLONIES)[0] for s in world.samples) == [0, 1, 2, 3, 4]
 
 
