@@ -289,7 +289,9 @@ class ArmDriver:
                 self.keepalive_polls += 1
                 # a ping while the status streams (a polled status would interleave with the
                 # stream's); without a stream, a status also tells when the motion is over
-                self._request("P" if self.stream_hz else "S", (), None, None)
+                # one try, no retransmission: a lost ping must not hold the lock an arm/stop
+                # needs (the next keep-alive comes a quarter of the timeout later anyway)
+                self._request("P" if self.stream_hz else "S", (), self.reply_timeout_s, 0)
             except (LinkError, protocol.ProtocolError) as exc:
                 log.debug("keep-alive status failed: %s", exc)
             finally:

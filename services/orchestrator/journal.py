@@ -256,6 +256,14 @@ class Journal:
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_DDL)
+        row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        if row is not None and int(row[0]) > SCHEMA_VERSION:
+            # an older orchestrator does not know the newer phases: it could dispense twice
+            self._db.close()
+            raise JournalError(
+                f"{self.path} is at journal schema {row[0]}, newer than this colonypick's "
+                f"{SCHEMA_VERSION}: upgrade colonypick (or use another journal)"
+            )
         cols = {r["name"] for r in self._db.execute("PRAGMA table_info(picks)")}
         if "held_before_ul" not in cols:  # a journal written before the aspirate phase existed
             self._db.execute("ALTER TABLE picks ADD COLUMN held_before_ul REAL")

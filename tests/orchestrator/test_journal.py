@@ -281,3 +281,18 @@ def test_a_journal_of_schema_1_opens_and_its_interrupted_pick_resumes(tmp_path: 
     assert j.next_pick("r1").colony_id == 2  # type: ignore[union-attr]
     j.close()
     assert Journal(path).schema_version() == 2  # opening again changes nothing
+
+
+def test_a_journal_of_a_newer_schema_is_refused_not_misread(tmp_path: Path) -> None:
+    """An orchestrator rolled back must not resume picks whose phases it does not know."""
+    path = tmp_path / "journal.sqlite"
+    Journal(path).close()
+    db = sqlite3.connect(path)
+    db.execute("UPDATE meta SET value='99' WHERE key='schema_version'")
+    db.commit()
+    db.close()
+    with pytest.raises(JournalError, match="schema 99, newer"):
+        Journal(path)
+    db = sqlite3.connect(path)  # and the file is left as it was
+    assert db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "99"
+    db.close()
