@@ -635,12 +635,7 @@ class PickMachine:
             self.journal.update_pick(run_id, cid, phase_time=("approach", time.perf_counter() - t0))
             t0 = time.perf_counter()
             self._set_state("SAMPLE")
-            held = self._held_before(cid, "aspirate")
-            test_kill_point("aspirate.before_intent")
-            self.journal.update_pick(run_id, cid, phase="aspirating", held_before_ul=held)
-            test_kill_point("aspirate.intent")
-            st.syringe("aspirate", self.cfg.aspirate_ul)
-            test_kill_point("aspirate.sent")
+            self._stroke(run_id, cid, "aspirate")
             tip = [float(v) for v in st.fk(reached, self.cfg.tip_link)[:3, 3]]
             self.journal.update_pick(
                 run_id, cid, phase="sampled", joints_reached=arm_joints(reached),
@@ -665,12 +660,7 @@ class PickMachine:
             self._set_state("DISPENSE")
             st.move(q_slot_above)
             st.move(q_slot)
-            held = self._held_before(cid, "dispense")
-            test_kill_point("dispense.before_intent")
-            self.journal.update_pick(run_id, cid, phase="dispensing", dispense_before_ul=held)
-            test_kill_point("dispense.intent")
-            st.syringe("dispense", self.cfg.dispense_ul)
-            test_kill_point("dispense.sent")
+            self._stroke(run_id, cid, "dispense")
             self.journal.update_pick(
                 run_id, cid, phase="dispensed", phase_time=("dispense", time.perf_counter() - t0)
             )
@@ -686,6 +676,26 @@ class PickMachine:
             "pick.colony.completed", colony=cid, slot=rec.slot, destination=destination,
             well=rec.well,
         )  # fmt: skip
+
+    def _stroke(self, run_id: str, colony_id: int, action: str) -> None:
+        """Journal the intent of `action` with the volume before it, then send the stroke.
+
+        The intent (`aspirating` / `dispensing`) is written before the command leaves, so a
+        crash at any point leaves either no intent (nothing sent) or one a resume can judge.
+        """
+        held = self._held_before(colony_id, action)
+        test_kill_point(f"{action}.before_intent")
+        if action == "aspirate":
+            self.journal.update_pick(run_id, colony_id, phase="aspirating", held_before_ul=held)
+            volume = self.cfg.aspirate_ul
+        else:
+            self.journal.update_pick(
+                run_id, colony_id, phase="dispensing", dispense_before_ul=held
+            )
+            volume = self.cfg.dispense_ul
+        test_kill_point(f"{action}.intent")
+        self.station.syringe(action, volume)
+        test_kill_point(f"{action}.sent")
 
     def _check_syringe_empty(self, colony_id: int) -> None:
         """RunFault unless the syringe is empty before a colony's first stroke.
