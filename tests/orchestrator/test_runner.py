@@ -112,6 +112,23 @@ def harness(router, tmp_path):
         h.close()
 
 
+def _publish_states(pub: Any, stop: threading.Event, held_ul: float, after_s: float = 0.0) -> None:
+    """Publish an idle arm's arm/state holding `held_ul` every 50 ms (after `after_s`) until
+    `stop`, from a daemon thread."""
+
+    from colonypick.schemas.arm import ArmState
+    from colonypick.services.common.bus import publish
+
+    def states() -> None:
+        stop.wait(after_s)
+        while not stop.is_set():
+            publish(pub, ArmState(stamp=time.time(), connected=True, joints={}, targets={},
+                                  moving=False, held_ul=held_ul))  # fmt: skip
+            stop.wait(0.05)
+
+    threading.Thread(target=states, daemon=True).start()
+
+
 def _nearest(p, colonies):
     d = [np.hypot(p[0] - x, p[1] - y) for x, y, _r in colonies]
     return int(np.argmin(d)), float(min(d))
@@ -384,8 +401,6 @@ class _Waits:
 
 
 def test_run_client_judges_a_stroke_once_the_arm_is_back_and_not_before(router, tmp_path) -> None:
-    from colonypick.schemas.arm import ArmState
-    from colonypick.services.common.bus import publish
     from colonypick.services.orchestrator.machine import RunClient
 
     cfg = OrchestratorConfig.model_validate(
@@ -400,13 +415,7 @@ def test_run_client_judges_a_stroke_once_the_arm_is_back_and_not_before(router, 
         pub = arm.declare_publisher(client.keys.arm_state)
         tokens.append(arm.liveliness().declare_token(client.keys.alive("arm")))
 
-        def states() -> None:
-            while not stop.is_set():
-                publish(pub, ArmState(stamp=time.time(), connected=True, joints={}, targets={},
-                                      moving=False, held_ul=2.0))  # fmt: skip
-                stop.wait(0.05)
-
-        threading.Thread(target=states, daemon=True).start()
+        _publish_states(pub, stop, held_ul=2.0)
         assert wait_for(lambda: not client.missing(["arm"]), timeout=5)
 
     waits = _Waits(on_need=back)
@@ -436,8 +445,6 @@ def test_run_client_waits_for_the_volume_before_a_stroke_when_the_arm_is_back(
 ) -> None:
     # right after the arm (or the link) came back its volume is not known until the next
     # arm/state: a stroke sent with no volume before it could not be judged if its reply were lost
-    from colonypick.schemas.arm import ArmState
-    from colonypick.services.common.bus import publish
     from colonypick.services.orchestrator.machine import RunClient
 
     cfg = OrchestratorConfig.model_validate(orchestrator_yaml(tmp_path, router.endpoint))
@@ -450,14 +457,7 @@ def test_run_client_waits_for_the_volume_before_a_stroke_when_the_arm_is_back(
         tokens.append(arm.liveliness().declare_token(client.keys.alive("arm")))
         pub = arm.declare_publisher(client.keys.arm_state)
 
-        def states() -> None:
-            stop.wait(0.5)
-            while not stop.is_set():
-                publish(pub, ArmState(stamp=time.time(), connected=True, joints={}, targets={},
-                                      moving=False, held_ul=1.5))  # fmt: skip
-                stop.wait(0.05)
-
-        threading.Thread(target=states, daemon=True).start()
+        _publish_states(pub, stop, held_ul=1.5, after_s=0.5)
         assert wait_for(lambda: not client.missing(["arm"]), timeout=5)
 
     waits = _Waits(on_need=back)
