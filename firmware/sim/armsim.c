@@ -1,7 +1,8 @@
 /*
  * armsim: the colonypick arm firmware in simavr, as a serial port.
  *
- *   armsim [--pulses] [--link PATH] [--port B] [--pins 0,1,2,3,4] [--no-throttle] firmware.elf
+ *   armsim [--pulses] [--link PATH] [--auto-reset] [--port B] [--pins 0,1,2,3,4] [--no-throttle]
+ *          firmware.elf
  *
  * Runs the ELF as an ATmega328P at 16 MHz, bridges UART0 to a pseudo-terminal and prints
  *   pty /dev/pts/N
@@ -15,6 +16,13 @@
  * interrupt and tell nothing). Simulated time is throttled to wall-clock time, so servo speeds and
  * serial latencies are the real ones. SIGINT/SIGTERM end it cleanly (no uart_pty_stop, which
  * hangs under a signal handler).
+ *
+ * The cable, for the tests: SIGUSR1 pulls it (the pty is closed, so the host's port fails at
+ * once, and the --link symlink removed; the firmware runs on, hearing nothing, and what it sends
+ * is lost) and prints `unplugged`; SIGUSR2 plugs it back (a new pty, the link pointed at it) and
+ * prints `pty /dev/pts/M` again. With --auto-reset the firmware is reset whenever a host opens
+ * the pty, as an Uno is by the DTR pulse of its USB chip on every open of the port; armsim then
+ * keeps no handle of the pty's slave side itself, so it can tell when the host has it open.
  *
  * The bridge is written here on openpty() rather than libsimavrparts' uart_pty for those reasons.
  */
@@ -43,10 +51,15 @@
 #define MAX_LAG_NS 200000000LL /* beyond this behind wall time, stop trying to catch up */
 
 static volatile sig_atomic_t stop_requested;
+static volatile sig_atomic_t unplug_requested, plug_requested;
 static avr_t *avr;
 static int master_fd = -1, slave_fd = -1;
 static int throttle = 1;
 static int report_pulses;
+static int auto_reset;
+static int host_open; /* --auto-reset: a host holds the pty's slave side open */
+static int reset_requested;
+static const char *link_path;
 
 static int nch;
 static int pins[MAX_CH];
@@ -71,6 +84,15 @@ static void on_signal(int sig)
 {
 	(void)sig;
 	stop_requested = 1;
+}
+
+static void on_cable(int sig)
+{
+	if (sig == SIGUSR1) {
+		unplug_requested = 1;
+	} else {
+		plug_requested = 1;
+	}
 }
 
 static void uart_push(void)
@@ -110,7 +132,10 @@ static void on_uart_out(avr_irq_t *irq, uint32_t value, void *param)
 	(void)irq;
 	(void)param;
 	uint8_t c = (uint8_t)value;
-	/* nobody reading: drop, as a real UART with no cable would */
+	/* nobody reading (no host, or the cable pulled): drop, as a real UART with no cable would */
+	if (master_fd < 0 || (auto_reset && !host_open)) {
+		return;
+	}
 	if (write(master_fd, &c, 1) < 0 && errno != EAGAIN) {
 		/* the pty is gone; nothing to do but keep simulating */
 	}
@@ -136,12 +161,28 @@ static void on_pin(avr_irq_t *irq, uint32_t value, void *param)
 	}
 }
 
+/* --auto-reset: the master reads EIO while no host holds the slave side open; the first read
+ * that does not is a host that opened the port, and the Uno's DTR pulse resets the MCU */
+static void host_seen(int open_now)
+{
+	if (open_now && !host_open) {
+		reset_requested = 1;
+	}
+	host_open = open_now;
+}
+
 static void read_pty(void)
 {
+	if (master_fd < 0) {
+		return; /* the cable is out */
+	}
 	while (inq_len < sizeof(inq)) {
 		uint8_t buf[256];
 		size_t room = sizeof(inq) - inq_len;
 		ssize_t n = read(master_fd, buf, room < sizeof(buf) ? room : sizeof(buf));
+		if (auto_reset) {
+			host_seen(n > 0 || (n < 0 && errno == EAGAIN));
+		}
 		if (n <= 0) {
 			break;
 		}
@@ -166,7 +207,9 @@ static avr_cycle_count_t on_tick(avr_t *a, avr_cycle_count_t when, void *param)
 		} else if (sim_ns > wall_ns) {
 			int64_t wait = sim_ns - wall_ns;
 			struct timespec ts = {(time_t)(wait / 1000000000LL), (long)(wait % 1000000000LL)};
-			struct pollfd pfd = {master_fd, POLLIN, 0};
+			/* no fd while no host can send: a hung-up master polls ready at once */
+			int fd = (master_fd >= 0 && (!auto_reset || host_open)) ? master_fd : -1;
+			struct pollfd pfd = {fd, POLLIN, 0};
 			if (ppoll(&pfd, 1, &ts, NULL) > 0) {
 				read_pty(); /* input wakes us early: latency stays at a tick, not a frame */
 			}
@@ -185,19 +228,72 @@ static void on_sleep(avr_t *a, avr_cycle_count_t how_long)
 static void usage(void)
 {
 	fprintf(stderr,
-		"usage: armsim [--pulses] [--link PATH] [--port B] [--pins 0,1,2,3,4] [--no-throttle] "
-		"firmware.elf\n");
+		"usage: armsim [--pulses] [--link PATH] [--auto-reset] [--port B] [--pins 0,1,2,3,4] "
+		"[--no-throttle] firmware.elf\n");
+}
+
+/* A new pty (raw), the link pointed at it, and its `pty` line on stdout; 0 when done. */
+static int open_cable(void)
+{
+	struct termios tio;
+	if (openpty(&master_fd, &slave_fd, NULL, NULL, NULL) < 0) {
+		perror("armsim: openpty");
+		return -1;
+	}
+	tcgetattr(slave_fd, &tio);
+	cfmakeraw(&tio);
+	tcsetattr(slave_fd, TCSANOW, &tio);
+	fcntl(master_fd, F_SETFL, fcntl(master_fd, F_GETFL) | O_NONBLOCK);
+	char pty[64];
+	snprintf(pty, sizeof(pty), "%s", ttyname(slave_fd));
+	if (link_path) {
+		unlink(link_path);
+		if (symlink(pty, link_path) < 0) {
+			perror("armsim: symlink");
+			return -1;
+		}
+	}
+	if (auto_reset) {
+		/* the host's open must be the only one, so that its open and close can be seen */
+		close(slave_fd);
+		slave_fd = -1;
+		host_open = 0;
+	}
+	inq_len = 0;
+	printf("pty %s\n", pty);
+	fflush(stdout);
+	return 0;
+}
+
+/* The cable pulled: the host's port fails at once (its pty is gone), the link goes. */
+static void close_cable(void)
+{
+	if (link_path) {
+		unlink(link_path);
+	}
+	if (master_fd >= 0) {
+		close(master_fd);
+	}
+	if (slave_fd >= 0) {
+		close(slave_fd);
+	}
+	master_fd = slave_fd = -1;
+	host_open = 0;
+	inq_len = 0;
+	printf("unplugged\n");
+	fflush(stdout);
 }
 
 int main(int argc, char **argv)
 {
 	const char *elf = NULL;
-	const char *link_path = NULL;
 	const char *pin_list = "0,1,2,3,4";
 	char port_name = 'B';
 	for (int i = 1; i < argc; i++) {
 		if (!strcmp(argv[i], "--pulses")) {
 			report_pulses = 1;
+		} else if (!strcmp(argv[i], "--auto-reset")) {
+			auto_reset = 1;
 		} else if (!strcmp(argv[i], "--no-throttle")) {
 			throttle = 0;
 		} else if (!strcmp(argv[i], "--link") && i + 1 < argc) {
@@ -253,23 +349,6 @@ int main(int argc, char **argv)
 	avr->sleep = on_sleep;
 	avr->log = LOG_ERROR;
 
-	struct termios tio;
-	if (openpty(&master_fd, &slave_fd, NULL, NULL, NULL) < 0) {
-		perror("armsim: openpty");
-		return 1;
-	}
-	tcgetattr(slave_fd, &tio);
-	cfmakeraw(&tio);
-	tcsetattr(slave_fd, TCSANOW, &tio);
-	fcntl(master_fd, F_SETFL, fcntl(master_fd, F_GETFL) | O_NONBLOCK);
-	const char *pty = ttyname(slave_fd);
-	if (link_path) {
-		unlink(link_path);
-		if (symlink(pty, link_path) < 0) {
-			perror("armsim: symlink");
-			return 1;
-		}
-	}
 
 	uint32_t uflags = 0;
 	avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &uflags);
@@ -293,10 +372,14 @@ int main(int argc, char **argv)
 	sa.sa_handler = on_signal;
 	sigaction(SIGINT, &sa, NULL);
 	sigaction(SIGTERM, &sa, NULL);
+	sa.sa_handler = on_cable;
+	sigaction(SIGUSR1, &sa, NULL);
+	sigaction(SIGUSR2, &sa, NULL);
 	signal(SIGPIPE, SIG_IGN);
 
-	printf("pty %s\n", pty);
-	fflush(stdout);
+	if (open_cable() < 0) {
+		return 1;
+	}
 
 	t0_ns = now_ns();
 	avr_cycle_timer_register_usec(avr, TICK_US, on_tick, NULL);
@@ -306,6 +389,27 @@ int main(int argc, char **argv)
 		state = avr_run(avr);
 		if (state == cpu_Done || state == cpu_Crashed) {
 			break;
+		}
+		if (unplug_requested) {
+			unplug_requested = 0;
+			if (master_fd >= 0) {
+				close_cable();
+			}
+		}
+		if (plug_requested) {
+			plug_requested = 0;
+			if (master_fd < 0 && open_cable() < 0) {
+				break;
+			}
+		}
+		if (reset_requested) {
+			/* the DTR pulse of a host opening the port (--auto-reset): an external reset */
+			reset_requested = 0;
+			avr_reset(avr);
+			avr->data[0x54] |= 0x02; /* MCUSR: EXTRF */
+			inq_len = 0;
+			uart_xoff = 0;
+			avr_cycle_timer_register_usec(avr, TICK_US, on_tick, NULL);
 		}
 		/* a watchdog reset (avr_reset) drops every cycle timer, ours included: re-arm it */
 		if (!(++n & 1023) && !avr_cycle_timer_status(avr, on_tick, NULL)) {
@@ -317,7 +421,11 @@ int main(int argc, char **argv)
 	}
 	printf("exit %s\n", state == cpu_Crashed ? "crashed" : "stopped");
 	fflush(stdout);
-	close(master_fd);
-	close(slave_fd);
+	if (master_fd >= 0) {
+		close(master_fd);
+	}
+	if (slave_fd >= 0) {
+		close(slave_fd);
+	}
 	return state == cpu_Crashed ? 1 : 0;
 }

@@ -10,8 +10,17 @@ or the port disappears is never sent again: nobody can prove it was not executed
 The firmware stops a motion that hears no valid frame for its host-silence timeout (``W``, sent
 at every connection): while a motion runs, the driver's keep-alive thread sends a frame (a ping
 while the status streams, else a status request) whenever nothing was written for `keepalive_s`,
-so only a host that is really gone (crashed, hung, cable pulled) trips it. When it trips anyway,
-the wait for the move (or the next move) raises `HostSilence`, with the reason.
+so only a host that is really gone (crashed, hung, cable pulled) trips it. The keep-alive of a
+motion ends at the firmware's planned time of the move plus `keepalive_margin_s` (or the time
+its caller said it would watch), so a caller that went away does not keep an arm moving on its
+behalf. When the watchdog trips, the wait for the move (or the next move) raises `HostSilence`,
+with the reason; the driver clears that flag (``F``) itself only when no other fault is latched
+(``F`` clears them all: a watchdog reset or a brown-out is not the driver's to forget).
+
+`boot_id` names the firmware's run as this driver knows it: a new one at every connection
+(opening a real Uno's port reboots it: the DTR pulse of its USB chip) and at every reset banner.
+`commanded_since_boot` holds the channels an acknowledged move named since then; a channel not
+in it is where the firmware's boot put it (home), whatever it held before.
 
 Positions here are servo angles in centidegrees; the joint map turns URDF units into them.
 """
@@ -21,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import random
+import secrets
 import threading
 import time
 from collections import deque
@@ -94,9 +104,14 @@ class ArmDriver:
         speeds: dict[int, tuple[int, int]] | None = None,
         silence_timeout_ms: int = 1000,
         keepalive_s: float | None = None,
+        keepalive_margin_s: float = 2.0,
     ) -> None:
         if not (100 <= silence_timeout_ms <= 60000):
             raise ValueError(f"silence_timeout_ms = {silence_timeout_ms}: 100..60000 ms")
+        if not (0.0 <= keepalive_margin_s <= 600.0):
+            raise ValueError(f"keepalive_margin_s = {keepalive_margin_s}: 0..600 s")
+        self.keepalive_margin_s = keepalive_margin_s
+        """How long past a move's planned time the keep-alive goes on [s]."""
         self.silence_timeout_ms = silence_timeout_ms
         """The firmware's host-silence timeout, sent at every connection (``W``)."""
         self.keepalive_s = silence_timeout_ms / 4000 if keepalive_s is None else keepalive_s
@@ -104,6 +119,10 @@ class ArmDriver:
         self.silence_timeout_applied_ms: int | None = None
         """What the firmware took (None: a firmware without the host-silence watchdog)."""
         self.keepalive_polls = 0
+        self.boot_id: str | None = None
+        """The firmware's run as this driver knows it: new at each connection and reset."""
+        self.commanded_since_boot: set[int] = set()
+        """Channels an acknowledged move named since `boot_id` began."""
         self.url = url
         self.baudrate = baudrate
         self.reply_timeout_s = reply_timeout_s
@@ -143,6 +162,7 @@ class ArmDriver:
         self._down_reason: str | None = "not connected"
         self._motion_active = False  # an M was acked and no status since says every channel idle
         self._last_write = 0.0
+        self._keepalive_until = 0.0  # monotonic time the keep-alive of the motion ends
         self._keepalive: threading.Thread | None = None
         self._generation = 0
 
@@ -207,8 +227,17 @@ class ArmDriver:
         self.channels = [protocol.parse_channel(self.request("C", ch)) for ch in range(nch)]
         self.apply_settings()
         self.status()
+        self._new_boot()
         self._ready = True
-        log.info("arm firmware %s on %s, %d channels", self.firmware, self.url, nch)
+        log.info(
+            "arm firmware %s on %s, %d channels (boot %s)", self.firmware, self.url, nch,
+            self.boot_id,
+        )  # fmt: skip
+
+    def _new_boot(self) -> None:
+        with self._cond:
+            self.boot_id = secrets.token_hex(4)
+            self.commanded_since_boot = set()
 
     def apply_settings(self) -> None:
         """Send limits, speeds and the status stream rate (done at connect and after a reset)."""
@@ -281,6 +310,8 @@ class ArmDriver:
             time.sleep(period)
             if not (self._motion_active and self._linked()):
                 continue
+            if time.monotonic() > self._keepalive_until:
+                continue  # past the plan and its margin: the caller is gone, or the move stuck
             if time.monotonic() - self._last_write < self.keepalive_s:
                 continue
             if not self._req_lock.acquire(blocking=False):
@@ -353,6 +384,10 @@ class ArmDriver:
                     self._set_status(frame)
                 if frame.kind == "A" and self._pending_cmd == "M":
                     self._motion_active = True  # keep the link alive until a status says idle
+                    planned_s = int(frame.args[1]) / 1000 if len(frame.args) > 1 else 0.0
+                    self._keepalive_until = (
+                        time.monotonic() + planned_s + self.keepalive_margin_s
+                    )
                 self._pending_reply = frame
                 self._reply_status_index = self._status_count
                 self._cond.notify_all()
@@ -387,7 +422,10 @@ class ArmDriver:
             log.info("firmware boot banner while syncing (cause 0x%02X)", self.banner.reset_cause)
             return  # connect() sends every setting anyway
         self.resets += 1
-        log.warning("arm firmware reset (cause 0x%02X)", self.banner.reset_cause)
+        self._new_boot()
+        log.warning(
+            "arm firmware reset (cause 0x%02X), boot %s", self.banner.reset_cause, self.boot_id
+        )
         with self._cond:
             if self._pending_seq is not None and self._pending_cmd not in UNSAFE_TO_REPEAT:
                 self._pending_nack0 = True  # idempotent: simply send it again
@@ -510,27 +548,57 @@ class ArmDriver:
         self.request("P")
         return time.perf_counter() - t
 
-    def move(self, targets_cdeg: dict[int, int], duration_ms: int = 0) -> int:
+    def move(
+        self, targets_cdeg: dict[int, int], duration_ms: int = 0, watch_s: float | None = None
+    ) -> int:
         """Start a move of some channels; returns the firmware's planned time [ms].
 
         The firmware stretches ``duration_ms`` to its own speed limits; 0 = as fast as allowed.
         A target outside the firmware's limits raises `Nack` with code ``limit`` and nothing moves.
+        The keep-alive holds the link for the planned time plus `keepalive_margin_s`, or for
+        ``watch_s`` when given (how long the caller will watch this motion [s]).
         """
         args: list[int] = [max(0, int(duration_ms))]
         for ch, pos in sorted(targets_cdeg.items()):
             args += [int(ch), int(pos)]
+        boot = self.boot_id
         try:
             reply = self.request("M", *args)
         except Nack as exc:
             if exc.code == "silent":
                 self._host_silence(None)
             raise
+        with self._cond:
+            if watch_s is not None:
+                self._keepalive_until = time.monotonic() + max(0.0, watch_s)
+            if self.boot_id == boot:
+                self.commanded_since_boot |= set(targets_cdeg)
         return int(reply.args[1])
 
     def _host_silence(self, st: Status | None) -> None:
-        """Acknowledge a stop by the host-silence watchdog (``F``) and raise `HostSilence`."""
-        with contextlib.suppress(LinkError):
-            self.request("F")  # told once: the next move may run
+        """Acknowledge a stop by the host-silence watchdog and raise `HostSilence`.
+
+        The flag is cleared (``F``, so the next move may run) only when it is the only latched
+        fault: ``F`` clears every flag, and a watchdog reset, a UART overrun or a brown-out
+        latched beside it is for a person to read. Then it stays, and every move is refused
+        (`HostSilence` again) until `clear_faults` (the arm service's home does it).
+        """
+        flags = st
+        if flags is None:
+            with contextlib.suppress(LinkError, protocol.ProtocolError):
+                flags = self.status()
+        others = [n for n in (flags.fault_names() if flags else []) if n != "host_silent"]
+        if flags is not None and not others:
+            with contextlib.suppress(LinkError):
+                self.request("F")  # told once: the next move may run
+        kept = ""
+        if others:
+            kept = (
+                f"; also latched: {', '.join(others)}, so the flags are not cleared "
+                "automatically: moves stay refused until the faults are cleared"
+            )
+        elif flags is None:
+            kept = "; its flags could not be read, so they were not cleared"
         where = ""
         if st is not None:
             where = (
@@ -540,7 +608,8 @@ class ArmDriver:
         raise HostSilence(
             "the firmware's host-silence watchdog stopped the arm: no frame from the host within "
             f"{self.silence_timeout_applied_ms or self.silence_timeout_ms} ms while it moved"
-            + where,
+            + where
+            + kept,
             st,
         )
 

@@ -163,6 +163,9 @@ class SimArm:
 
     On Linux the harness gets SIGTERM when the thread that started it ends (PR_SET_PDEATHSIG),
     so a killed service leaves no sim behind: start it from a thread that lives as long as it.
+
+    With ``auto_reset=True`` the firmware is reset whenever a host opens the port, as a real Uno
+    is (the DTR pulse of its USB chip). `unplug` and `plug` pull the cable and put it back.
     """
 
     def __init__(
@@ -172,6 +175,7 @@ class SimArm:
         link: Path | None = None,
         pulses: bool = False,
         start_timeout_s: float = 10.0,
+        auto_reset: bool = False,
     ) -> None:
         if elf is None or sim is None:
             res = build(with_sim=True)
@@ -182,6 +186,10 @@ class SimArm:
         self.sim = Path(sim)
         self.link = link
         self.report_pulses = pulses
+        self.auto_reset = auto_reset
+        self.plugged = False
+        """The cable is in: the pty exists (False after `unplug`, until `plug`)."""
+        self._cable = threading.Condition()
         self.start_timeout_s = start_timeout_s
         self.proc: subprocess.Popen[str] | None = None
         self.pty: str | None = None
@@ -210,6 +218,8 @@ class SimArm:
             cmd.append("--pulses")
         if self.link is not None:
             cmd += ["--link", str(self.link)]
+        if self.auto_reset:
+            cmd.append("--auto-reset")
         cmd.append(str(self.elf))
         self.proc = subprocess.Popen(
             cmd,
@@ -228,6 +238,7 @@ class SimArm:
                 raise FirmwareError(f"armsim exited with {self.proc.wait()}")
             if line.startswith("pty "):
                 self.pty = line.split()[1]
+                self.plugged = True
                 break
         else:
             self.stop()
@@ -251,6 +262,39 @@ class SimArm:
                 with self._lock:
                     self.last_rx_s = float(parts[1])
                     self.rx_count += 1
+            elif len(parts) == 2 and parts[0] == "pty":
+                with self._cable:
+                    self.pty = parts[1]
+                    self.plugged = True
+                    self._cable.notify_all()
+            elif parts == ["unplugged"]:
+                with self._cable:
+                    self.plugged = False
+                    self._cable.notify_all()
+
+    def _cable_signal(self, sig: int, plugged: bool, timeout_s: float) -> None:
+        if not self.alive():
+            raise FirmwareError("sim not running")
+        assert self.proc is not None
+        with self._cable:
+            self.proc.send_signal(sig)
+            if not self._cable.wait_for(lambda: self.plugged == plugged, timeout_s):
+                raise FirmwareError(f"armsim did not {'plug' if plugged else 'unplug'} the cable")
+
+    def unplug(self, timeout_s: float = 5.0) -> None:
+        """Pull the cable: the pty closes (the host's port fails) and the link goes away.
+
+        The firmware runs on without a host: its host-silence watchdog stops a motion.
+        """
+        self._cable_signal(signal.SIGUSR1, False, timeout_s)
+
+    def plug(self, timeout_s: float = 5.0) -> str:
+        """Put the cable back: a new pty (the link points at it); returns the port to open.
+
+        With ``auto_reset`` the firmware reboots when the host opens it, as an Uno does.
+        """
+        self._cable_signal(signal.SIGUSR2, True, timeout_s)
+        return self.port
 
     def start_log(self) -> None:
         """Start keeping every change of a pulse width in `pulse_log` (cleared first)."""
