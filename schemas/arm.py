@@ -141,6 +141,13 @@ class ArmState(Message):
         description="Faults the firmware latched since they were last cleared: watchdog_reset, "
         "uart_overrun, brownout (the arm still works; a lab should know its Uno rebooted).",
     )
+    booted_s: float | None = Field(
+        default=None,
+        description="Unix time at which the arm service found the firmware's current run [s]: at "
+        "every (re)connection (opening an Uno's port reboots it) and every reset banner. A newer "
+        "value means the firmware rebooted since: its boot drove every servo home, the plunger "
+        "to 0, so held_ul no longer tells what happened to what the syringe held.",
+    )
 
 
 class ChannelLimit(BaseModel):

@@ -10,8 +10,9 @@
  * name across restarts; the stock uart_pty part always rewrites one fixed link, this does not).
  * With --pulses, every change of a channel's pulse width is printed as
  *   pulse <ch> <width_us> <sim_time_s>
- * and the end of every host line handed to the UART as
+ * the end of every host line handed to the UART as
  *   rx <sim_time_s>
+ * and every 100 ms of simulated time `t <sim_time_s>`
  * measured from the pin edges in simulated cycles (the timer registers are rewritten at every
  * interrupt and tell nothing). Simulated time is throttled to wall-clock time, so servo speeds and
  * serial latencies are the real ones. SIGINT/SIGTERM end it cleanly (no uart_pty_stop, which
@@ -198,6 +199,12 @@ static void read_pty(void)
 static avr_cycle_count_t on_tick(avr_t *a, avr_cycle_count_t when, void *param)
 {
 	(void)param;
+	static unsigned ticks;
+	if (report_pulses && ++ticks % 100 == 0) {
+		/* the simulated clock, for waits on simulated time (the host's may run ahead) */
+		printf("t %.3f\n", (double)a->cycle / (double)a->frequency);
+		fflush(stdout);
+	}
 	read_pty();
 	if (throttle) {
 		int64_t sim_ns = (int64_t)avr_cycles_to_nsec(a, a->cycle);

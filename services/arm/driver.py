@@ -17,10 +17,9 @@ behalf. When the watchdog trips, the wait for the move (or the next move) raises
 with the reason; the driver clears that flag (``F``) itself only when no other fault is latched
 (``F`` clears them all: a watchdog reset or a brown-out is not the driver's to forget).
 
-`boot_id` names the firmware's run as this driver knows it: a new one at every connection
-(opening a real Uno's port reboots it: the DTR pulse of its USB chip) and at every reset banner.
-`commanded_since_boot` holds the channels an acknowledged move named since then; a channel not
-in it is where the firmware's boot put it (home), whatever it held before.
+`boot_id` and `booted_s` name the firmware's run as this driver knows it: new at every
+connection (opening a real Uno's port reboots it: the DTR pulse of its USB chip) and at every
+reset banner. A boot drives every servo home: what the syringe held before is not known.
 
 Positions here are servo angles in centidegrees; the joint map turns URDF units into them.
 """
@@ -121,8 +120,8 @@ class ArmDriver:
         self.keepalive_polls = 0
         self.boot_id: str | None = None
         """The firmware's run as this driver knows it: new at each connection and reset."""
-        self.commanded_since_boot: set[int] = set()
-        """Channels an acknowledged move named since `boot_id` began."""
+        self.booted_s: float | None = None
+        """Unix time at which `boot_id` began (the connection or the reset banner) [s]."""
         self.url = url
         self.baudrate = baudrate
         self.reply_timeout_s = reply_timeout_s
@@ -237,7 +236,7 @@ class ArmDriver:
     def _new_boot(self) -> None:
         with self._cond:
             self.boot_id = secrets.token_hex(4)
-            self.commanded_since_boot = set()
+            self.booted_s = time.time()
 
     def apply_settings(self) -> None:
         """Send limits, speeds and the status stream rate (done at connect and after a reset)."""
@@ -561,18 +560,14 @@ class ArmDriver:
         args: list[int] = [max(0, int(duration_ms))]
         for ch, pos in sorted(targets_cdeg.items()):
             args += [int(ch), int(pos)]
-        boot = self.boot_id
         try:
             reply = self.request("M", *args)
         except Nack as exc:
             if exc.code == "silent":
                 self._host_silence(None)
             raise
-        with self._cond:
-            if watch_s is not None:
-                self._keepalive_until = time.monotonic() + max(0.0, watch_s)
-            if self.boot_id == boot:
-                self.commanded_since_boot |= set(targets_cdeg)
+        if watch_s is not None:
+            self._keepalive_until = time.monotonic() + max(0.0, watch_s)
         return int(reply.args[1])
 
     def _host_silence(self, st: Status | None) -> None:

@@ -73,6 +73,7 @@ class ArmHandlers:
         self._stop = threading.Event()
         self._supervisor: threading.Thread | None = None
         self.last_fault: str | None = "not connected"
+        self._lost: str | None = None  # why the link went down, until it is back
 
     # ---- life cycle ----
     def start(self) -> None:
@@ -126,13 +127,17 @@ class ArmHandlers:
                 log.warning("firmware reports %s (cleared)", ", ".join(st.fault_names()))
                 self.driver.clear_faults()
         except (LinkError, ProtocolError) as exc:  # ProtocolError: something else answers
-            self.last_fault = f"device_fault: {exc}"
+            # why the link went (a pulled cable) stays in the fault, beside the reconnect's news
+            why = f"{self._lost}; reconnecting: {exc}" if self._lost else str(exc)
+            self.last_fault = f"device_fault: {why}"
             log.warning("arm not connected: %s", exc)
             return False
         self.last_fault = None
+        self._lost = None
         return True
 
     def _on_disconnect(self, reason: str) -> None:
+        self._lost = reason
         self.last_fault = f"device_fault: {reason}"
 
     def _on_reset(self, banner: object) -> None:
@@ -309,7 +314,20 @@ class ArmHandlers:
         return SyringeReply(plunger_m=plunger, held_ul=self.held_ul(plunger), elapsed_s=elapsed)
 
     def home(self, req: HomeRequest) -> JointsReply:
-        """arm/home: every joint to its home position."""
+        """arm/home: every joint to its home position.
+
+        Home is the recovery a person asks for (a fault's resume, the CLI): a host-silence stop
+        that the driver left latched beside another fault is cleared here, the others named in
+        the log, or the firmware would refuse the homing itself.
+        """
+        d = self._driver()
+        st = d.last_status
+        if st is not None and st.host_silent and len(st.fault_names()) > 1:
+            log.warning("homing clears the latched faults %s", ", ".join(st.fault_names()))
+            try:
+                d.clear_faults()
+            except LinkError as exc:
+                raise self._fault(exc, "home") from exc
         _, reached, _ = self._move(self.map.home(), None, req.wait, req.timeout_s)
         return JointsReply(joints=reached if reached is not None else self.map.home())
 
@@ -352,6 +370,7 @@ class ArmHandlers:
             held_ul=self.held_ul(joints.get(self.cfg.syringe_joint)),
             stopped=st.stopped,
             latched_faults=st.fault_names(),
+            booted_s=d.booted_s if d is not None else None,
         )
 
     def info(self) -> ArmInfo:

@@ -199,6 +199,8 @@ class SimArm:
         self.last_rx_s: float | None = None
         """Simulated time [s] at which the end of the newest host line reached the UART."""
         self.rx_count = 0
+        self.sim_time_s = 0.0
+        """The simulated clock [s], every 100 ms of it (needs ``pulses=True``)."""
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None
 
@@ -262,6 +264,9 @@ class SimArm:
                 with self._lock:
                     self.last_rx_s = float(parts[1])
                     self.rx_count += 1
+            elif len(parts) == 2 and parts[0] == "t":
+                with self._lock:
+                    self.sim_time_s = float(parts[1])
             elif len(parts) == 2 and parts[0] == "pty":
                 with self._cable:
                     self.pty = parts[1]

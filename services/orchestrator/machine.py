@@ -126,6 +126,40 @@ class RunClient(StationClient):
     ) -> None:
         super().__init__(session, cfg, waits, emit)
         self._run_waits = waits
+        self._trusted_boot_s: float | None = None
+
+    # a firmware reboot (a pulled cable, a power cut, the arm service restarted: opening an Uno's
+    # port reboots it) drives every servo home, the plunger to 0: the syringe volume after it
+    # says nothing about what the syringe held, so no syringe decision is made across one
+
+    def forget_boot(self) -> None:
+        """Trust the arm's next firmware run (at a run's start, and after a fault's resume)."""
+        self._trusted_boot_s = None
+
+    def arm_boot(self) -> tuple[float, float] | None:
+        """(`ArmState.booted_s`, `held_ul`) of a fresh arm/state of a connected arm, else None.
+
+        None too from an arm service that does not tell when its firmware run began.
+        """
+        latest = self._arm_state.get(max_age_s=2.0)
+        if latest is None or not latest[0].connected or latest[0].booted_s is None:
+            return None
+        return float(latest[0].booted_s), float(latest[0].held_ul)
+
+    def check_boot(self, colony_id: int | None, what: str) -> None:
+        """RunFault when the arm's firmware rebooted since the run last knew its syringe.
+
+        The firmware run the run knows is the first one seen after `forget_boot`; a connected
+        arm/state naming a newer one (`ArmState.booted_s`) means a reboot since. Without a
+        connected arm/state nothing is decided here (the volume is unknown then anyway).
+        """
+        boot = self.arm_boot()
+        if boot is None:
+            return
+        if self._trusted_boot_s is None:
+            self._trusted_boot_s = boot[0]
+        elif boot[0] != self._trusted_boot_s:
+            raise RunFault(reboot_message(colony_id, what, boot[1]))
 
     def held_ul(self) -> float | None:
         """`StationClient.held_ul`, waiting a moment for a fresh arm/state when there is none.
@@ -165,11 +199,24 @@ class RunClient(StationClient):
             return None
         while True:
             was_missing = bool(self.missing(["arm"]))
+            # the volume before was read under the firmware run the run knows (`_held_before`)
+            self.check_boot(None, f"{action} (its reply lost)")
             done = super().stroke_done(action, before_ul, volume_ul)
             if done is not None or not (was_missing or self.missing(["arm"])):
                 return done
             logger.info("the arm is out of reach: its %s is judged once it is back", action)
             self._run_waits.need(["arm"])
+
+
+def reboot_message(colony_id: int | None, what: str, held_ul: float) -> str:
+    """The FAULT reason when the arm's firmware rebooted in the middle of a syringe decision."""
+    whose = "the colony's" if colony_id is None else f"colony {colony_id}'s"
+    return (
+        f"the arm's firmware rebooted (a pulled cable, a power cut or the arm service restarted: "
+        f"opening an Uno's port reboots it) before {whose} {what} could be judged: "
+        f"its boot drove the plunger home, so its {held_ul:.1f} uL says nothing about what the "
+        "syringe held; check the syringe and the colony, then resume"
+    )
 
 
 class RunAborted(Exception):
@@ -301,6 +348,7 @@ class PickMachine:
 
     def _run(self, run_id: str) -> None:
         try:
+            self.station.forget_boot()
             self.journal.set_run_state(run_id, "running")
             self.emit("run.start.started")
             while True:
@@ -707,6 +755,7 @@ class PickMachine:
         homing may predate the last stroke); with none, the stroke's own check decides.
         """
         held = self.station.fresh_held_ul(time.monotonic())
+        self.station.check_boot(colony_id, "empty-syringe check")
         if held is not None and held > 0.5 * self.cfg.aspirate_ul:
             raise RunFault(
                 f"the syringe holds {held:.1f} uL (the sample of a pick that failed after its "
@@ -720,6 +769,7 @@ class PickMachine:
         reply, nothing else could tell whether it happened. RunFault when arm/state gives none.
         """
         held = self.station.held_ul()
+        self.station.check_boot(colony_id, action)
         if held is None:
             raise RunFault(
                 f"colony {colony_id}: the syringe volume is unknown (no arm/state); its {action} "
@@ -744,6 +794,10 @@ class PickMachine:
                 "colony %d: its %s intent has no volume; sending it again", rec.colony_id, action
             )
             return False
+        # the intent's volume is of the firmware run before a reboot since the pick began
+        boot = self.station.arm_boot()
+        if boot is not None and rec.started_s is not None and boot[0] > rec.started_s:
+            raise RunFault(reboot_message(rec.colony_id, action, boot[1]))
         done = self.station.stroke_done(action, before, volume)
         if done is None:
             raise RunFault(
@@ -795,6 +849,7 @@ class PickMachine:
         with self._lock:
             self._set_state(self._resume_state)
         self.station.home()
+        self.station.forget_boot()  # the person has looked: the arm's firmware run now is known
         self.emit("run.fault.completed")
 
     def _checkpoint(self) -> None:
