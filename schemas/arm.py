@@ -143,6 +143,7 @@ class ArmState(Message):
     )
     booted_s: float | None = Field(
         default=None,
+        ge=0.0,
         description="Unix time at which the arm service found the firmware's current run [s]: at "
         "every (re)connection (opening an Uno's port reboots it) and every reset banner. A newer "
         "value means the firmware rebooted since: its boot drove every servo home, the plunger "
