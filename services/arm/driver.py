@@ -340,15 +340,15 @@ class ArmDriver:
             if ser is not None:
                 with contextlib.suppress(Exception):
                     ser.close()
+        if first:
+            log.warning("arm link down: %s", reason)
+            # before a waiter hears of it: whoever the waiter tells finds the reason recorded
+            for cb in list(self.on_disconnect):
+                try:
+                    cb(reason)
+                except Exception:
+                    log.exception("on_disconnect callback failed")
         self._fail_pending(LinkDown(reason))
-        if not first:
-            return
-        log.warning("arm link down: %s", reason)
-        for cb in list(self.on_disconnect):
-            try:
-                cb(reason)
-            except Exception:
-                log.exception("on_disconnect callback failed")
 
     def _fail_pending(self, err: LinkError) -> None:
         with self._cond:
