@@ -6,8 +6,11 @@ Endpoints: ``arm/move``, ``arm/syringe``, ``arm/home``, ``arm/stop`` (and ``arm/
 Every target goes through the joint map's checks before anything is written to the port; the
 firmware checks it again against its own limits. A lost link answers ``device_fault`` at once
 (a move waiting for its motion included), the service reconnects in the background, and a move
-that was in flight is never sent again. With ``backend: sim`` (``--sim``) the service builds the
-firmware and runs it in simavr itself, and restarts it if it dies.
+that was in flight is never sent again; the fault keeps why the link went (a pulled cable) while
+it reconnects. ``arm/state.booted_s`` changes at every connection and firmware reset (opening an
+Uno's port reboots it), so a client can tell its syringe volume is the boot's. With
+``backend: sim`` (``--sim``) the service builds the firmware and runs it in simavr itself, and
+restarts it if it dies.
 """
 
 from __future__ import annotations

@@ -16,7 +16,9 @@ intent (`aspirating` / `dispensing`, with the volume read just before) is journa
 sent and its outcome (`sampled` / `dispensed`) once its reply came; a resumed pick with an intent
 and no outcome asks the arm's syringe volume whether the stroke happened, and a stroke is never
 sent without a known volume before it. The calls to the other services, and what
-their failures become, are `client.py`'s; here a failed colony is recorded and the run goes on,
+their failures become, are `client.py`'s. No syringe decision is made across a firmware reboot
+(`ArmState.booted_s`: a pulled cable, a power cut, a restarted arm service): FAULT asks the
+person instead. Here a failed colony is recorded and the run goes on,
 a device fault or `RunFault` waits in FAULT for the operator's resume (which homes the arm) or
 abort, and an operator's pause waits in PAUSED between steps.
 """
@@ -752,7 +754,9 @@ class PickMachine:
         in the syringe: drawing the next colony on top of it would put two colonies in one well.
         The run waits in FAULT until the operator has emptied it (and resumes). The volume is
         read from an arm/state that arrived after this check began (one from before a fault's
-        homing may predate the last stroke); with none, the stroke's own check decides.
+        homing may predate the last stroke); with none, the stroke's own check decides. After a
+        firmware reboot the run has not seen a person resume from, its 0 uL is the boot's, not
+        an empty syringe: RunFault (`RunClient.check_boot`).
         """
         held = self.station.fresh_held_ul(time.monotonic())
         self.station.check_boot(colony_id, "empty-syringe check")
@@ -766,7 +770,8 @@ class PickMachine:
         """The syringe volume [uL] just before a stroke, to store with its intent.
 
         A stroke is never sent without it: were the orchestrator to crash before the stroke's
-        reply, nothing else could tell whether it happened. RunFault when arm/state gives none.
+        reply, nothing else could tell whether it happened. RunFault when arm/state gives none,
+        and when the firmware rebooted since the run last knew the syringe (`check_boot`).
         """
         held = self.station.held_ul()
         self.station.check_boot(colony_id, action)
@@ -785,7 +790,8 @@ class PickMachine:
         is sent again; in between: unknown). An intent stored without a volume (a journal of
         schema 1 whose arm/state was missing) is taken as not happened, as before. RunFault
         when the arm is reachable but tells no volume: guessing could draw a colony twice or
-        lose its sample.
+        lose its sample; and when the arm's firmware run began after the pick did (a reboot
+        since the intent's volume was read: the boot's 0 uL tells nothing about the stroke).
         """
         before = rec.held_before_ul if action == "aspirate" else rec.dispense_before_ul
         volume = self.cfg.aspirate_ul if action == "aspirate" else self.cfg.dispense_ul
