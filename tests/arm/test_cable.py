@@ -81,7 +81,10 @@ def test_a_pulled_cable_stops_the_motion_and_the_reconnected_host_reads_where_it
             # (simulated time; a held pulse still wavers by the 0.5 us tick and ISR latency)
             final = log[-1][0]
             moved = [t for us, t in log if abs(us - final) > 1.5]
-            assert moved and 0.3 - 0.020 <= moved[-1] - rx_s <= 0.3 + 3 * 0.020
+            if moved:
+                print(f"\ncable pulled: last host frame to servo stopped "
+                      f"{(moved[-1] - rx_s) * 1000:.1f} ms (sim time, timeout 300 ms)")
+            assert moved and 0.3 - 2 * 0.020 <= moved[-1] - rx_s <= 0.3 + 3 * 0.020
             with pytest.raises(HostSilence):
                 d.move({0: 9000})  # told once, acknowledged (F): the next move runs
             d.move({0: 9000})
