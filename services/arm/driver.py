@@ -527,8 +527,9 @@ class ArmDriver:
             self.frames_sent += 1
         except (serial.SerialException, OSError, TypeError, AttributeError) as exc:
             # TypeError/AttributeError: the port was closed under the write (link lost)
-            self._link_lost(f"write failed: {exc}")
-            raise LinkDown(f"write failed: {exc}") from exc
+            # the same loss as the reader's: whichever of the two meets it first names it
+            self._link_lost(f"port lost: write failed: {exc}")
+            raise LinkDown(f"port lost: write failed: {exc}") from exc
 
     def send_raw(self, data: bytes, wait_s: float = 0.3) -> list[Frame]:
         """Write raw bytes (garbage, a corrupt frame) and return the frame-level nacks they drew."""

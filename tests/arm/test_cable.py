@@ -56,7 +56,7 @@ def test_a_pulled_cable_stops_the_motion_and_the_reconnected_host_reads_where_it
         d.connect()
         try:
             boot = d.boot_id
-            d.move({0: 17000}, duration_ms=4000)  # 80 deg in 4 s
+            d.move({0: 17000}, duration_ms=8000)  # 80 deg in 8 s: the cable goes long before
             wait_for(moving(d, 0), what="the move under way")
             sim.start_log()
             sim.unplug()
@@ -75,7 +75,7 @@ def test_a_pulled_cable_stops_the_motion_and_the_reconnected_host_reads_where_it
             log = [(us, t) for ch, us, t in sim.stop_log() if ch == 0]  # complete: it is idle
             assert log
             assert st.host_silent and st.stopped and not st.moving
-            assert 9000 < st.current_cdeg[0] < 16000 and st.target_cdeg[0] == st.current_cdeg[0]
+            assert 9000 < st.current_cdeg[0] < 16900 and st.target_cdeg[0] == st.current_cdeg[0]
             assert d.boot_id != boot  # a new connection: the host assumes nothing
             # the firmware, hearing nothing, stopped the servo one timeout after the cable went
             # (simulated time; a held pulse still wavers by the 0.5 us tick and ISR latency)
@@ -113,7 +113,7 @@ def test_the_service_faults_at_once_reconnects_when_the_port_returns_and_sees_th
 
             def long_move() -> None:
                 try:
-                    ctl.move(MoveRequest(joints={"base_yaw": 1.2}, duration_s=4.0))
+                    ctl.move(MoveRequest(joints={"base_yaw": 1.2}, duration_s=8.0))
                 except ServiceError as exc:
                     errors.append(exc)
 

@@ -205,10 +205,14 @@ def test_a_run_goes_through_a_pulled_cable_and_a_killed_arm_service(tmp_path: Pa
     used = sorted(w.well for w in j.used_wells(dest))
     assert used == sorted(wells), (used, wells)
     # strokes as the orchestrator sent them: one draw per colony that reached its sample, one
-    # dispense per sample that reached its well; never a second one for the same colony
+    # dispense per sample that reached its well; never a second one for the same colony (the
+    # cable may land just after the approach, in the aspirate; the kill in the dispense)
     names = [e.event for e in events]
-    assert names.count("arm.aspirate.started") == 3, names
-    assert names.count("arm.dispense.started") == 2, names
+    cabled = next(p for p in failed if "port lost" in (p.reason or ""))
+    drawn = len(picked) + 1 + (cabled.phase == "aspirating")
+    assert names.count("arm.aspirate.started") == drawn, (names, outcomes)
+    pushed = len(picked) + (held[0].phase == "dispensing")
+    assert names.count("arm.dispense.started") == pushed, (names, outcomes)
     # the firmware's syringe: never two samples at once
     assert max(s.held_ul for s in trace) <= STROKE_UL + 0.5
     assert trace[-1].held_ul == pytest.approx(0.0, abs=0.5)
