@@ -6,8 +6,11 @@ Endpoints: ``arm/move``, ``arm/syringe``, ``arm/home``, ``arm/stop`` (and ``arm/
 Every target goes through the joint map's checks before anything is written to the port; the
 firmware checks it again against its own limits. A lost link answers ``device_fault`` at once
 (a move waiting for its motion included), the service reconnects in the background, and a move
-that was in flight is never sent again. With ``backend: sim`` (``--sim``) the service builds the
-firmware and runs it in simavr itself, and restarts it if it dies.
+that was in flight is never sent again; the fault keeps why the link went (a pulled cable) while
+it reconnects. ``arm/state.booted_s`` changes at every connection and firmware reset (opening an
+Uno's port reboots it), so a client can tell its syringe volume is the boot's. With
+``backend: sim`` (``--sim``) the service builds the firmware and runs it in simavr itself, and
+restarts it if it dies.
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ class ArmHandlers:
         self._stop = threading.Event()
         self._supervisor: threading.Thread | None = None
         self.last_fault: str | None = "not connected"
+        self._lost: str | None = None  # why the link went down, until it is back
 
     # ---- life cycle ----
     def start(self) -> None:
@@ -126,13 +130,17 @@ class ArmHandlers:
                 log.warning("firmware reports %s (cleared)", ", ".join(st.fault_names()))
                 self.driver.clear_faults()
         except (LinkError, ProtocolError) as exc:  # ProtocolError: something else answers
-            self.last_fault = f"device_fault: {exc}"
+            # why the link went (a pulled cable) stays in the fault, beside the reconnect's news
+            why = f"{self._lost}; reconnecting: {exc}" if self._lost else str(exc)
+            self.last_fault = f"device_fault: {why}"
             log.warning("arm not connected: %s", exc)
             return False
         self.last_fault = None
+        self._lost = None
         return True
 
     def _on_disconnect(self, reason: str) -> None:
+        self._lost = reason
         self.last_fault = f"device_fault: {reason}"
 
     def _on_reset(self, banner: object) -> None:
@@ -309,7 +317,20 @@ class ArmHandlers:
         return SyringeReply(plunger_m=plunger, held_ul=self.held_ul(plunger), elapsed_s=elapsed)
 
     def home(self, req: HomeRequest) -> JointsReply:
-        """arm/home: every joint to its home position."""
+        """arm/home: every joint to its home position.
+
+        Home is the recovery a person asks for (a fault's resume, the CLI): a host-silence stop
+        that the driver left latched beside another fault is cleared here, the others named in
+        the log, or the firmware would refuse the homing itself.
+        """
+        d = self._driver()
+        st = d.last_status
+        if st is not None and st.host_silent and len(st.fault_names()) > 1:
+            log.warning("homing clears the latched faults %s", ", ".join(st.fault_names()))
+            try:
+                d.clear_faults()
+            except LinkError as exc:
+                raise self._fault(exc, "home") from exc
         _, reached, _ = self._move(self.map.home(), None, req.wait, req.timeout_s)
         return JointsReply(joints=reached if reached is not None else self.map.home())
 
@@ -352,6 +373,7 @@ class ArmHandlers:
             held_ul=self.held_ul(joints.get(self.cfg.syringe_joint)),
             stopped=st.stopped,
             latched_faults=st.fault_names(),
+            booted_s=d.booted_s if d is not None else None,
         )
 
     def info(self) -> ArmInfo:

@@ -16,7 +16,9 @@ intent (`aspirating` / `dispensing`, with the volume read just before) is journa
 sent and its outcome (`sampled` / `dispensed`) once its reply came; a resumed pick with an intent
 and no outcome asks the arm's syringe volume whether the stroke happened, and a stroke is never
 sent without a known volume before it. The calls to the other services, and what
-their failures become, are `client.py`'s; here a failed colony is recorded and the run goes on,
+their failures become, are `client.py`'s. No syringe decision is made across a firmware reboot
+(`ArmState.booted_s`: a pulled cable, a power cut, a restarted arm service): FAULT asks the
+person instead. Here a failed colony is recorded and the run goes on,
 a device fault or `RunFault` waits in FAULT for the operator's resume (which homes the arm) or
 abort, and an operator's pause waits in PAUSED between steps.
 """
@@ -126,6 +128,40 @@ class RunClient(StationClient):
     ) -> None:
         super().__init__(session, cfg, waits, emit)
         self._run_waits = waits
+        self._trusted_boot_s: float | None = None
+
+    # a firmware reboot (a pulled cable, a power cut, the arm service restarted: opening an Uno's
+    # port reboots it) drives every servo home, the plunger to 0: the syringe volume after it
+    # says nothing about what the syringe held, so no syringe decision is made across one
+
+    def forget_boot(self) -> None:
+        """Trust the arm's next firmware run (at a run's start, and after a fault's resume)."""
+        self._trusted_boot_s = None
+
+    def arm_boot(self) -> tuple[float, float] | None:
+        """(`ArmState.booted_s`, `held_ul`) of a fresh arm/state of a connected arm, else None.
+
+        None too from an arm service that does not tell when its firmware run began.
+        """
+        latest = self._arm_state.get(max_age_s=2.0)
+        if latest is None or not latest[0].connected or latest[0].booted_s is None:
+            return None
+        return float(latest[0].booted_s), float(latest[0].held_ul)
+
+    def check_boot(self, colony_id: int | None, what: str) -> None:
+        """RunFault when the arm's firmware rebooted since the run last knew its syringe.
+
+        The firmware run the run knows is the first one seen after `forget_boot`; a connected
+        arm/state naming a newer one (`ArmState.booted_s`) means a reboot since. Without a
+        connected arm/state nothing is decided here (the volume is unknown then anyway).
+        """
+        boot = self.arm_boot()
+        if boot is None:
+            return
+        if self._trusted_boot_s is None:
+            self._trusted_boot_s = boot[0]
+        elif boot[0] != self._trusted_boot_s:
+            raise RunFault(reboot_message(colony_id, what, boot[1]))
 
     def held_ul(self) -> float | None:
         """`StationClient.held_ul`, waiting a moment for a fresh arm/state when there is none.
@@ -165,11 +201,24 @@ class RunClient(StationClient):
             return None
         while True:
             was_missing = bool(self.missing(["arm"]))
+            # the volume before was read under the firmware run the run knows (`_held_before`)
+            self.check_boot(None, f"{action} (its reply lost)")
             done = super().stroke_done(action, before_ul, volume_ul)
             if done is not None or not (was_missing or self.missing(["arm"])):
                 return done
             logger.info("the arm is out of reach: its %s is judged once it is back", action)
             self._run_waits.need(["arm"])
+
+
+def reboot_message(colony_id: int | None, what: str, held_ul: float) -> str:
+    """The FAULT reason when the arm's firmware rebooted in the middle of a syringe decision."""
+    whose = "the colony's" if colony_id is None else f"colony {colony_id}'s"
+    return (
+        f"the arm's firmware rebooted (a pulled cable, a power cut or the arm service restarted: "
+        f"opening an Uno's port reboots it) before {whose} {what} could be judged: "
+        f"its boot drove the plunger home, so its {held_ul:.1f} uL says nothing about what the "
+        "syringe held; check the syringe and the colony, then resume"
+    )
 
 
 class RunAborted(Exception):
@@ -301,6 +350,7 @@ class PickMachine:
 
     def _run(self, run_id: str) -> None:
         try:
+            self.station.forget_boot()
             self.journal.set_run_state(run_id, "running")
             self.emit("run.start.started")
             while True:
@@ -704,9 +754,12 @@ class PickMachine:
         in the syringe: drawing the next colony on top of it would put two colonies in one well.
         The run waits in FAULT until the operator has emptied it (and resumes). The volume is
         read from an arm/state that arrived after this check began (one from before a fault's
-        homing may predate the last stroke); with none, the stroke's own check decides.
+        homing may predate the last stroke); with none, the stroke's own check decides. After a
+        firmware reboot the run has not seen a person resume from, its 0 uL is the boot's, not
+        an empty syringe: RunFault (`RunClient.check_boot`).
         """
         held = self.station.fresh_held_ul(time.monotonic())
+        self.station.check_boot(colony_id, "empty-syringe check")
         if held is not None and held > 0.5 * self.cfg.aspirate_ul:
             raise RunFault(
                 f"the syringe holds {held:.1f} uL (the sample of a pick that failed after its "
@@ -717,9 +770,11 @@ class PickMachine:
         """The syringe volume [uL] just before a stroke, to store with its intent.
 
         A stroke is never sent without it: were the orchestrator to crash before the stroke's
-        reply, nothing else could tell whether it happened. RunFault when arm/state gives none.
+        reply, nothing else could tell whether it happened. RunFault when arm/state gives none,
+        and when the firmware rebooted since the run last knew the syringe (`check_boot`).
         """
         held = self.station.held_ul()
+        self.station.check_boot(colony_id, action)
         if held is None:
             raise RunFault(
                 f"colony {colony_id}: the syringe volume is unknown (no arm/state); its {action} "
@@ -735,7 +790,8 @@ class PickMachine:
         is sent again; in between: unknown). An intent stored without a volume (a journal of
         schema 1 whose arm/state was missing) is taken as not happened, as before. RunFault
         when the arm is reachable but tells no volume: guessing could draw a colony twice or
-        lose its sample.
+        lose its sample; and when the arm's firmware run began after the pick did (a reboot
+        since the intent's volume was read: the boot's 0 uL tells nothing about the stroke).
         """
         before = rec.held_before_ul if action == "aspirate" else rec.dispense_before_ul
         volume = self.cfg.aspirate_ul if action == "aspirate" else self.cfg.dispense_ul
@@ -744,6 +800,10 @@ class PickMachine:
                 "colony %d: its %s intent has no volume; sending it again", rec.colony_id, action
             )
             return False
+        # the intent's volume is of the firmware run before a reboot since the pick began
+        boot = self.station.arm_boot()
+        if boot is not None and rec.started_s is not None and boot[0] > rec.started_s:
+            raise RunFault(reboot_message(rec.colony_id, action, boot[1]))
         done = self.station.stroke_done(action, before, volume)
         if done is None:
             raise RunFault(
@@ -795,6 +855,7 @@ class PickMachine:
         with self._lock:
             self._set_state(self._resume_state)
         self.station.home()
+        self.station.forget_boot()  # the person has looked: the arm's firmware run now is known
         self.emit("run.fault.completed")
 
     def _checkpoint(self) -> None:
