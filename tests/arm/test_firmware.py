@@ -56,6 +56,7 @@ def sim_time_after(driver: ArmDriver, sim: SimArm, t_s: float) -> None:
     What the firmware did in between (its pulses, in `sim.pulse_log`) then covers that much of
     its own time, however slowly simavr ran on this machine.
     """
+
     def late() -> bool:
         driver.ping()
         t = sim.last_rx()[1]
