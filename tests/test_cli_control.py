@@ -25,7 +25,7 @@ from colonypick.stack.supervisor import colonypick_argv
 from tests.arm import conftest as arm_conftest
 from tests.arm import test_service as arm_tests
 from tests.arm.conftest import needs_toolchain
-from tests.arm.test_service import K, states
+from tests.arm.test_service import K, state_where, states
 from tests.conftest import run_cli, wait_for
 from tests.orchestrator import test_runner as runner_tests
 from tests.orchestrator.doubles import World
@@ -189,9 +189,11 @@ def test_control_commands_without_an_orchestrator_exit_2(router):
 
 @needs_toolchain
 def test_stop_halts_the_arm_at_once(arm, session, router):
-    call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": -1.4}, wait=False),
-         MoveReply, 10)  # fmt: skip
-    time.sleep(0.4)
+    # a slow move (6 s), stopped once the firmware reports it under way
+    call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": -1.4}, duration_s=6.0,
+         wait=False), MoveReply, 10)  # fmt: skip
+    state_where(session, lambda st: st.moving and st.joints["shoulder_pitch"] < -0.2,
+                "with the move under way")  # fmt: skip
     r = run_cli("stop", "--json", "--connect", router.endpoint)
     assert r.returncode == 0, r.stderr
     held = json.loads(r.stdout)["joints"]["shoulder_pitch"]

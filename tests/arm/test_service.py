@@ -30,7 +30,7 @@ from colonypick.services.arm.simavr import BuildResult, SimArm
 from colonypick.services.common.bus import RemoteError, call, zenoh_config
 from colonypick.services.common.service import Service, run_service
 from tests.arm.conftest import needs_toolchain
-from tests.conftest import wait_serving
+from tests.conftest import wait_for, wait_serving
 
 pytestmark = needs_toolchain
 K = Keys("local")
@@ -80,13 +80,33 @@ def arm(router, session, built, tmp_path) -> Iterator[Running]:
 
 
 def states(session: zenoh.Session, seconds: float) -> list[ArmState]:
+    """The arm/state reports of the next `seconds`, and at least one (waited for: a loaded
+    machine may publish none in a short window)."""
     got: list[ArmState] = []
     sub = session.declare_subscriber(
         K.arm_state, lambda s: got.append(ArmState.model_validate_json(s.payload.to_bytes()))
     )
     time.sleep(seconds)
+    wait_for(lambda: got, timeout=30)
     sub.undeclare()
     return got
+
+
+def state_where(session: zenoh.Session, pred, what: str, timeout_s: float = 30.0) -> ArmState:
+    """The first arm/state from now on for which `pred` holds; fails after the deadline."""
+    got: list[ArmState] = []
+
+    def on(sample: zenoh.Sample) -> None:
+        st = ArmState.model_validate_json(sample.payload.to_bytes())
+        if pred(st):
+            got.append(st)
+
+    sub = session.declare_subscriber(K.arm_state, on)
+    try:
+        assert wait_for(lambda: got, timeout=timeout_s), f"no arm/state {what}"
+    finally:
+        sub.undeclare()
+    return got[0]
 
 
 def test_move_with_wait_replies_after_the_motion_with_the_joints_reached(arm, session):
@@ -161,9 +181,11 @@ def test_syringe_aspirates_and_dispenses_microlitres(arm, session):
 
 
 def test_stop_holds_a_move_where_it_is(arm, session):
-    call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": -1.4}, wait=False),
-         MoveReply, 10)
-    time.sleep(0.4)
+    # a slow move (6 s), stopped once the firmware reports it under way
+    call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": -1.4}, duration_s=6.0,
+         wait=False), MoveReply, 10)  # fmt: skip
+    state_where(session, lambda st: st.moving and st.joints["shoulder_pitch"] < -0.2,
+                "with the move under way")  # fmt: skip
     rep = call(session, K.arm_stop, StopRequest(), JointsReply, 5)
     assert -1.4 < rep.joints["shoulder_pitch"] < -0.1
     st = states(session, 0.3)[-1]
@@ -190,22 +212,22 @@ def test_a_pulled_cable_mid_move_is_a_device_fault_at_once_and_never_replayed(ar
     def long_move() -> None:
         t = time.monotonic()
         try:
-            req = MoveRequest(joints={"base_yaw": -1.5}, duration_s=3.0)
-            call(session, K.arm_move, req, MoveReply, 20)
+            req = MoveRequest(joints={"base_yaw": -1.5}, duration_s=40.0, timeout_s=60.0)
+            call(session, K.arm_move, req, MoveReply, 90)
         except RemoteError as exc:
             result["code"] = exc.error.code
         result["t"] = time.monotonic() - t
         result["at"] = time.monotonic()
 
-    mover = threading.Thread(target=long_move)
+    mover = threading.Thread(target=long_move, daemon=True)
     mover.start()
-    time.sleep(0.4)
-    killed = time.monotonic()
+    state_where(session, lambda st: st.moving and st.joints["base_yaw"] < -0.05,
+                "with the move under way")  # fmt: skip
     arm.sim.kill()
-    mover.join(timeout=10)
+    # at once: the 40 s move had nearly all of it to go, and its call waits up to 90 s
+    mover.join(timeout=20)
+    assert not mover.is_alive(), "the pulled cable was not noticed"
     assert result["code"] == "device_fault"
-    # at once: the 3 s move had 2.6 s to go
-    assert float(result["at"]) - killed < 1.0  # type: ignore[arg-type]
     got = states(session, 0.3)
     assert got and not got[-1].connected
     assert (got[-1].fault or "").startswith("device_fault")

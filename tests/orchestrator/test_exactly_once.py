@@ -6,10 +6,13 @@ supervisor; only the orchestrator dies. A test-only hook (`COLONYPICK_TEST_KILL_
 `machine.test_kill_point`) makes it SIGKILL itself at named points of a pick, one after another:
 the restarted orchestrator resumes the run from the journal and goes on to the next point. The
 points are before and after each journal write and each command of the pick (the aspirate and
-dispense intents, the strokes, their outcomes, the needle lifted, the pick closed), and twice
-while a stroke is on the wire. Then, from the journal and from every arm/state the firmware
-published: each colony was drawn once and dispensed once, into a well no other colony got, no
-well was claimed twice, and the syringe is empty at the end.
+dispense intents, the strokes, their outcomes, the needle lifted, the pick closed). Twice more
+the test itself SIGKILLs the orchestrator while a stroke is on the wire: the moment the firmware
+reports the plunger moving for that stroke (on arm/state), whatever the machine's load; the
+journal then holds the stroke's intent and not its outcome, which the test checks. Then, from the
+journal and from every arm/state the firmware published: each colony was drawn once and
+dispensed once, into a well no other colony got, no well was claimed twice, and the syringe is
+empty at the end.
 """
 
 from __future__ import annotations
@@ -52,14 +55,60 @@ KILL_POINTS = [
     "dispense.sent",  # dispensed, `dispensed` not stored: not dispensed again
     "lifted",  # the needle up, the pick not closed
     "done",  # closed, the next colony not begun
-    # colony 2: while each stroke is on the wire (the firmware finishes it)
-    "aspirate.intent@0.15",
-    "dispense.intent@0.15",
-    # colony 3: right after each outcome is stored
+    # colony 2: right after each outcome is stored
     "sampled",
     "dispensed",
 ]
+# colony 3: while each stroke is on the wire (the firmware finishes it), killed by the test
+ON_THE_WIRE = ["aspirate", "dispense"]
 N_COLONIES = 3
+# Strokes long enough (300 uL: about 0.5 s of plunger travel; the default 2 uL take 43 ms) that
+# the firmware's reports show each under way well before its reply can reach the orchestrator.
+STROKE_UL = 300.0
+
+
+class Striker:
+    """SIGKILLs the orchestrator while the stroke it is armed for is on the wire.
+
+    Armed with an action, it waits for the orchestrator's `arm.<action>.started` (sent just before
+    the command), then for the first arm/state whose plunger moves that way (the firmware runs the
+    stroke), and kills at once, from the subscriber's thread, recording the journal's phases of
+    the run at that instant.
+    """
+
+    def __init__(self, sup: Supervisor, journal_path: str) -> None:
+        self.sup, self.journal_path = sup, journal_path
+        self.lock = threading.Lock()
+        self.want: str | None = None
+        self.started = False
+        self.run_id: str | None = None
+        self.fired: list[tuple[str, int, list[str]]] = []  # (action, pid, phases at the kill)
+
+    def arm(self, action: str) -> None:
+        with self.lock:
+            self.want, self.started = action, False
+
+    def on_event(self, ev: Event) -> None:
+        with self.lock:
+            if self.want is not None and ev.event == f"arm.{self.want}.started":
+                self.started = True
+
+    def on_state(self, st: ArmState) -> None:
+        with self.lock:
+            if self.want is None or not self.started or not st.moving:
+                return
+            travel = st.targets.get("syringe_plunger", 0.0) - st.joints.get("syringe_plunger", 0.0)
+            if (travel if self.want == "aspirate" else -travel) <= 1e-6:
+                return
+            pid = self.sup.kill("orchestrator")
+            assert self.run_id is not None
+            j = Journal(self.journal_path)
+            try:
+                phases = [p.phase for p in j.picks(self.run_id)]
+            finally:
+                j.close()
+            self.fired.append((self.want, pid, phases))
+            self.want = None
 
 
 class Log(io.StringIO):
@@ -114,7 +163,7 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
     scene_path = small_scene(tmp_path, N_COLONIES)
     scene = load_scene(scene_path)
     cfg = station_config(scene, str(scene_path), tmp_path, str(tmp_path / "runs"))
-    cfg["orchestrator"].update(retry_wait_s=0.2)
+    cfg["orchestrator"].update(retry_wait_s=0.2, aspirate_ul=STROKE_UL, dispense_ul=STROKE_UL)
     cfg_path = tmp_path / "station.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
     kill_file = tmp_path / "kill-points"
@@ -131,11 +180,17 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
     trace: list[ArmState] = []
     events: list[Event] = []
 
+    striker = Striker(sup, cfg["orchestrator"]["journal_path"])
+
     def on_state(sample) -> None:
-        trace.append(decode_sample(sample, ArmState)[0])
+        st = decode_sample(sample, ArmState)[0]
+        trace.append(st)
+        striker.on_state(st)
 
     def on_event(sample) -> None:
-        events.append(decode_sample(sample, Event)[0])
+        ev = decode_sample(sample, Event)[0]
+        events.append(ev)
+        striker.on_event(ev)
 
     try:
         sup.start()
@@ -147,6 +202,14 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
             _wait(lambda: trace, 30, "arm/state", log)
             assert trace[-1].held_ul == pytest.approx(0.0, abs=0.05)  # an empty syringe
             run = call(session, keys.orchestrator_run, RunRequest(), RunReply, timeout_s=10)
+            striker.run_id = run.run_id
+            # the file's points fired (colonies 1 and 2), then the strokes on the wire (colony 3)
+            _wait(lambda: sup.restarts("orchestrator") >= len(KILL_POINTS), 400,
+                  "the file's kill points", log)  # fmt: skip
+            for n, action in enumerate(ON_THE_WIRE, 1):
+                striker.arm(action)
+                _wait(lambda n=n: len(striker.fired) >= n, 120, f"{action} on the wire", log)
+                sup.wait_running("orchestrator", timeout_s=60, other_than=striker.fired[-1][1])
 
             def finished() -> StatusReply | None:
                 s = _status(session, keys)
@@ -155,7 +218,8 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
                 return s if s.state in ("DONE", "FAULT") else None
 
             done = _wait(finished, 400, "the end of the run", log)
-            time.sleep(0.5)  # the last arm/state reports
+            n = len(trace)  # the arm at rest after the run, as the firmware reports it
+            _wait(lambda: len(trace) > n + 1 and not trace[-1].moving, 30, "arm/state", log)
             sub.undeclare()
             ev_sub.undeclare()
     finally:
@@ -164,8 +228,14 @@ def test_sigkill_at_every_phase_of_a_pick_samples_and_dispenses_each_colony_once
     assert done.state == "DONE", (done, text[-4000:])
     # every kill point fired, each in its own orchestrator process
     assert kill_file.read_text().strip() == "", (kill_file.read_text(), text[-4000:])
-    assert text.count("orchestrator exited with -9") == len(KILL_POINTS)
-    assert sup.restarts("orchestrator") == len(KILL_POINTS)
+    kills = len(KILL_POINTS) + len(ON_THE_WIRE)
+    assert text.count("orchestrator exited with -9") == kills
+    assert sup.restarts("orchestrator") == kills
+    # each stroke killed on the wire: its intent journalled, its outcome not (the phase named)
+    intent = {"aspirate": "aspirating", "dispense": "dispensing"}
+    assert [(a, phases.count(intent[a])) for a, _pid, phases in striker.fired] == [
+        ("aspirate", 1), ("dispense", 1)
+    ], striker.fired  # fmt: skip
 
     j = Journal(cfg["orchestrator"]["journal_path"])
     picks = j.picks(run.run_id)

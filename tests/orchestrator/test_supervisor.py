@@ -56,6 +56,14 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _pid_in(path: Path) -> bool:
+    """`path` holds a whole pid (it is written by another process: it may exist empty)."""
+    try:
+        return path.read_text().strip().isdigit()
+    except OSError:
+        return False
+
+
 def _wait_for(pred, timeout_s: float = 10.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -112,8 +120,7 @@ def test_stop_reaches_grandchildren_and_kills_a_child_that_ignores_sigterm(tmp_p
     sup = Supervisor([ChildSpec("stubborn", parent)], out=out, stop_grace_s=0.5)
     sup.start()
     pid = sup.wait_running("stubborn")
-    assert _wait_for(pidfile.exists)
-    time.sleep(0.2)
+    assert _wait_for(lambda: _pid_in(pidfile))  # written once the grandchild was started
     grandchild = int(pidfile.read_text())
     codes = sup.stop()
     assert codes["stubborn"] == -signal.SIGKILL
@@ -165,8 +172,7 @@ def test_sigterm_to_the_supervisor_stops_every_child(tmp_path: Path) -> None:
     )
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.PIPE)
     try:
-        assert _wait_for(pidfile.exists)
-        time.sleep(0.2)
+        assert _wait_for(lambda: _pid_in(pidfile))  # the child runs (the handler is set first)
         child = int(pidfile.read_text())
         assert _alive(child)
         proc.send_signal(signal.SIGTERM)
@@ -219,8 +225,7 @@ def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
     )
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.DEVNULL)
     try:
-        assert _wait_for(pidfile.exists)
-        time.sleep(0.2)
+        assert _wait_for(lambda: _pid_in(pidfile))  # the child runs (the handler is set first)
         child = int(pidfile.read_text())
         proc.kill()
         proc.wait(timeout=10)
