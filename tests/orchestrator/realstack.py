@@ -91,7 +91,7 @@ class RealStack:
         self.log = Log()
         self.sup = Supervisor(
             stack_specs(self.port, config=str(cfg_path), sim=True, services=SERVICES),
-            out=self.log, backoff_initial_s=0.1, backoff_max_s=0.2, stop_grace_s=2,
+            out=self.log, backoff_initial_s=0.1, backoff_max_s=0.2, stop_grace_s=1,
         )  # fmt: skip
         self.trace: list[ArmState] = []
         self._trace_lock = threading.Lock()

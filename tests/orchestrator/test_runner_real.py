@@ -8,14 +8,13 @@ real firmware in simavr, one stack for the module. Where the arm went is read fr
 firmware reported (the joints it reached, the syringe volume on every arm/state) and checked
 against the scene, the ground truth:
 
-- a full run picks every colony the arm can reach, inside it, at the agar's real height (the
-  scene's agar is 10 mm above the table: a pick point back-projected onto z = 0 lands 0.8-1.8 mm
-  off), draws each once and dispenses each once into its own well; the colony past the arm's reach
-  is failed as `unreachable`, never visited, and its well goes to the next colony;
+- a full run, its orchestrator closed mid-pick (the first sample in the syringe) and started
+  again, resumes and picks every colony the arm can reach, inside it, at the agar's real height
+  (the scene's agar is 10 mm above the table: a pick point back-projected onto z = 0 lands
+  0.8-1.8 mm off), draws each once and dispenses each once into its own well; the colony past the
+  arm's reach is failed as `unreachable`, never visited, and its well goes to the next colony;
 - an operator's pause waits for the needle to come up and holds; resume goes on; abort ends it;
-- an `arm/stop` while the needle goes down into a colony: no sample is drawn where the arm stopped;
-- an orchestrator closed mid-pick, its sample in the syringe, and started again: the run resumes
-  and finishes, the colony drawn once and dispensed once.
+- an `arm/stop` while the needle goes down into a colony: no sample is drawn where the arm stopped.
 """
 
 from __future__ import annotations
@@ -36,10 +35,13 @@ ASPIRATE_UL = 2.0  # the orchestrator's default stroke
 
 @pytest.fixture
 def orch(real_stack: RealStack, tmp_path):
-    """An orchestrator with its own journal on the module's stack, the arm homed (the syringe
-    empty) before it starts."""
+    """An orchestrator with its own journal on the module's stack, the syringe empty (the arm
+    homed if a test before left a sample in it) before it starts."""
     assert real_stack.session is not None
-    call(real_stack.session, real_stack.keys.arm_home, HomeRequest(timeout_s=30), JointsReply, 40)
+    assert wait_for(lambda: real_stack.states(), timeout=30)
+    if real_stack.states()[-1].held_ul > 0.05:
+        call(real_stack.session, real_stack.keys.arm_home, HomeRequest(timeout_s=30),
+             JointsReply, 40)  # fmt: skip
     o = Orch(real_stack, real_stack.orchestrator_config(tmp_path / "journal.sqlite"))
     try:
         yield o
@@ -72,12 +74,19 @@ def _check_picks_inside(stack: RealStack, picks) -> list[int]:
     return hit
 
 
-def test_a_full_run_picks_every_reachable_colony_once_into_its_own_well(
+def test_a_full_run_closed_mid_pick_resumes_and_picks_every_reachable_colony_once(
     real_stack: RealStack, orch: Orch
 ) -> None:
     since = len(real_stack.states())
     rep = orch.run()
+    orch.wait_event("pick.sample.completed")
+    orch.stop()  # mid-pick: the first sample in the syringe, its well not yet reached
+    j = orch.journal()
+    assert j.unfinished_run("local").run_id == rep.run_id
+    assert [p.phase for p in j.picks(rep.run_id)].count("sampled") == 1
+    orch.start()  # resumes at start-up
     st = orch.wait_state("DONE")
+    assert st.run_id == rep.run_id
     assert st.reason == "nothing found: all samples collected"
     assert st.counts.found == 4 and st.counts.pickable == 4
     assert st.counts.picked == 3 and st.counts.failed == 1
@@ -120,13 +129,13 @@ def test_a_pause_waits_for_the_needle_to_come_up_resume_goes_on_and_abort_ends(
     assert orch.wait_state("PAUSED").counts.picked == 1  # it holds
     assert not any(s.moving for s in real_stack.states()[held:])
     orch.control("resume")
-    orch.wait_event("arm.aspirate.started", after=first + 1)  # the next colony
+    orch.wait_event("pick.colony.started", after=first + 1)  # on to the next colony
     orch.control("abort")
     orch.wait_state("IDLE")
     j = orch.journal()
     assert j.run(rep.run_id).state == "aborted"
     outcomes = [p.outcome for p in j.picks(rep.run_id)]
-    assert outcomes.count("picked") in (1, 2) and None not in outcomes and "skipped" in outcomes
+    assert outcomes.count("picked") == 1 and None not in outcomes and "skipped" in outcomes
 
 
 @pytest.mark.xfail(
@@ -164,25 +173,3 @@ def test_an_arm_stop_while_the_needle_goes_down_draws_no_sample_where_it_stopped
     for p in sampled:
         assert p.reached_point[2] == pytest.approx(agar - 0.0005, abs=2e-4), (p, st)
     _check_picks_inside(real_stack, sampled)
-
-
-def test_an_orchestrator_closed_mid_pick_resumes_with_each_colony_drawn_once(
-    real_stack: RealStack, orch: Orch
-) -> None:
-    since = len(real_stack.states())
-    rep = orch.run(max_colonies=1)
-    orch.wait_event("pick.sample.completed")
-    orch.stop()  # mid-pick: the sample in the syringe, its well not yet reached
-    j = orch.journal()
-    assert j.unfinished_run("local").run_id == rep.run_id
-    assert [p.phase for p in j.picks(rep.run_id)].count("sampled") == 1
-    orch.start()  # resumes at start-up
-    st = orch.wait_state("DONE")
-    assert st.run_id == rep.run_id and st.counts.picked == 1 and st.counts.failed == 0
-    (done,) = orch.journal().picks(rep.run_id)
-    assert done.outcome == "picked" and done.well is not None
-    (hit,) = _check_picks_inside(real_stack, [done])
-    assert hit in REACHABLE_IDS
-    assert _volumes(real_stack, since) == [1, -1]  # drawn once, dispensed once
-    names = [e.event for e in orch.events]
-    assert names.count("arm.aspirate.started") == 1 and names.count("arm.dispense.started") == 1
