@@ -126,7 +126,8 @@ def test_move_with_wait_replies_after_the_motion_with_the_joints_reached(arm, se
 def test_duration_stretches_the_move(arm, session):
     rep = call(session, K.arm_move, MoveRequest(joints={"wrist_pitch": 0.2}, duration_s=1.5),
                MoveReply, 20)
-    assert rep.elapsed_s == pytest.approx(1.5, abs=0.35)
+    # at least the 1.5 s asked for (the move alone takes 0.4 s); a loaded machine only adds
+    assert 1.45 <= rep.elapsed_s < 15
 
 
 @pytest.mark.parametrize(

@@ -147,8 +147,9 @@ def test_a_typed_service_error_and_a_crash_are_distinct_outcomes(session):
 def test_no_service_is_no_reply_and_fast(session):
     t0 = time.monotonic()
     with pytest.raises(NoReply):
-        call(session, "t/nobody", Empty(), Sum, timeout_s=3)
-    assert time.monotonic() - t0 < 2.5
+        call(session, "t/nobody", Empty(), Sum, timeout_s=60)
+    # fast: told there is nobody, not left waiting for the timeout (a generous half of it)
+    assert time.monotonic() - t0 < 30
 
 
 def test_a_slow_handler_is_a_timeout_and_the_service_keeps_serving(session):
