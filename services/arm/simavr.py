@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import json
 import logging
 import os
 import shutil
@@ -20,6 +21,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +45,12 @@ FLASH_BYTES = 32256
 """Uno flash for a sketch (32 KiB less the 512 B Optiboot bootloader)."""
 RAM_BYTES = 2048
 """ATmega328P SRAM."""
+
+LEDGER_ENV = "COLONYPICK_SIM_LEDGER"
+"""Bench and test only (bench/soak.py sets it, never a config): the file of a ledger of what the
+simulated arm did. `SimArm` appends one JSON line to it at each start of the firmware
+(``{"boot": pid, "wall": s}``) and at each change of a channel's measured pulse width
+(``{"pid", "ch", "us", "t": simulated s, "wall": s}``), flushed, so it outlives a SIGKILL."""
 
 
 def firmware_dir() -> Path:
@@ -181,7 +189,9 @@ class SimArm:
         self.elf = Path(elf)
         self.sim = Path(sim)
         self.link = link
-        self.report_pulses = pulses
+        self.ledger_path = os.environ.get(LEDGER_ENV) or None
+        self._ledger: Any = None
+        self.report_pulses = pulses or self.ledger_path is not None
         self.start_timeout_s = start_timeout_s
         self.proc: subprocess.Popen[str] | None = None
         self.pty: str | None = None
@@ -232,6 +242,9 @@ class SimArm:
         else:
             self.stop()
             raise FirmwareError("armsim printed no pty")
+        if self.ledger_path is not None:
+            self._ledger = open(self.ledger_path, "a", encoding="utf-8")  # noqa: SIM115
+            self._ledger_write({"boot": self.proc.pid, "wall": time.time()})
         self._reader = threading.Thread(target=self._read, name="armsim-stdout", daemon=True)
         self._reader.start()
         log.info("simulated arm on %s (pid %d)", self.port, self.proc.pid)
@@ -247,10 +260,18 @@ class SimArm:
                     self.pulses[ch] = (us, t)
                     if self.keep_log:
                         self.pulse_log.append((ch, us, t))
+                    if self._ledger is not None:
+                        row = {"pid": self.proc.pid, "ch": ch, "us": us, "t": t}
+                        self._ledger_write({**row, "wall": time.time()})
             elif len(parts) == 2 and parts[0] == "rx":
                 with self._lock:
                     self.last_rx_s = float(parts[1])
                     self.rx_count += 1
+
+    def _ledger_write(self, row: dict[str, Any]) -> None:
+        """Append one row to the stroke ledger, flushed (it must outlive a SIGKILL)."""
+        self._ledger.write(json.dumps(row) + "\n")
+        self._ledger.flush()
 
     def start_log(self) -> None:
         """Start keeping every change of a pulse width in `pulse_log` (cleared first)."""
@@ -298,6 +319,10 @@ class SimArm:
                 self.proc.wait(timeout=5)
         if self._reader is not None:
             self._reader.join(timeout=2)
+        with self._lock:
+            if self._ledger is not None:
+                self._ledger.close()
+                self._ledger = None
 
     def __enter__(self) -> SimArm:
         return self.start()
