@@ -1,6 +1,6 @@
 """Soak: consecutive simulated runs under SIGKILLs of random services at random phases of a pick.
 
-    python bench/soak.py [--runs 3] [--seed 0] [--colonies 4] [--kills 2] [--json] [--keep DIR]
+    python bench/soak.py [--runs 3] [--seed 0] [--colonies 4] [--kills 3] [--json] [--keep DIR]
 
 The real stack in simulation (`colonypick up --sim`'s children: the router, the rendered camera,
 vision's U-Net, the IK model and the arm with the firmware in simavr) runs under the stack's own
@@ -143,6 +143,7 @@ class Kill:
     run: int
     done: bool = False
     state: str | None = None  # the orchestrator state of the trigger event
+    wall: float = 0.0  # when it was sent [Unix s]
 
 
 @dataclass
@@ -281,6 +282,9 @@ class Soak:
             self.sup.stop()
             self.sup = None
             self.logf.close()
+        with open(self.work / "events.jsonl", "w") as f:
+            for ev in self.events.since(0):
+                f.write(ev.model_dump_json() + "\n")
 
     def new_scene(self, k: int) -> Scene:
         """Run k's scene into the camera: the scene file rewritten, the camera restarted."""
@@ -312,12 +316,16 @@ class Soak:
     def plan_kills(self, k: int) -> list[Kill]:
         """`--kills` random (service, phase, colony, delay) for run k, in the order they fire."""
         out = []
-        phases = list(PHASES)
+        phases, services = self.args.phases, self.args.services
         for _ in range(self.args.kills):
             phase = phases[int(self.rng.integers(0, len(phases)))]
-            nth = int(self.rng.integers(0, self.args.colonies)) if phase in PICK_PHASES else 0
+            nth = (
+                int(self.rng.integers(0, max(1, self.args.colonies - 1)))
+                if phase in PICK_PHASES
+                else 0
+            )
             out.append(Kill(
-                service=SERVICES[int(self.rng.integers(0, len(SERVICES)))], phase=phase, nth=nth,
+                service=services[int(self.rng.integers(0, len(services)))], phase=phase, nth=nth,
                 delay_s=float(self.rng.uniform(0.0, 0.5)), run=k,
             ))  # fmt: skip
         return out
@@ -422,6 +430,7 @@ class Soak:
             return
         kill.done = True
         kill.state = ev.state
+        kill.wall = time.time()
         log(
             f"killed {kill.service} (pid {pid}) at {kill.phase} (+{kill.delay_s:.2f} s, "
             f"state {ev.state})"
@@ -529,6 +538,7 @@ def judge(soak: Soak, geo: Geometry) -> dict[str, Any]:
     pushes: dict[tuple[int, int], list[tuple[int, int] | None]] = defaultdict(list)
     well_of: dict[tuple[int, int], set[tuple[int, int]]] = defaultdict(set)
     fate: dict[tuple[int, int], str] = {}  # why a drawn sample did not reach a well
+    draw_walls: list[tuple[float, tuple[int, int]]] = []
     n: Counter[str] = Counter()
     gen = 0
     for s in strokes(soak.ledger, geo):
@@ -552,6 +562,7 @@ def judge(soak: Soak, geo: Geometry) -> dict[str, Any]:
                 n["draws_off_colony"] += 1
             else:
                 draws[col] += 1
+                draw_walls.append((s.wall, col))
             if any(c is not None for c in content):
                 n["samples_mixed"] += 1
             content.append(col)
@@ -583,6 +594,7 @@ def judge(soak: Soak, geo: Geometry) -> dict[str, Any]:
         else:
             lost[c] = fate.get(c, "drawn, never pushed")
     # the journal's belief, checked against the arm
+    journal_rows: dict[tuple[int, int], dict[str, Any]] = {}
     j = Journal(cfg["journal_path"])
     journal_picked = journal_failed = 0
     reasons: Counter[str] = Counter()
@@ -600,10 +612,17 @@ def judge(soak: Soak, geo: Geometry) -> dict[str, Any]:
             if p.reached_point is not None:
                 hit = w.scene.colony_at(p.reached_point[0], p.reached_point[1])
                 c = None if hit is None else (w.index, hit.id)
+            row = {"colony_id": p.colony_id, "phase": p.phase, "outcome": p.outcome,
+                   "well": p.well, "held_before_ul": p.held_before_ul,
+                   "dispense_before_ul": p.dispense_before_ul}  # fmt: skip
             if c is None or draws[c] == 0:
-                lost[c or (w.index, -p.colony_id)] = "journal picked, never drawn by the arm"
+                c = c or (w.index, -p.colony_id)
+                lost[c] = "journal picked, never drawn by the arm"
+                journal_rows[c] = row
             elif p.slot is None or (w.generation, p.slot) not in set(pushes.get(c, [])):
-                lost[c] = f"journal picked into {p.well}, not pushed there by the arm"
+                arm = f"; the arm: {fate[c]}" if c in fate else ""
+                lost[c] = f"journal picked into {p.well}, not pushed there by the arm{arm}"
+                journal_rows[c] = row
     doubled = sum(v - 1 for v in draws.values() if v > 1) + n["samples_mixed"]
     return {
         "picks": len(delivered - set(lost)),
@@ -618,8 +637,32 @@ def judge(soak: Soak, geo: Geometry) -> dict[str, Any]:
         "pushes_off_well": n["pushes_off_well"],
         "spills": n["spills"],
         "samples_mixed": n["samples_mixed"],
-        "lost": [{"run": c[0], "colony": c[1], "why": why} for c, why in sorted(lost.items())],
+        "lost": [
+            {
+                "run": c[0],
+                "colony": c[1],
+                "why": why,
+                "journal": journal_rows.get(c),
+                "kills_near": near_kills(soak, c, draw_walls),
+            }
+            for c, why in sorted(lost.items())
+        ],
     }
+
+
+def near_kills(
+    soak: Soak, colony: tuple[int, int], draw_walls: list[tuple[float, tuple[int, int]]]
+) -> list[str]:
+    """The kills from 2 s before a colony's draw to the next draw (or its run's end)."""
+    times = [t for t, c in draw_walls if c == colony]
+    if not times:
+        return []
+    t0 = times[0]
+    later = [t for t, _ in draw_walls if t > t0]
+    run = soak.windows[colony[0]] if 0 <= colony[0] < len(soak.windows) else None
+    t1 = min(later) if later else (run.end if run is not None else math.inf)
+    return [f"{k.service}@{k.phase}+{k.delay_s:.2f}s (state {k.state})"
+            for k in soak.kills if k.done and t0 - 2.0 <= k.wall <= t1]  # fmt: skip
 
 
 def main() -> int:
@@ -628,12 +671,29 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3, help="consecutive runs, one scene each")
     ap.add_argument("--seed", type=int, default=0, help="seed of the scenes and the kills")
     ap.add_argument("--colonies", type=int, default=4, help="isolated colonies per scene")
-    ap.add_argument("--kills", type=int, default=2, help="SIGKILLs per run")
+    ap.add_argument("--kills", type=int, default=3, help="SIGKILLs per run")
+    ap.add_argument(
+        "--services",
+        default=",".join(SERVICES),
+        help="the services to kill, comma-separated (default: all five)",
+    )
+    ap.add_argument(
+        "--phases",
+        default=",".join(PHASES),
+        help="the phases to kill at, comma-separated (default: all)",
+    )
     ap.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     ap.add_argument("--keep", type=Path, default=None, help="work here and keep it (logs, ledger)")
     args = ap.parse_args()
     if args.runs < 1 or args.colonies < 1 or args.kills < 0:
         ap.error("--runs and --colonies must be >= 1, --kills >= 0")
+    args.services = [x for x in args.services.split(",") if x]
+    args.phases = [x for x in args.phases.split(",") if x]
+    bad = sorted(set(args.services) - set(SERVICES)) + sorted(set(args.phases) - set(PHASES))
+    if bad or not args.services or not args.phases:
+        ap.error(
+            f"unknown or no service or phase {bad}; services {SERVICES}, phases {list(PHASES)}"
+        )
     t0 = time.monotonic()
     work = args.keep or Path(tempfile.mkdtemp(prefix="colonypick-soak-"))
     work.mkdir(parents=True, exist_ok=True)
