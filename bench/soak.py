@@ -49,7 +49,13 @@ The last stdout line (with --json) is one JSON object:
   whose phase did not come before the run ended); `resumes`: `resume` and `run` calls the bench
   sent as the user;
 - `journal_picked`, `journal_failed` (with the reasons in `failed_reasons`), `draws_off_colony`,
-  `pushes_off_well`, `spills`, `elapsed_s` (the whole soak, stack start included).
+  `pushes_off_well`, `spills` (firmware boots with a sample in), `samples_mixed` (draws over a
+  sample, in `picks_doubled` too), `elapsed_s` (the whole soak, stack start included);
+- `lost`: each lost colony (run, scene colony id), why, its journal row (vision's colony id,
+  phase, outcome, well, the volumes stored with its intents) and the kills near it.
+
+The work folder (`--keep DIR`, else a temporary one, kept when a count is not 0) holds
+`stack.log` (every child's output), `ledger.jsonl`, `events.jsonl`, the journal and the scenes.
 
 The four of `picks_lost`, `picks_doubled`, `dispenses_doubled` and `wells_reused` must be 0;
 the exit status is 0 when they are and every run ended DONE, else 1. A colony the orchestrator
