@@ -55,7 +55,8 @@ The last stdout line (with --json) is one JSON object:
   phase, outcome, well, the volumes stored with its intents) and the kills near it.
 
 The work folder (`--keep DIR`, else a temporary one, kept when a count is not 0) holds
-`stack.log` (every child's output), `ledger.jsonl`, `events.jsonl`, the journal and the scenes.
+`stack.log` (every child's output), `ledger.jsonl`, `events.jsonl`, the journal and each run's
+scene (`scene-K.yaml`).
 
 The four of `picks_lost`, `picks_doubled`, `dispenses_doubled` and `wells_reused` must be 0;
 the exit status is 0 when they are and every run ended DONE, else 1. A colony the orchestrator
@@ -257,6 +258,7 @@ class Soak:
         """Write the first scene and the station config, start the stack and subscribe."""
         first = self.scene(0)
         save_scene(first, self.scene_path)
+        save_scene(first, self.work / "scene-0.yaml")
         cfg = station_config(first, str(self.scene_path), self.work, str(self.work / "runs"))
         cfg["orchestrator"].update(retry_wait_s=0.2)
         self.cfg = cfg
@@ -269,7 +271,7 @@ class Soak:
                 spec.env = {**spec.env, LEDGER_ENV: str(self.ledger)}
         self.logf = open(self.work / "stack.log", "w", buffering=1)  # noqa: SIM115
         self.sup = Supervisor(specs, out=self.logf, backoff_initial_s=0.2, backoff_max_s=1.0,
-                              stop_grace_s=5)  # fmt: skip
+                              stop_grace_s=3)  # fmt: skip
         self.sup.start()
         self._session_cm = open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]))
         self.session = self._session_cm.__enter__()
@@ -297,6 +299,7 @@ class Soak:
         assert self.sup is not None
         scene = self.scene(k)
         save_scene(scene, self.scene_path)
+        save_scene(scene, self.work / f"scene-{k}.yaml")
         pid = self.sup.kill("camera", signal.SIGTERM)
         self.sup.wait_running("camera", timeout_s=60, other_than=pid)
         self.ready(120)
