@@ -41,6 +41,7 @@ GROUP_MODULES = (
     "colonypick.services.arm.cli",
     "colonypick.services.camera.cli",
     "colonypick.stack.destinations",
+    "colonypick.stack.report",
 )
 TOP_LEVEL_MODULE = "colonypick.stack.cli"
 

@@ -94,6 +94,11 @@ class StatusReply(Message):
         default_factory=list, max_length=MAX_ITEMS,
         description="Needed services without a liveliness token."
     )
+    record: Text | None = Field(
+        default=None,
+        description="Folder of the run's record (report.html, picks.csv, ...) on the "
+        "orchestrator's machine, once the run has ended and it is written.",
+    )
 
 
 class Event(Message):

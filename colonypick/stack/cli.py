@@ -191,6 +191,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"failed {st.counts.failed} of {st.counts.pickable} pickable)",
         file=sys.stderr,
     )
+    if st.record:
+        print(f"run record: {st.record}/report.html (on the orchestrator's machine)",
+              file=sys.stderr)  # fmt: skip
     if args.json:
         print_json(run_json(st, rep.resumed))
     return code

@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
+from colonypick.services.common.config import load_config
+from colonypick.services.orchestrator.config import OrchestratorConfig
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.services.orchestrator.report import Outline, ScoredPick, cycle_s, write_report
 from colonypick.stack.supervisor import STACK_SERVICES, Supervisor, free_port, stack_specs
@@ -255,7 +257,8 @@ def run_demo(
             )
             or "none",
         }
-        write_report(journal, run_id, runs_dir, scores, outlines, {**figs, **extra})
+        layouts = load_config(OrchestratorConfig, cfg_path, "orchestrator").destinations
+        write_report(journal, run_id, runs_dir, scores, outlines, {**figs, **extra}, layouts)
     finally:
         journal.close()
     figs["wall_s"] = round(time.monotonic() - t0, 2)

@@ -749,6 +749,25 @@ class Journal:
             ).fetchall()
         return [_well_from_row(r) for r in rows]
 
+    def run_plates(self, run_id: str) -> list[tuple[str, int]]:
+        """(destination, plate) of every destination plate the run dispensed (or claimed) into."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT DISTINCT destination, generation FROM wells WHERE run_id=? "
+                "ORDER BY destination, generation",
+                (run_id,),
+            ).fetchall()
+        return [(str(r[0]), int(r[1])) for r in rows]
+
+    def plate_wells(self, destination: str, plate: int) -> list[WellRecord]:
+        """Every used well of one plate of `destination` (retired or not), in slot order."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT * FROM wells WHERE destination=? AND generation=? ORDER BY slot",
+                (destination, plate),
+            ).fetchall()
+        return [_well_from_row(r) for r in rows]
+
     def well_history(self, destination: str) -> list[WellRecord]:
         """Every well `destination` has had used, retired plates included, oldest plate first."""
         with self._lock:
@@ -831,6 +850,7 @@ class Journal:
         w.writerow(
             [
                 "run_id", "colony_id", "order_idx", "outcome", "reason", "phase", "slot",
+                "destination", "well",
                 "target_x_m", "target_y_m", "target_z_m",
                 "reached_x_m", "reached_y_m", "reached_z_m",
                 "joints_sent_rad", "joints_reached_rad", "compute_s", "attempts",
@@ -844,7 +864,7 @@ class Journal:
             w.writerow(
                 [
                     p.run_id, p.colony_id, p.order_idx, p.outcome or "", p.reason or "", p.phase,
-                    "" if p.slot is None else p.slot, *t, *q,
+                    "" if p.slot is None else p.slot, p.destination or "", p.well or "", *t, *q,
                     json.dumps(p.joints_sent) if p.joints_sent else "",
                     json.dumps(p.joints_reached) if p.joints_reached else "",
                     "" if p.compute_s is None else p.compute_s, p.attempts,

@@ -319,6 +319,7 @@ class PickMachine:
             with self._lock:
                 self._colony = None
             self.journal.set_run_state(run_id, "done", END_MESSAGE)
+            self._record(run_id)
             self._set_state("DONE", END_MESSAGE)
             counts = self.journal.counts(run_id)
             self.emit("run.start.completed", message=END_MESSAGE, counts=counts)
@@ -333,6 +334,7 @@ class PickMachine:
                         run_id, p.colony_id, "skipped", f"destination {exc.destination} is full"
                     )
             self.journal.set_run_state(run_id, "done", message)
+            self._record(run_id)
             self._set_state("DONE", message)
             self.emit("run.destination.full", destination=exc.destination, message=message)
             counts = self.journal.counts(run_id)
@@ -342,6 +344,7 @@ class PickMachine:
                 if p.outcome is None:
                     self.journal.finish_pick(run_id, p.colony_id, "skipped", "aborted")
             self.journal.set_run_state(run_id, "aborted", "aborted by the operator")
+            self._record(run_id)
             self._set_state("IDLE", "aborted by the operator")
             self.emit("run.abort.completed")
         except Closing:
@@ -350,8 +353,31 @@ class PickMachine:
             logger.exception("run %s failed", run_id)
             reason = f"internal: {type(exc).__name__}: {exc}"
             self.journal.set_run_state(run_id, "fault", reason)
+            self._record(run_id)
             self._set_state("FAULT", reason)
             self.emit("run.start.failed", error=reason)
+
+    def record_dir(self, run_id: str) -> Path:
+        """The folder of run `run_id`'s record (`runs_dir/<id>`, on this machine)."""
+        return Path(self.cfg.runs_dir) / run_id
+
+    def _record(self, run_id: str) -> None:
+        """Write the run record of an ended run; a failure to write it is logged, never raised.
+
+        The record is for people: a full disk or a broken image must not turn a finished run
+        into a fault, and `colonypick report RUN_ID` can write it again from the journal.
+        """
+        from colonypick.services.orchestrator.report import write_report
+
+        try:
+            path = write_report(
+                self.journal, run_id, self.cfg.runs_dir, layouts=self.cfg.destinations
+            )
+        except Exception as exc:
+            logger.exception("run %s: the run record could not be written", run_id)
+            self.emit("run.record.failed", error=f"{type(exc).__name__}: {exc}")
+            return
+        self.emit("run.record.completed", path=str(path.parent.resolve()))
 
     def _phase(self, run_id: str, state: State, step: Callable[..., T], *args: Any) -> T:
         """`step(*args)` in `state`; its time goes to the journal (also when it asks a retake)."""

@@ -1,8 +1,10 @@
-"""The run report: `runs/<id>/report.md`, for people.
+"""The run record: `runs/<id>/report.md` and `report.html`, for people.
 
 It holds the captured image and its overlay, the planned and reached points on a plot, a table of
-every pick (with its error in mm when scored) and the time spent per phase. `run.json` and
-`picks.csv` (the journal export) are written beside it.
+every pick (with its destination well and its error in mm when scored), the plate map and the
+time spent per phase. `run.json`, `picks.csv` (the journal export) and `plate_map.csv` are
+written beside it (`record.py` has the plate map and the HTML page). The orchestrator writes the
+record when a run ends; `colonypick report RUN_ID` rebuilds it from the journal at any time.
 
 Millimetres and degrees appear only here, for people; the journal stays in SI units.
 """
@@ -10,15 +12,23 @@ Millimetres and degrees appear only here, for people; the journal stays in SI un
 from __future__ import annotations
 
 import logging
+import shutil
 import statistics
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from colonypick.services.orchestrator.config import DestinationConfig
 from colonypick.services.orchestrator.journal import Journal, PickRecord
+from colonypick.services.orchestrator.record import (
+    draw_plate_maps,
+    plate_map_csv,
+    plate_maps,
+    write_html,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -147,8 +157,10 @@ def write_report(
     scores: Sequence[ScoredPick] = (),
     outlines: Sequence[Outline] = (),
     figures: dict[str, Any] | None = None,
+    layouts: Mapping[str, DestinationConfig] | None = None,
+    out: str | Path | None = None,
 ) -> Path:
-    """Write `runs/<id>/report.md` (and overlay.png, points.png, run.json, picks.csv).
+    """Write `runs/<id>/report.md` and `report.html` (and the images, CSVs and run.json).
 
     Args:
         journal: the station journal.
@@ -157,13 +169,20 @@ def write_report(
         scores: optional sim scores per colony (the demo computes them from the scene).
         outlines: optional colony outlines in base [m] for the plot.
         figures: optional summary figures to list at the top (the demo's JSON).
+        layouts: the station config's destinations (a dish's grid for the plate map).
+        out: the folder to write into (default `runs_dir/<id>`); the captured image is copied
+            there when it lies elsewhere, so the record stands alone.
 
     Returns:
         The path of report.md.
     """
-    out = Path(runs_dir) / run_id
+    run = journal.run(run_id)  # JournalError for an unknown run, before anything is written
+    out = Path(out) if out is not None else Path(runs_dir) / run_id
     out.mkdir(parents=True, exist_ok=True)
-    run = journal.run(run_id)
+    if run.image_path and Path(run.image_path).is_file():
+        image = Path(run.image_path)
+        if image.resolve().parent != out.resolve():
+            shutil.copy2(image, out / image.name)
     counts = journal.counts(run_id)
     picks = journal.picks(run_id)
     by_score = {s.colony_id: s for s in scores}
@@ -171,6 +190,13 @@ def write_report(
     journal.export_csv(run_id, out / "picks.csv")
     overlay = draw_overlay(journal, run_id, out)
     plot = plot_points(journal, run_id, out, outlines)
+    maps = plate_maps(journal, run_id, layouts)
+    (out / "plate_map.csv").write_text(plate_map_csv(maps))
+    plate_png = draw_plate_maps(maps, out / "plate_map.png")
+    write_html(
+        journal, run_id, out, maps=maps, overlay=overlay, plate_map=plate_png, points=plot,
+        errors_m={s.colony_id: s.error_m for s in scores}, figures=figures,
+    )  # fmt: skip
 
     lines = [f"# colonypick run {run_id}", ""]
     lines += [
@@ -203,13 +229,15 @@ def write_report(
         ]
     if plot:
         lines += ["", "## Planned vs reached", "", f"![points]({plot.name})"]
+    if plate_png:
+        lines += ["", "## Destination", "", f"![plate map]({plate_png.name})"]
     lines += [
         "",
         "## Picks",
         "",
-        "| # | colony | outcome | slot | target x,y,z [mm] | reached x,y,z [mm] | error [mm] "
-        "| inside | compute [ms] | cycle [s] | reason |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| # | colony | outcome | destination | well | target x,y,z [mm] | reached x,y,z [mm] "
+        "| error [mm] | inside | compute [ms] | cycle [s] | reason |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p in picks:
         s = by_score.get(p.colony_id)
@@ -218,7 +246,7 @@ def write_report(
         cyc = cycle_s(p)
         lines.append(
             f"| {p.order_idx + 1} | {p.colony_id} | {p.outcome or p.phase} | "
-            f"{'' if p.slot is None else p.slot} | {tgt} | {rch} | "
+            f"{p.destination or ''} | {p.well or ''} | {tgt} | {rch} | "
             f"{_mm(s.error_m, 3) if s else ''} | {('yes' if s.inside else 'no') if s else ''} | "
             f"{'' if p.compute_s is None else f'{p.compute_s * 1000:.1f}'} | "
             f"{'' if cyc is None else f'{cyc:.2f}'} | {p.reason or ''} |"
@@ -241,5 +269,5 @@ def write_report(
         lines.append(f"| {name} | {sum(vals):.2f} | {statistics.median(vals):.3f} |")
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
-    logger.info("report written to %s", path)
+    logger.info("run record written to %s", out)
     return path

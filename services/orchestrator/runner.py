@@ -98,6 +98,7 @@ class Orchestrator:
         """Where the run is (`orchestrator/status`)."""
         run_id, state, colony, reason = self.machine.snapshot()
         counts = Counts()
+        record: str | None = None
         if run_id is not None:
             c = self.journal.counts(run_id)
             counts = Counts(
@@ -109,6 +110,11 @@ class Orchestrator:
             )
             if reason is None and state == "DONE":
                 reason = self.journal.run(run_id).message
+            folder = self.machine.record_dir(run_id)
+            if self.journal.run(run_id).state in ("done", "aborted", "fault") and (
+                folder / "report.html"
+            ).is_file():
+                record = str(folder.resolve())
         return StatusReply(
             state=state,
             run_id=run_id,
@@ -116,6 +122,7 @@ class Orchestrator:
             counts=counts,
             reason=reason,
             missing_services=self.missing(),
+            record=record,
         )
 
     def busy(self) -> bool:
