@@ -308,7 +308,8 @@ class Station:
     def start_run(self, timeout_s: float | None = None, **fields: Any) -> RunReply:
         """Start a run (or resume the unfinished one) and return the orchestrator's `RunReply`.
 
-        `fields` are those of `RunRequest`: `plate`, `strategy`, `destination`, `max_colonies`.
+        `fields` are those of `RunRequest`: `plate`, `strategy`, `destination`, `max_colonies`,
+        `dry_run`.
         """
         request = RunRequest(**fields)
         reply = self._call(self.keys.orchestrator_run, request, RunReply, timeout_s)
@@ -342,7 +343,8 @@ class Station:
                 while the orchestrator answers (see `wait`).
             on_status: with `wait`, called with each new status of the run (a progress display).
             **fields: the `RunRequest` fields: `plate`, `strategy` ("inscribed" | "centroid"),
-                `destination` (a destination's name, None for the default), `max_colonies`.
+                `destination` (a destination's name, None for the default), `max_colonies`,
+                `dry_run` (plan and record, pick nothing).
 
         Raises:
             RemoteError: the orchestrator refused (`busy`: a run is in progress).

@@ -53,6 +53,11 @@ class RunRequest(Message):
         default=None, ge=1, le=MAX_COLONIES,
         description="Pick at most this many; None = every pickable colony."
     )
+    dry_run: bool = Field(
+        default=False,
+        description="Hover, capture, segment, select and plan, write the record with the plan, "
+        "and pick nothing: the arm goes no further than the hover pose.",
+    )
 
 
 class RunReply(Message):
@@ -74,6 +79,7 @@ class Counts(Message):
 
     found: int = Field(default=0, ge=0, description="Colonies detected.")
     pickable: int = Field(default=0, ge=0, description="Colonies that passed the filters.")
+    planned: int = Field(default=0, ge=0, description="Colonies in the run's pick plan.")
     picked: int = Field(default=0, ge=0, description="Picked and dispensed.")
     failed: int = Field(default=0, ge=0, description="Marked failed with a reason.")
     remaining: int = Field(default=0, ge=0, description="Pickable and not yet attempted.")
@@ -93,6 +99,10 @@ class StatusReply(Message):
     missing_services: list[Name] = Field(
         default_factory=list, max_length=MAX_ITEMS,
         description="Needed services without a liveliness token."
+    )
+    wells: list[Name] = Field(
+        default_factory=list, max_length=MAX_ITEMS,
+        description="The destination wells this run dispensed into (or holds), in fill order.",
     )
     record: Text | None = Field(
         default=None,

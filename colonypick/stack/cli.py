@@ -57,6 +57,9 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--destination", default=None, metavar="NAME",
                    help="destination by name (the station config's; default: its default one)")
     p.add_argument("--max-colonies", type=int, default=None, help="pick at most this many")
+    p.add_argument("--dry-run", action="store_true",
+                   help="hover, capture, segment, select and plan, write the record with the "
+                   "plan; pick nothing (the arm goes no further than the hover pose)")
     p.add_argument("--no-wait", action="store_true", help="return once the run has started")
     p.add_argument("--timeout", type=float, default=3600.0, help="give up waiting after [s]")
     p.add_argument("--json", action="store_true", help="print the final status as JSON last")
@@ -163,6 +166,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 strategy=args.strategy,
                 destination=args.destination,
                 max_colonies=args.max_colonies,
+                dry_run=args.dry_run,
             )
         except RemoteError as exc:
             print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
@@ -200,8 +204,19 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def run_json(st: StatusReply, resumed: bool = False) -> dict[str, Any]:
-    """`colonypick run --json`: the status with `picked` and `resumed` on top."""
-    return {**st.model_dump(mode="json"), "picked": st.counts.picked, "resumed": resumed}
+    """`colonypick run --json`: the status with the figures a script wants on top.
+
+    `planned`, `picked`, `resumed`, and `report` / `csv`: paths on the orchestrator's machine,
+    None before the record is written; the status itself has `wells` (this run's wells).
+    """
+    return {
+        **st.model_dump(mode="json"),
+        "planned": st.counts.planned,
+        "picked": st.counts.picked,
+        "resumed": resumed,
+        "report": f"{st.record}/report.html" if st.record else None,
+        "csv": f"{st.record}/picks.csv" if st.record else None,
+    }
 
 
 def _wait_run(station: Station, run_id: str, timeout_s: float) -> tuple[int, StatusReply | None]:

@@ -307,6 +307,8 @@ class PickMachine:
                 try:
                     if not self.journal.is_planned(run_id):
                         self._prepare(run_id)
+                    if self._dry_run(run_id):
+                        return
                     self._pick_all(run_id)
                     break
                 except RunFault as exc:
@@ -356,6 +358,31 @@ class PickMachine:
             self._record(run_id)
             self._set_state("FAULT", reason)
             self.emit("run.start.failed", error=reason)
+
+    def _dry_run(self, run_id: str) -> bool:
+        """End a dry run after its plan: each planned pick skipped, naming the well it would get.
+
+        False for a run that picks. The arm went no further than the hover pose; no well is
+        claimed (`begin_pick` claims them), so the destination is as it was.
+        """
+        request = RunRequest.model_validate(self.journal.run(run_id).request)
+        if not request.dry_run:
+            return False
+        name, dest = self._destination(request)
+        used = {w.slot for w in self.journal.used_wells(name)}
+        free = [w for k, w in enumerate(dest.well_names()) if k not in used]
+        planned = [p for p in self.journal.picks(run_id) if p.outcome is None]
+        for k, p in enumerate(planned):
+            well = f"{name} {free[k]}" if k < len(free) else f"no free well of {name}"
+            self.journal.finish_pick(run_id, p.colony_id, "skipped", f"dry run: would go to {well}")
+        message = f"dry run: {len(planned)} colonies planned, nothing picked"
+        with self._lock:
+            self._colony = None
+        self.journal.set_run_state(run_id, "done", message)
+        self._record(run_id)
+        self._set_state("DONE", message)
+        self.emit("run.start.completed", message=message, counts=self.journal.counts(run_id))
+        return True
 
     def record_dir(self, run_id: str) -> Path:
         """The folder of run `run_id`'s record (`runs_dir/<id>`, on this machine)."""

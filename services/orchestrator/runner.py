@@ -99,17 +99,21 @@ class Orchestrator:
         run_id, state, colony, reason = self.machine.snapshot()
         counts = Counts()
         record: str | None = None
+        wells: list[str] = []
         if run_id is not None:
             c = self.journal.counts(run_id)
             counts = Counts(
                 found=c["found"],
                 pickable=c["pickable"],
+                planned=c["planned"],
                 picked=c["picked"],
                 failed=c["failed"],
                 remaining=c["remaining"] if c["planned"] else c["pickable"],
             )
             if reason is None and state == "DONE":
                 reason = self.journal.run(run_id).message
+            held = [p for p in self.journal.picks(run_id) if p.well and p.slot is not None]
+            wells = [p.well for p in sorted(held, key=lambda p: p.slot or 0) if p.well]
             folder = self.machine.record_dir(run_id)
             if self.journal.run(run_id).state in ("done", "aborted", "fault") and (
                 folder / "report.html"
@@ -122,6 +126,7 @@ class Orchestrator:
             counts=counts,
             reason=reason,
             missing_services=self.missing(),
+            wells=wells,
             record=record,
         )
 

@@ -117,3 +117,31 @@ def test_a_record_that_cannot_be_written_never_fails_the_run(harness, monkeypatc
     failed = [e for e in h.events if e.event == "run.record.failed"]
     assert failed and "No space left" in str(failed[0].details["error"])
     assert failed[0].run_id == rep.run_id
+
+
+def test_a_dry_run_plans_and_records_but_moves_no_further_than_the_hover_pose(
+    harness, router  # noqa: F811
+) -> None:
+    h = harness(**named())
+    proc = subprocess.run(
+        colonypick_argv("run", "--dry-run", "--json", "--max-colonies", "3",
+                        "--connect", router.endpoint, "--timeout", "60"),
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["state"] == "DONE" and out["planned"] == 3 and out["picked"] == 0
+    assert out["wells"] == [] and "dry run" in out["reason"]
+    assert Path(out["report"]).is_file() and Path(out["csv"]).is_file()
+    assert "run record:" in proc.stderr
+    # the hover move only: no approach, no stroke
+    assert h.world.moves == 1 and h.world.syringe_calls == 0 and h.world.samples == []
+    with h.journal() as j:
+        reasons = [p.reason for p in j.picks(out["run_id"])]
+        assert j.used_wells("plate-1") == []
+    assert reasons == [f"dry run: would go to plate-1 {w}" for w in ("A1", "A2", "A3")]
+    # the wells the dry run named are the ones a real run then takes
+    rep = h.run(max_colonies=3)
+    st = h.wait_state("DONE")
+    assert st.run_id == rep.run_id and st.wells == ["A1", "A2", "A3"]
+    assert st.counts.planned == 3 and st.counts.picked == 3
