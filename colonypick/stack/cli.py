@@ -19,6 +19,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from colonypick.schemas.keys import SERVICES
@@ -94,6 +95,26 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
 # up -----------------------------------------------------------------------------------------------
 
 
+def config_problem(path: str | None, services: tuple[str, ...]) -> str | None:
+    """Why the station file (or `COLONYPICK_CONFIG`'s) cannot run `services`; None if it can.
+
+    Checked before any child starts: a bad file would make every service exit at start-up and
+    the supervisor restart them in a loop.
+    """
+    from colonypick.services.common.config import ConfigError, load_config
+    from colonypick.stack.supervisor import config_models
+
+    models = config_models()
+    for name in services:
+        if name not in models:
+            continue
+        try:
+            load_config(models[name], path, name)
+        except ConfigError as exc:
+            return str(exc)
+    return None
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     """Run the whole stack under the supervisor until Ctrl-C / SIGTERM."""
     from colonypick.stack.supervisor import (
@@ -113,6 +134,13 @@ def cmd_up(args: argparse.Namespace) -> int:
                 f"error: unknown services {unknown}; choose from {STACK_SERVICES}", file=sys.stderr
             )
             return USAGE
+    problem = config_problem(args.config, services)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return USAGE
+    if args.config is not None:
+        # the children get the same file however they resolve a relative name
+        args.config = str(Path(args.config).resolve())
     if args.secure is not None:
         problem = secure_problem(args.secure, services, args.station or "local")
         if problem:

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from colonypick.schemas.keys import SERVICES
 from colonypick.services.common.exitcodes import ExitCode
@@ -366,6 +366,18 @@ STACK_SERVICES: tuple[str, ...] = tuple(sorted(SERVICES, key=lambda name: name =
 
 SIM_SERVICES: tuple[str, ...] = ("camera", "arm")
 """Services that take `--sim` (the rendered camera, the firmware in simavr)."""
+
+
+def config_models() -> dict[str, type[Any]]:
+    """The config model of each service `up` starts (its section of the station file)."""
+    from colonypick.services.arm.config import ArmConfig
+    from colonypick.services.camera.config import CameraConfig
+    from colonypick.services.ik.config import IKConfig
+    from colonypick.services.orchestrator.config import OrchestratorConfig
+    from colonypick.services.vision.config import VisionConfig
+
+    return {"camera": CameraConfig, "vision": VisionConfig, "ik": IKConfig, "arm": ArmConfig,
+            "orchestrator": OrchestratorConfig}  # fmt: skip
 
 
 def stack_specs(

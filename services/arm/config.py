@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from pydantic import Field, model_validator
 
@@ -20,6 +20,8 @@ DEFAULT_PORT = "/dev/ttyACM0"
 
 class ArmConfig(ServiceConfig):
     """The serial link, the joint map, the syringe and the state stream of the arm service."""
+
+    path_fields: ClassVar[tuple[str, ...]] = ("calibration", "sim_link", "firmware_dir")
 
     backend: Backend = Field(
         default="serial",

@@ -5,7 +5,7 @@ Env overrides: `COLONYPICK_CAMERA__<FIELD>`, e.g. `COLONYPICK_CAMERA__BACKEND=re
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field
 
@@ -17,6 +17,8 @@ Backend = Literal["device", "replay", "sim"]
 
 class CameraConfig(ServiceConfig):
     """Which camera backend to run and how."""
+
+    path_fields: ClassVar[tuple[str, ...]] = ("replay_dir", "scene", "intrinsics_file")
 
     backend: Backend = Field(
         default="device",

@@ -16,6 +16,12 @@ e.g. `COLONYPICK_ARM__PORT=/dev/ttyUSB0`, `COLONYPICK_BUS__STATION=bench2`; list
 
 Every section also takes `queue_depth` (queries an endpoint holds at most before it answers
 `busy`) and `queue_depths` (per endpoint), e.g. `COLONYPICK_VISION__QUEUE_DEPTH=4`.
+
+The file is the `--config` flag's, or else `COLONYPICK_CONFIG`'s. A relative path written in the
+file (the fields each model names in `path_fields`, and `bus.zenoh_config`) is relative to the
+file's folder, so a station file works from wherever a command runs; a relative path from the
+environment or the command line, and the defaults (`runs_dir: runs`), are relative to the
+caller's working directory. `config/station.example.yaml` is a commented station file.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import yaml
 from pydantic import Field, ValidationError, field_validator
@@ -41,10 +47,16 @@ class ConfigError(Exception):
     """The config file or an override is invalid."""
 
 
+CONFIG_ENV = "COLONYPICK_CONFIG"
+"""The station file used when a command is given no `--config`."""
+
+
 class ServiceConfig(BaseSettings):
     """Base of every service's config: the bus plus the service's own fields."""
 
     model_config = SettingsConfigDict(extra="forbid", env_nested_delimiter="__")
+    path_fields: ClassVar[tuple[str, ...]] = ()
+    """Fields holding a file or folder: relative ones in the config file resolve against it."""
 
     bus: BusConfig = Field(default_factory=BusConfig, description="How to join the Zenoh network.")
     log_level: str = Field(default="INFO", description="Python log level of the service.")
@@ -86,11 +98,38 @@ class ServiceConfig(BaseSettings):
         return (env_settings, init_settings)
 
 
+def config_file(path: str | Path | None) -> Path | None:
+    """The station file to read: `path`, else `COLONYPICK_CONFIG`, else None (defaults only)."""
+    if path is not None:
+        return Path(path)
+    env = os.environ.get(CONFIG_ENV)
+    return Path(env) if env else None
+
+
+def _resolve_paths(
+    values: dict[str, Any], names: tuple[str, ...], base: Path
+) -> dict[str, Any]:
+    """`values` with each relative path among `names` made absolute against `base`."""
+
+    def one(v: Any) -> Any:
+        if not isinstance(v, str | Path) or not str(v):
+            return v
+        p = Path(v).expanduser()
+        return str(p if p.is_absolute() else base / p)
+
+    out = dict(values)
+    for name in names:
+        if name in out:
+            v = out[name]
+            out[name] = [one(x) for x in v] if isinstance(v, list) else one(v)
+    return out
+
+
 def read_yaml(path: str | Path | None) -> dict[str, Any]:
-    """The parsed config file, or {} when there is none."""
-    if path is None:
+    """The parsed config file (`path`, else `COLONYPICK_CONFIG`), or {} when there is none."""
+    p = config_file(path)
+    if p is None:
         return {}
-    p = Path(path)
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except FileNotFoundError as exc:
@@ -133,9 +172,16 @@ def load_config(
         overrides: values from the command line (bus fields under the key `bus`), applied last.
     """
     data = read_yaml(path)
+    where = config_file(path)
+    base = where.resolve().parent if where is not None else Path.cwd()
     values: dict[str, Any] = dict(data.get(section) or {})
-    if "bus" in data:
-        values["bus"] = {**dict(data["bus"] or {}), **dict(values.get("bus") or {})}
+    if not isinstance(values, dict):
+        raise ConfigError(f"the [{section}] section of {where} must be a mapping")
+    values = _resolve_paths(values, model.path_fields, base)
+    if "bus" in data or "bus" in values:
+        shared = _resolve_paths(dict(data.get("bus") or {}), ("zenoh_config",), base)
+        own = _resolve_paths(dict(values.get("bus") or {}), ("zenoh_config",), base)
+        values["bus"] = {**shared, **own}
     env_bus = _env_bus_values()
     if env_bus:
         values["bus"] = {**dict(values.get("bus") or {}), **env_bus}

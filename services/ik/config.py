@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import Field
 
@@ -18,6 +19,8 @@ DEFAULT_CAMERA_MODEL = Path(__file__).resolve().parent / "models" / "reference_a
 
 class IKConfig(ServiceConfig):
     """``colonypick serve ik`` settings; env overrides ``COLONYPICK_IK__<FIELD>``."""
+
+    path_fields: ClassVar[tuple[str, ...]] = ("model", "extra_models", "urdf")
 
     model: str = Field(
         default=str(DEFAULT_MODEL),

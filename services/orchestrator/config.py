@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -114,6 +114,8 @@ def _default_destinations() -> dict[str, DestinationConfig]:
 
 class OrchestratorConfig(ServiceConfig):
     """Everything the picking state machine needs that is not asked of another service."""
+
+    path_fields: ClassVar[tuple[str, ...]] = ("journal_path", "runs_dir")
 
     journal_path: str | None = Field(
         default=None,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 from pydantic import Field
 
 from colonypick.schemas.common import MAX_IMAGE_SIDE_PX
@@ -12,6 +14,8 @@ from colonypick.services.vision.defaults import INPUT_HEADROOM, Backend
 
 class VisionConfig(ServiceConfig):
     """The vision service's settings."""
+
+    path_fields: ClassVar[tuple[str, ...]] = ("weights",)
 
     weights: str | None = Field(
         default=None, description="Checkpoint (.pt) to serve; None = the shipped default weights."
