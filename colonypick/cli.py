@@ -42,6 +42,7 @@ GROUP_MODULES = (
     "colonypick.services.camera.cli",
     "colonypick.stack.destinations",
     "colonypick.stack.report",
+    "colonypick.stack.teach",
 )
 TOP_LEVEL_MODULE = "colonypick.stack.cli"
 

@@ -174,7 +174,9 @@ def load_config(
     data = read_yaml(path)
     where = config_file(path)
     base = where.resolve().parent if where is not None else Path.cwd()
-    values: dict[str, Any] = dict(data.get(section) or {})
+    # `bus` is no service's own section: a bus-only command (run, status, query) takes the
+    # shared bus section alone
+    values: dict[str, Any] = {} if section == "bus" else dict(data.get(section) or {})
     if not isinstance(values, dict):
         raise ConfigError(f"the [{section}] section of {where} must be a mapping")
     values = _resolve_paths(values, model.path_fields, base)

@@ -138,3 +138,18 @@ def test_up_refuses_a_bad_station_file_before_it_starts_anything(tmp_path):
     assert proc.returncode == 64, proc.stderr
     assert "agar_z" in proc.stderr and "orchestrator" in proc.stderr
     assert "router on" not in proc.stdout  # nothing was started
+
+
+def test_a_bus_only_command_reads_the_station_files_bus_section(tmp_path):
+    import argparse
+
+    from colonypick.services.common.args import add_bus_flags, bus_config
+
+    f = tmp_path / "station.yaml"
+    f.write_text("bus:\n  station: bench9\n  connect: [tcp/10.1.2.3:7447]\narm:\n  port: /dev/x\n")
+    p = argparse.ArgumentParser()
+    add_bus_flags(p)
+    bus = bus_config(p.parse_args(["--config", str(f)]))
+    assert (bus.station, bus.connect) == ("bench9", ["tcp/10.1.2.3:7447"])
+    bus = bus_config(p.parse_args(["--config", str(f), "--station", "b2"]))
+    assert bus.station == "b2"
