@@ -43,6 +43,7 @@ GROUP_MODULES = (
     "colonypick.stack.destinations",
     "colonypick.stack.report",
     "colonypick.stack.teach",
+    "colonypick.view.cli",
 )
 TOP_LEVEL_MODULE = "colonypick.stack.cli"
 

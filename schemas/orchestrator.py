@@ -100,6 +100,9 @@ class StatusReply(Message):
         default_factory=list, max_length=MAX_ITEMS,
         description="Needed services without a liveliness token."
     )
+    destination: Name | None = Field(
+        default=None, description="The run's destination (a name of the station config)."
+    )
     wells: list[Name] = Field(
         default_factory=list, max_length=MAX_ITEMS,
         description="The destination wells this run dispensed into (or holds), in fill order.",

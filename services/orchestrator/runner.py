@@ -100,6 +100,7 @@ class Orchestrator:
         counts = Counts()
         record: str | None = None
         wells: list[str] = []
+        destination: str | None = None
         if run_id is not None:
             c = self.journal.counts(run_id)
             counts = Counts(
@@ -112,6 +113,10 @@ class Orchestrator:
             )
             if reason is None and state == "DONE":
                 reason = self.journal.run(run_id).message
+            destination = (
+                self.journal.run(run_id).request.get("destination")
+                or self.cfg.default_destination
+            )
             held = [p for p in self.journal.picks(run_id) if p.well and p.slot is not None]
             wells = [p.well for p in sorted(held, key=lambda p: p.slot or 0) if p.well]
             folder = self.machine.record_dir(run_id)
@@ -126,6 +131,7 @@ class Orchestrator:
             counts=counts,
             reason=reason,
             missing_services=self.missing(),
+            destination=destination,
             wells=wells,
             record=record,
         )

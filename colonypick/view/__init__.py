@@ -1,0 +1,1 @@
+"""`colonypick view`: the live web page of a station (server.py, static/)."""
