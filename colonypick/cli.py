@@ -41,6 +41,9 @@ GROUP_MODULES = (
     "colonypick.services.arm.cli",
     "colonypick.services.camera.cli",
     "colonypick.stack.destinations",
+    "colonypick.stack.report",
+    "colonypick.stack.teach",
+    "colonypick.view.cli",
 )
 TOP_LEVEL_MODULE = "colonypick.stack.cli"
 

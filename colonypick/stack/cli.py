@@ -19,6 +19,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from colonypick.schemas.keys import SERVICES
@@ -57,6 +58,9 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--destination", default=None, metavar="NAME",
                    help="destination by name (the station config's; default: its default one)")
     p.add_argument("--max-colonies", type=int, default=None, help="pick at most this many")
+    p.add_argument("--dry-run", action="store_true",
+                   help="hover, capture, segment, select and plan, write the record with the "
+                   "plan; pick nothing (the arm goes no further than the hover pose)")
     p.add_argument("--no-wait", action="store_true", help="return once the run has started")
     p.add_argument("--timeout", type=float, default=3600.0, help="give up waiting after [s]")
     p.add_argument("--json", action="store_true", help="print the final status as JSON last")
@@ -91,6 +95,26 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
 # up -----------------------------------------------------------------------------------------------
 
 
+def config_problem(path: str | None, services: tuple[str, ...]) -> str | None:
+    """Why the station file (or `COLONYPICK_CONFIG`'s) cannot run `services`; None if it can.
+
+    Checked before any child starts: a bad file would make every service exit at start-up and
+    the supervisor restart them in a loop.
+    """
+    from colonypick.services.common.config import ConfigError, load_config
+    from colonypick.stack.supervisor import config_models
+
+    models = config_models()
+    for name in services:
+        if name not in models:
+            continue
+        try:
+            load_config(models[name], path, name)
+        except ConfigError as exc:
+            return str(exc)
+    return None
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     """Run the whole stack under the supervisor until Ctrl-C / SIGTERM."""
     from colonypick.stack.supervisor import (
@@ -110,6 +134,13 @@ def cmd_up(args: argparse.Namespace) -> int:
                 f"error: unknown services {unknown}; choose from {STACK_SERVICES}", file=sys.stderr
             )
             return USAGE
+    problem = config_problem(args.config, services)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return USAGE
+    if args.config is not None:
+        # the children get the same file however they resolve a relative name
+        args.config = str(Path(args.config).resolve())
     if args.secure is not None:
         problem = secure_problem(args.secure, services, args.station or "local")
         if problem:
@@ -163,6 +194,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 strategy=args.strategy,
                 destination=args.destination,
                 max_colonies=args.max_colonies,
+                dry_run=args.dry_run,
             )
         except RemoteError as exc:
             print(f"error: {exc.error.code}: {exc.error.message}", file=sys.stderr)
@@ -191,14 +223,28 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"failed {st.counts.failed} of {st.counts.pickable} pickable)",
         file=sys.stderr,
     )
+    if st.record:
+        print(f"run record: {st.record}/report.html (on the orchestrator's machine)",
+              file=sys.stderr)  # fmt: skip
     if args.json:
         print_json(run_json(st, rep.resumed))
     return code
 
 
 def run_json(st: StatusReply, resumed: bool = False) -> dict[str, Any]:
-    """`colonypick run --json`: the status with `picked` and `resumed` on top."""
-    return {**st.model_dump(mode="json"), "picked": st.counts.picked, "resumed": resumed}
+    """`colonypick run --json`: the status with the figures a script wants on top.
+
+    `planned`, `picked`, `resumed`, and `report` / `csv`: paths on the orchestrator's machine,
+    None before the record is written; the status itself has `wells` (this run's wells).
+    """
+    return {
+        **st.model_dump(mode="json"),
+        "planned": st.counts.planned,
+        "picked": st.counts.picked,
+        "resumed": resumed,
+        "report": f"{st.record}/report.html" if st.record else None,
+        "csv": f"{st.record}/picks.csv" if st.record else None,
+    }
 
 
 def _wait_run(station: Station, run_id: str, timeout_s: float) -> tuple[int, StatusReply | None]:

@@ -357,6 +357,8 @@ class PickMachine:
                 try:
                     if not self.journal.is_planned(run_id):
                         self._prepare(run_id)
+                    if self._dry_run(run_id):
+                        return
                     self._pick_all(run_id)
                     break
                 except RunFault as exc:
@@ -369,6 +371,7 @@ class PickMachine:
             with self._lock:
                 self._colony = None
             self.journal.set_run_state(run_id, "done", END_MESSAGE)
+            self._record(run_id)
             self._set_state("DONE", END_MESSAGE)
             counts = self.journal.counts(run_id)
             self.emit("run.start.completed", message=END_MESSAGE, counts=counts)
@@ -383,6 +386,7 @@ class PickMachine:
                         run_id, p.colony_id, "skipped", f"destination {exc.destination} is full"
                     )
             self.journal.set_run_state(run_id, "done", message)
+            self._record(run_id)
             self._set_state("DONE", message)
             self.emit("run.destination.full", destination=exc.destination, message=message)
             counts = self.journal.counts(run_id)
@@ -392,6 +396,7 @@ class PickMachine:
                 if p.outcome is None:
                     self.journal.finish_pick(run_id, p.colony_id, "skipped", "aborted")
             self.journal.set_run_state(run_id, "aborted", "aborted by the operator")
+            self._record(run_id)
             self._set_state("IDLE", "aborted by the operator")
             self.emit("run.abort.completed")
         except Closing:
@@ -400,8 +405,56 @@ class PickMachine:
             logger.exception("run %s failed", run_id)
             reason = f"internal: {type(exc).__name__}: {exc}"
             self.journal.set_run_state(run_id, "fault", reason)
+            self._record(run_id)
             self._set_state("FAULT", reason)
             self.emit("run.start.failed", error=reason)
+
+    def _dry_run(self, run_id: str) -> bool:
+        """End a dry run after its plan: each planned pick skipped, naming the well it would get.
+
+        False for a run that picks. The arm went no further than the hover pose; no well is
+        claimed (`begin_pick` claims them), so the destination is as it was.
+        """
+        request = RunRequest.model_validate(self.journal.run(run_id).request)
+        if not request.dry_run:
+            return False
+        name, dest = self._destination(request)
+        used = {w.slot for w in self.journal.used_wells(name)}
+        free = [w for k, w in enumerate(dest.well_names()) if k not in used]
+        planned = [p for p in self.journal.picks(run_id) if p.outcome is None]
+        for k, p in enumerate(planned):
+            well = f"{name} {free[k]}" if k < len(free) else f"no free well of {name}"
+            self.journal.finish_pick(run_id, p.colony_id, "skipped", f"dry run: would go to {well}")
+        message = f"dry run: {len(planned)} colonies planned, nothing picked"
+        with self._lock:
+            self._colony = None
+        self.journal.set_run_state(run_id, "done", message)
+        self._record(run_id)
+        self._set_state("DONE", message)
+        self.emit("run.start.completed", message=message, counts=self.journal.counts(run_id))
+        return True
+
+    def record_dir(self, run_id: str) -> Path:
+        """The folder of run `run_id`'s record (`runs_dir/<id>`, on this machine)."""
+        return Path(self.cfg.runs_dir) / run_id
+
+    def _record(self, run_id: str) -> None:
+        """Write the run record of an ended run; a failure to write it is logged, never raised.
+
+        The record is for people: a full disk or a broken image must not turn a finished run
+        into a fault, and `colonypick report RUN_ID` can write it again from the journal.
+        """
+        from colonypick.services.orchestrator.report import write_report
+
+        try:
+            path = write_report(
+                self.journal, run_id, self.cfg.runs_dir, layouts=self.cfg.destinations
+            )
+        except Exception as exc:
+            logger.exception("run %s: the run record could not be written", run_id)
+            self.emit("run.record.failed", error=f"{type(exc).__name__}: {exc}")
+            return
+        self.emit("run.record.completed", path=str(path.parent.resolve()))
 
     def _phase(self, run_id: str, state: State, step: Callable[..., T], *args: Any) -> T:
         """`step(*args)` in `state`; its time goes to the journal (also when it asks a retake)."""

@@ -98,17 +98,32 @@ class Orchestrator:
         """Where the run is (`orchestrator/status`)."""
         run_id, state, colony, reason = self.machine.snapshot()
         counts = Counts()
+        record: str | None = None
+        wells: list[str] = []
+        destination: str | None = None
         if run_id is not None:
             c = self.journal.counts(run_id)
             counts = Counts(
                 found=c["found"],
                 pickable=c["pickable"],
+                planned=c["planned"],
                 picked=c["picked"],
                 failed=c["failed"],
                 remaining=c["remaining"] if c["planned"] else c["pickable"],
             )
             if reason is None and state == "DONE":
                 reason = self.journal.run(run_id).message
+            destination = (
+                self.journal.run(run_id).request.get("destination")
+                or self.cfg.default_destination
+            )
+            held = [p for p in self.journal.picks(run_id) if p.well and p.slot is not None]
+            wells = [p.well for p in sorted(held, key=lambda p: p.slot or 0) if p.well]
+            folder = self.machine.record_dir(run_id)
+            if self.journal.run(run_id).state in ("done", "aborted", "fault") and (
+                folder / "report.html"
+            ).is_file():
+                record = str(folder.resolve())
         return StatusReply(
             state=state,
             run_id=run_id,
@@ -116,6 +131,9 @@ class Orchestrator:
             counts=counts,
             reason=reason,
             missing_services=self.missing(),
+            destination=destination,
+            wells=wells,
+            record=record,
         )
 
     def busy(self) -> bool:
