@@ -18,6 +18,9 @@ from colonypick.schemas.common import (
 )
 from colonypick.schemas.vision import PickStrategy
 
+MAX_SELECT_LEN = 1024
+"""Longest selection expression [characters] (`services/common/select.py` says the same)."""
+
 State = Literal[
     "IDLE",
     "HOVER",
@@ -52,6 +55,14 @@ class RunRequest(Message):
     max_colonies: int | None = Field(
         default=None, ge=1, le=MAX_COLONIES,
         description="Pick at most this many; None = every pickable colony."
+    )
+    select: str | None = Field(
+        default=None, min_length=1, max_length=MAX_SELECT_LEN,
+        description="Which colonies to pick, in the lab's words: an expression over colony "
+        'features in physical units, e.g. `colour == "white" and diameter_mm >= 0.8 and '
+        'isolation_mm >= 1 and rim_mm >= 5` (docs/architecture.md, Selection); a colony that '
+        "fails it is not pickable, the reason naming the clause. A bad expression is "
+        "`invalid_request` (details.column) before a run starts. None = every pickable colony.",
     )
     dry_run: bool = Field(
         default=False,

@@ -24,6 +24,8 @@ from colonypick.schemas.common import (
 )
 
 PickStrategy = Literal["inscribed", "centroid"]
+ColourClass = Literal["white", "blue", "yellow", "red", "brown", "other"]
+"""The named class of a colony's mean colour (docs/architecture.md, Selection)."""
 DishMode = Literal["required", "auto", "off"]
 
 
@@ -85,6 +87,30 @@ class Dish(BaseModel):
     )
 
 
+class ColonyFeatures(BaseModel):
+    """What a lab selects a colony by, in pixels and colour; millimetres come from the camera."""
+
+    model_config = PART_CONFIG
+
+    diameter_px: float = Field(
+        ge=0, le=MAX_IMAGE_SIDE_PX * 2, description="Equivalent diameter, 2*sqrt(area/pi) [px]."
+    )
+    gap_px: float | None = Field(
+        default=None, ge=0, le=MAX_PIXEL_COORD * 2,
+        description="Gap from its edge to the nearest other colony's edge [px]; None = alone.",
+    )
+    rim_px: float | None = Field(
+        default=None, ge=0, le=MAX_PIXEL_COORD * 2,
+        description="Gap from its edge to the dish's edge [px]; None = no dish found.",
+    )
+    hue_deg: float = Field(ge=0, le=360, description="HSV hue of the mean colour [deg].")
+    lightness: float = Field(ge=0, le=100, description="CIE L* of the mean colour (0-100).")
+    a_star: float = Field(ge=-200, le=200, description="CIE a* of the mean colour.")
+    b_star: float = Field(ge=-200, le=200, description="CIE b* of the mean colour.")
+    chroma: float = Field(ge=0, le=300, description="CIE chroma sqrt(a*^2 + b*^2).")
+    colour: ColourClass = Field(description="Named class of the mean colour.")
+
+
 class Colony(BaseModel):
     """One colony instance found in the image."""
 
@@ -109,6 +135,10 @@ class Colony(BaseModel):
         default=None, max_length=MAX_TEXT_LEN,
         description="Why it is not pickable (area_small, area_large, circularity, "
         "isolation, edge, low_score)."
+    )
+    features: ColonyFeatures | None = Field(
+        default=None, description="Size, gaps and colour for a selection (docs/architecture.md, "
+        "Selection)."
     )
 
 

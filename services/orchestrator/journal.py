@@ -89,6 +89,7 @@ CREATE TABLE IF NOT EXISTS detections (
     pickable INTEGER NOT NULL,
     reason TEXT,
     target TEXT,
+    features TEXT,
     PRIMARY KEY (run_id, colony_id)
 );
 CREATE TABLE IF NOT EXISTS picks (
@@ -183,6 +184,8 @@ class DetectionRecord:
     score: float | None = None
     reason: str | None = None
     target: list[float] | None = None
+    # what a selection judges, in mm (docs/architecture.md, Selection); None before selection
+    features: dict[str, Any] | None = None
 
 
 @dataclass
@@ -272,6 +275,9 @@ class Journal:
                 self._db.execute(f"ALTER TABLE picks ADD COLUMN {col}")
         if "dispense_before_ul" not in cols:  # schema 1: no dispense intent
             self._db.execute("ALTER TABLE picks ADD COLUMN dispense_before_ul REAL")
+        dcols = {r["name"] for r in self._db.execute("PRAGMA table_info(detections)")}
+        if "features" not in dcols:  # written before selection by features
+            self._db.execute("ALTER TABLE detections ADD COLUMN features TEXT")
         with self._tx() as db:
             for old, new in PHASE_ALIASES.items():  # schema 1's names of the same phases
                 db.execute("UPDATE picks SET phase=? WHERE phase=?", (new, old))
@@ -420,8 +426,8 @@ class Journal:
             db.execute("DELETE FROM detections WHERE run_id=?", (run_id,))
             db.executemany(
                 "INSERT INTO detections(run_id, colony_id, centroid_u, centroid_v, pick_u, pick_v,"
-                " area_px, bbox, score, pickable, reason, target)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " area_px, bbox, score, pickable, reason, target, features)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 [
                     (
                         run_id,
@@ -436,6 +442,7 @@ class Journal:
                         int(d.pickable),
                         d.reason,
                         _dump(d.target),
+                        _dump(d.features),
                     )
                     for d in detections
                 ],
@@ -460,6 +467,7 @@ class Journal:
                 score=r["score"],
                 reason=r["reason"],
                 target=_load(r["target"]),
+                features=_load(r["features"]),
             )
             for r in rows
         ]

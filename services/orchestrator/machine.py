@@ -24,6 +24,7 @@ abort, and an operator's pause waits in PAUSED between steps.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import signal
 import threading
@@ -38,6 +39,7 @@ from colonypick.schemas.camera import CameraIntrinsics, FrameHeader
 from colonypick.schemas.orchestrator import Event, RunRequest, State
 from colonypick.schemas.vision import SegmentReply
 from colonypick.services.common.geometry import GeometryError, HandEyeCorrection, PinholeCamera
+from colonypick.services.common.select import colony_features, parse_selection
 from colonypick.services.orchestrator.client import (
     ColonyFailed,
     DeviceFault,
@@ -520,6 +522,7 @@ class PickMachine:
         self.journal.set_capture(run_id, run.image_path or "", hover_joints, info)
         dets: list[DetectionRecord] = []
         cands: list[Candidate] = []
+        judged = self._select(request, cam, base_t_cam, seg)
         for c in seg.colonies:
             target: list[float] | None = None
             reason = c.reject_reason
@@ -528,13 +531,16 @@ class PickMachine:
                 target = [float(v) for v in p[0]]
             except GeometryError as exc:
                 reason = reason or f"no point on the agar: {exc}"
-            pickable = c.pickable and target is not None
+            features, why = judged[c.id]
+            reason = reason or why
+            pickable = c.pickable and target is not None and why is None
             dets.append(
                 DetectionRecord(
                     colony_id=c.id, pick_u=c.pick.u, pick_v=c.pick.v, pickable=pickable,
                     centroid_u=c.centroid.u, centroid_v=c.centroid.v, area_px=c.area_px,
                     bbox=[float(b) for b in c.bbox], score=c.score,
                     reason=None if pickable else (reason or "not pickable"), target=target,
+                    features=features,
                 )
             )  # fmt: skip
             cands.append(
@@ -554,6 +560,42 @@ class PickMachine:
             "run.plan.completed", planned=len(plan.order), excluded=plan.excluded,
             travel_m=plan.travel_m,
         )  # fmt: skip
+
+    def _select(
+        self, request: RunRequest, cam: PinholeCamera, base_t_cam: np.ndarray, seg: SegmentReply
+    ) -> dict[int, tuple[dict[str, Any], str | None]]:
+        """Each colony's features in mm and, under the run's selection, why it is not selected.
+
+        A pixel's size [mm] is measured where the colony lies: the back-projections onto the agar
+        of its centroid and the pixels one to the right and one below (the camera model at the
+        capture pose). `features["selected"]` is whether the colony meets the selection (None
+        without one); the reason names the clause that failed, e.g. ``not selected: colour ==
+        "white" (colour is blue)`` (docs/architecture.md, Selection).
+        """
+        selection = parse_selection(request.select) if request.select else None
+        out: dict[int, tuple[dict[str, Any], str | None]] = {}
+        for c in seg.colonies:
+            u, v = c.centroid.u, c.centroid.v
+            try:
+                pts = cam.backproject_to_height(
+                    [[u, v], [u + 1, v], [u, v + 1]], base_t_cam, self.cfg.agar_z_m
+                )
+                mm_per_px = 500.0 * float(
+                    np.linalg.norm(pts[1] - pts[0]) + np.linalg.norm(pts[2] - pts[0])
+                )
+            except GeometryError:
+                mm_per_px = math.nan
+            features: dict[str, Any] = {"mm_per_px": None, "selected": None}
+            why: str | None = None
+            if math.isfinite(mm_per_px):
+                features = {**colony_features(c, mm_per_px), "mm_per_px": round(mm_per_px, 6)}
+                features["selected"] = None
+            if selection is not None:
+                explained = selection.explain(features)
+                features["selected"] = explained is None
+                why = None if explained is None else f"not selected: {explained}"
+            out[c.id] = (features, why)
+        return out
 
     def _destination(self, request: RunRequest) -> tuple[str, DestinationConfig]:
         """(name, layout) of the run's destination; RunFault if the config no longer has it."""

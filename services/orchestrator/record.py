@@ -240,8 +240,9 @@ state <b>{{ run.state }}</b>{% if run.message %}: {{ run.message }}{% endif %}</
 {% if figures %}<h2>Figures</h2><table>{% for k, v in figures.items() %}
 <tr><td class="t">{{ k }}</td><td>{{ v }}</td></tr>{% endfor %}</table>{% endif %}
 <h2>Plate</h2>
-{% if overlay %}<p>Green circle: picked; orange: planned, not picked; red cross: not selected;
-blue dot: where the tip landed.</p><img src="{{ overlay }}" alt="overlay">
+{% if overlay %}<p>Green circle: picked; orange: planned, not picked; red cross: not pickable;
+magenta cross: not selected by the run's selection; blue dot: where the tip landed.</p>
+<img src="{{ overlay }}" alt="overlay">
 {% elif image %}<img src="{{ image }}" alt="captured image">{% else %}<p>No image.</p>{% endif %}
 {% if points %}<h3>Planned vs reached, in the arm's frame</h3><img src="{{ points }}" alt="points">
 {% endif %}
@@ -260,9 +261,14 @@ blue dot: where the tip landed.</p><img src="{{ overlay }}" alt="overlay">
 {% endfor %}</table>
 <h2>Colonies</h2>
 <table><tr><th>colony</th><th>pick pixel (u, v)</th><th>area [px]</th><th>diameter [px]</th>
-<th>score</th><th>on the agar x, y [mm]</th><th>selected</th><th>pick</th><th>why not</th></tr>
+<th>score</th><th>on the agar x, y [mm]</th><th>diameter [mm]</th><th>area [mm&sup2;]</th>
+<th>circularity</th><th>isolation [mm]</th><th>rim [mm]</th><th>colour</th><th>hue [deg]</th>
+<th>L*</th><th>meets selection</th><th>selected</th><th>pick</th><th>why not</th></tr>
 {% for d in colonies %}<tr><td>{{ d.colony }}</td><td>{{ d.pixel }}</td><td>{{ d.area }}</td>
 <td>{{ d.diameter }}</td><td>{{ d.score }}</td><td>{{ d.target }}</td>
+<td>{{ d.diameter_mm }}</td><td>{{ d.area_mm2 }}</td><td>{{ d.circularity }}</td>
+<td>{{ d.isolation_mm }}</td><td>{{ d.rim_mm }}</td><td class="t">{{ d.colour }}</td>
+<td>{{ d.hue }}</td><td>{{ d.lightness }}</td><td class="t">{{ d.meets }}</td>
 <td class="t {{ 'ok' if d.selected else 'bad' }}">{{ 'yes' if d.selected else 'no' }}</td>
 <td class="t">{{ d.outcome }}</td><td class="t">{{ d.reason }}</td></tr>{% endfor %}</table>
 {% if phases %}<h2>Time per phase</h2><table><tr><th>phase</th><th>total [s]</th></tr>
@@ -270,6 +276,30 @@ blue dot: where the tip landed.</p><img src="{{ overlay }}" alt="overlay">
 {% endfor %}</table>{% endif %}
 </body></html>
 """
+
+
+FEATURE_COLUMNS = ("diameter_mm", "area_mm2", "circularity", "isolation_mm", "rim_mm", "colour",
+                   "hue", "lightness")
+"""The selection features of a colony, as the record shows them (docs/architecture.md,
+Selection)."""
+
+
+def feature_cells(features: dict[str, Any] | None) -> dict[str, str]:
+    """The colonies table's cells of one colony's journalled features ("" where unknown).
+
+    `meets` is yes / no under the run's selection, "" without one; `isolation_mm` "none" when
+    the colony has no neighbour at all.
+    """
+    f = features or {}
+    digits = {"diameter_mm": 2, "area_mm2": 2, "circularity": 2, "isolation_mm": 2, "rim_mm": 1,
+              "hue": 0, "lightness": 0}
+    cells = {k: _fmt(f.get(k), n) for k, n in digits.items()}
+    if f.get("diameter_mm") is not None and f.get("isolation_mm") is None:
+        cells["isolation_mm"] = "none"
+    cells["colour"] = str(f.get("colour") or "")
+    sel = f.get("selected")
+    cells["meets"] = "" if sel is None else ("yes" if sel else "no")
+    return cells
 
 
 def _fmt(v: float | None, nd: int = 1, scale: float = 1.0) -> str:
@@ -343,6 +373,7 @@ def write_html(
                 "selected": plan is not None,
                 "outcome": "" if plan is None else (plan.outcome or plan.phase),
                 "reason": why,
+                **feature_cells(d.features),
             }
         )
     legend: list[tuple[str, str]] = []

@@ -72,7 +72,8 @@ def _project(camera_info: dict[str, Any], points: Sequence[Sequence[float]]) -> 
 def draw_overlay(journal: Journal, run_id: str, out: Path) -> Path | None:
     """The captured image with every detection and every reached tip point drawn on it.
 
-    Green circle: planned pick point; red cross: not pickable; blue dot: where the tip landed
+    Green circle: planned pick point; red cross: not pickable; magenta cross: not selected by
+    the run's selection (docs/architecture.md, Selection); blue dot: where the tip landed
     (reprojected through the same camera model). Returns the PNG path, or None without an image.
     """
     import cv2
@@ -88,7 +89,9 @@ def draw_overlay(journal: Journal, run_id: str, out: Path) -> Path | None:
         u, v = round(d.pick_u), round(d.pick_v)
         p = picks.get(d.colony_id)
         if not d.pickable:
-            cv2.drawMarker(img, (u, v), (0, 0, 230), cv2.MARKER_TILTED_CROSS, 10, 2)
+            unselected = (d.reason or "").startswith("not selected")
+            cross = (230, 0, 230) if unselected else (0, 0, 230)  # BGR: magenta, red
+            cv2.drawMarker(img, (u, v), cross, cv2.MARKER_TILTED_CROSS, 10, 2)
             continue
         color = (0, 200, 0) if p is not None and p.outcome == "picked" else (0, 160, 255)
         cv2.circle(img, (u, v), 7, color, 1, cv2.LINE_AA)

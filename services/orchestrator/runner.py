@@ -33,6 +33,7 @@ from colonypick.schemas.orchestrator import (
     UsedWell,
 )
 from colonypick.services.common.bus import ServiceError
+from colonypick.services.common.select import SelectError, parse_selection
 from colonypick.services.orchestrator.client import (
     PLUNGER_JOINTS,
     ColonyFailed,
@@ -147,6 +148,11 @@ class Orchestrator:
                     f"{', '.join(sorted(self.cfg.destinations))}",
                     {"known": sorted(self.cfg.destinations)},
                 )
+            if req.select is not None:
+                try:
+                    parse_selection(req.select)
+                except SelectError as exc:
+                    raise ServiceError("invalid_request", str(exc), exc.details()) from None
             unfinished = self.journal.unfinished_run(self.cfg.bus.station)
             if unfinished is not None:
                 self.machine.launch(unfinished.run_id)

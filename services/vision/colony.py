@@ -21,3 +21,23 @@ class ColonyProps:
     nearest_neighbour_px: float | None = None
     pickable: bool = True
     reject_reason: str | None = None
+    features: PixelFeatures | None = None
+
+
+@dataclass
+class PixelFeatures:
+    """What the lab selects colonies by, in pixels and colour (`features.measure_features`).
+
+    Millimetres come later, from the camera model (the orchestrator) or a known scale (the
+    `vision segment --select` command): docs/architecture.md, Selection.
+    """
+
+    diameter_px: float
+    gap_px: float | None
+    rim_px: float | None
+    hue_deg: float
+    lightness: float
+    a_star: float
+    b_star: float
+    chroma: float
+    colour: str

@@ -9,6 +9,7 @@ numpy/OpenCV, no model.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -16,6 +17,7 @@ import numpy as np
 
 from colonypick.services.vision.colony import ColonyProps
 from colonypick.services.vision.dish import DishRegion
+from colonypick.services.vision.features import measure_features
 from colonypick.services.vision.measure import measure_colonies
 from colonypick.services.vision.picks import STRATEGIES, nearest_neighbours, reject_reason
 from colonypick.services.vision.split import split_touching
@@ -89,6 +91,7 @@ def postprocess(prob: np.ndarray, image_rgb: np.ndarray, cfg: PostConfig,
                                  (x0, y0))
     full[win] = labels
     nearest_neighbours(full, colonies, cfg.isolation_px)
+    measure_features(colonies, dish, math.ceil(max(cfg.isolation_px, 1.0) * 2) + 1)
     for c in colonies:
         c.reject_reason = reject_reason(
             c, (h, w), dish, min_area_px=cfg.min_area_px, max_area_px=cfg.max_area_px,

@@ -15,12 +15,20 @@ import argparse
 import logging
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from colonypick.schemas.common import Empty, PixelPoint
 from colonypick.schemas.keys import Keys
-from colonypick.schemas.vision import Colony, Dish, SegmentReply, SegmentRequest, SegmentTiming
+from colonypick.schemas.vision import (
+    Colony,
+    ColonyFeatures,
+    Dish,
+    SegmentReply,
+    SegmentRequest,
+    SegmentTiming,
+)
 from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
 from colonypick.services.common.config import load_config
@@ -47,6 +55,7 @@ def to_reply(seg: Any, width: int, height: int, model_name: str, decode_ms: floa
             nearest_neighbour_px=c.nearest_neighbour_px,
             pickable=c.pickable,
             reject_reason=c.reject_reason,
+            features=None if c.features is None else ColonyFeatures(**asdict(c.features)),
         )
         for c in seg.result.colonies
     ]

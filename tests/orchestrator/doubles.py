@@ -72,6 +72,9 @@ class World:
     # The vision double thresholds this BGR channel (None: grey) at `vision_threshold`.
     vision_channel: int | None = None
     vision_threshold: int = 128
+    # RGB 0-255 of each colony (None: all white): the camera draws them so, and the vision double
+    # then measures their features with the real vision code (services/vision/features.py)
+    colony_rgb: list[tuple[int, int, int]] | None = None
     samples_path: str | None = None  # aspirate points are appended here too (one JSON line each)
     samples: list[tuple[float, float, float]] = field(default_factory=list)
     dispenses: list[tuple[float, float, float]] = field(default_factory=list)
@@ -194,10 +197,11 @@ class Station:
         img = np.full((cam.height, cam.width, 3), 40, np.uint8)
         T = pose_of(joints)
         depth = float(fk_point(joints)[2])
-        for x, y, r in w.colonies:
+        for k, (x, y, r) in enumerate(w.colonies):
             uv = cam.project(np.array([[x, y, 0.0]]), T)[0]
             rad = max(1, round(r * cam.fx / depth))
-            cv2.circle(img, (round(uv[0]), round(uv[1])), rad, (230, 230, 230), -1, cv2.LINE_8)
+            bgr = (230, 230, 230) if w.colony_rgb is None else tuple(w.colony_rgb[k][::-1])
+            cv2.circle(img, (round(uv[0]), round(uv[1])), rad, bgr, -1, cv2.LINE_8)
         ok, png = cv2.imencode(".png", img)
         assert ok
         data = b"\x89PNG garbage" if corrupt else png.tobytes()
@@ -233,6 +237,8 @@ class Station:
                     reject_reason=None if pickable else "area",
                 )
             )  # fmt: skip
+        if w.colony_rgb is not None:
+            colonies = _with_features(colonies, labels, data)
         return SegmentReply(
             width=img.shape[1], height=img.shape[0], colonies=colonies,
             n_pickable=sum(c.pickable for c in colonies), model="double",
@@ -337,3 +343,30 @@ def orchestrator_yaml(tmp: Any, endpoint: str, **extra: Any) -> dict[str, Any]:
         del cfg["destination"]
     cfg.update(extra)
     return cfg
+
+
+def _with_features(colonies: list[Colony], labels: np.ndarray, data: bytes) -> list[Colony]:
+    """The colonies with their mean colour and features, measured by the real vision code."""
+    from dataclasses import asdict
+
+    from colonypick.schemas.vision import ColonyFeatures
+    from colonypick.services.vision.colony import ColonyProps
+    from colonypick.services.vision.features import measure_features
+
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR),
+                       cv2.COLOR_BGR2RGB)
+    props = [
+        ColonyProps(
+            id=c.id, centroid=(c.centroid.u, c.centroid.v), pick=(c.pick.u, c.pick.v),
+            area_px=c.area_px, bbox=c.bbox, circularity=c.circularity,
+            mean_rgb=tuple(float(v) for v in rgb[labels == c.id].mean(axis=0)),  # type: ignore[arg-type]
+            score=c.score, inscribed_radius_px=c.inscribed_radius_px,
+        )
+        for c in colonies
+    ]  # fmt: skip
+    measure_features(props, None, 13.0)
+    return [
+        c.model_copy(update={"mean_rgb": p.mean_rgb,
+                             "features": ColonyFeatures(**asdict(p.features))})
+        for c, p in zip(colonies, props)
+    ]
