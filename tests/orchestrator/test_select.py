@@ -1,0 +1,58 @@
+"""A run with a selection picks only the colonies that meet it, and says why not the others.
+
+The orchestrator against the doubles on real Zenoh (tests/orchestrator/test_runner.py's harness):
+the camera double draws blue and white colonies through the real pinhole model, the vision double
+measures their colour with the real vision code, the orchestrator turns pixels into millimetres
+with the camera model at the capture pose and selects at PLAN.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from colonypick.services.common.bus import RemoteError
+from tests.orchestrator.doubles import World
+from tests.orchestrator.test_runner import COLONIES, _nearest, harness  # noqa: F401
+
+WHITE, BLUE = (235, 232, 215), (90, 150, 235)
+RGB = [WHITE, BLUE, WHITE, BLUE, WHITE]
+
+
+def test_a_run_with_a_selection_picks_only_the_white_colonies(harness) -> None:  # noqa: F811
+    h = harness(World(colonies=list(COLONIES), colony_rgb=list(RGB)))
+    rep = h.run(plate="x-gal", select='colour == "white" and diameter_mm >= 2')
+    st = h.wait_state("DONE")
+    assert st.counts.found == 5 and st.counts.picked == 3, st
+    hit = {_nearest(p, COLONIES)[0] for p in h.world.samples}
+    assert hit == {0, 2, 4}
+    journal = h.journal()
+    dets = {d.colony_id: d for d in journal.detections(rep.run_id)}
+    by_colony = {_nearest(d.target, COLONIES)[0]: d for d in dets.values()}
+    for k, d in by_colony.items():
+        f = d.features
+        assert f is not None and f["colour"] == ("white" if RGB[k] == WHITE else "blue")
+        # 0.3 mm per pixel at the agar (f = 500 px, 0.15 m above it): a disc of radius r
+        assert f["mm_per_px"] == pytest.approx(0.3, rel=0.01)
+        assert f["diameter_mm"] == pytest.approx(2000 * COLONIES[k][2], rel=0.15)
+        assert f["selected"] is (RGB[k] == WHITE)
+        if RGB[k] == BLUE:
+            assert not d.pickable
+            assert d.reason == 'not selected: colour == "white" (colour is blue)'
+    # the record shows the features and the reasons
+    page = (Path(h.cfg.runs_dir) / rep.run_id / "report.html").read_text()
+    assert "not selected: colour ==" in page and "<th>diameter [mm]</th>" in page
+    assert '<td class="t">blue</td>' in page and '<td class="t">white</td>' in page
+    journal.close()
+
+
+def test_a_bad_selection_is_refused_before_a_run_starts(harness) -> None:  # noqa: F811
+    h = harness()
+    with pytest.raises(RemoteError) as err:
+        h.run(plate="p", select='colour == "white" and size > 2')
+    assert err.value.code == "invalid_request"
+    assert err.value.error.details["column"] == 23 and "size" in err.value.error.message
+    assert h.status().run_id is None
+    h.run(plate="p", select="diameter_mm >= 0")  # and it keeps serving
+    assert h.wait_state("DONE").counts.picked == 5
