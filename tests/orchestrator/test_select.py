@@ -54,5 +54,5 @@ def test_a_bad_selection_is_refused_before_a_run_starts(harness) -> None:  # noq
     assert err.value.code == "invalid_request"
     assert err.value.error.details["column"] == 23 and "size" in err.value.error.message
     assert h.status().run_id is None
-    h.run(plate="p", select="diameter_mm >= 0")  # and it keeps serving
+    h.run(plate="p", select="circularity >= 0.5 and area_mm2 > 0.5")  # and it keeps serving
     assert h.wait_state("DONE").counts.picked == 5
