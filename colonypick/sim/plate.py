@@ -41,6 +41,14 @@ AgarKind = Literal["lab", "homemade"]
 ShapeKind = Literal["round", "irregular", "lobed"]
 
 
+XGAL_BLUE: RGB = (0.30, 0.45, 0.72)
+"""Body colour of a blue colony on an X-gal plate (lacZ intact: X-gal cleaved to indigo)."""
+XGAL_BLUE_CENTRE: RGB = (0.18, 0.30, 0.58)
+"""Its darker centre, where the colony is oldest and thickest."""
+XGAL_WHITE: RGB = (0.95, 0.93, 0.86)
+"""Body colour of a white colony on an X-gal plate (the insert broke lacZ: the ones to pick)."""
+
+
 # --------------------------------------------------------------------------------------------
 # description
 # --------------------------------------------------------------------------------------------

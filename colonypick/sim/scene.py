@@ -26,8 +26,12 @@ import yaml
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from colonypick.schemas.vision import ColourClass
 from colonypick.services.common.geometry import PinholeCamera, make_pose, rot_z
 from colonypick.sim.plate import (
+    XGAL_BLUE,
+    XGAL_BLUE_CENTRE,
+    XGAL_WHITE,
     AgarSpec,
     ColonySpec,
     Photometric,
@@ -44,6 +48,21 @@ logger = logging.getLogger(__name__)
 
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 DEFAULT_SCENE = SCENES_DIR / "default.yaml"
+
+
+def scene_path(name_or_path: str | None) -> str | None:
+    """The file of a shipped scene by name (`default`, `blue-white`), else the path as given."""
+    if name_or_path is None:
+        return None
+    shipped = SCENES_DIR / f"{name_or_path}.yaml"
+    if "/" not in name_or_path and not name_or_path.endswith((".yaml", ".yml")) and shipped.exists():
+        return str(shipped)
+    return name_or_path
+
+
+def shipped_scenes() -> list[str]:
+    """Names of the scenes shipped in `colonypick/sim/scenes/`."""
+    return sorted(p.stem for p in SCENES_DIR.glob("*.yaml"))
 
 Color = tuple[float, float, float]
 
@@ -112,8 +131,28 @@ class ColonyModel(_Model):
     opacity: float = Field(default=0.95, ge=0.05, le=1.0, description="0 clear .. 1 opaque.")
     dome: float = Field(default=0.6, ge=0.0, le=1.0, description="Height of the dome (shading).")
     gloss: float = Field(default=0.4, ge=0.0, le=1.0, description="Specular highlight strength.")
+    center_color: Color | None = Field(
+        default=None, description="RGB in [0, 1] of a central spot (X-gal's darker blue centre)."
+    )
+    colour: ColourClass | None = Field(
+        default=None,
+        description="The colour class a lab would name it by (the truth a `--select` on colour "
+        "is scored against); None = the class of `color` (`select.colour_class`).",
+    )
 
     _c = field_validator("color")(_check_color)
+
+    def colour_name(self) -> str:
+        """Its colour class: `colour`, else the class of its body colour `color`."""
+        if self.colour is not None:
+            return self.colour
+        import cv2
+
+        from colonypick.services.common.select import colour_class
+
+        rgb = np.asarray(self.color, np.float32).reshape(1, 1, 3)
+        lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).reshape(3)
+        return colour_class(float(lab[0]), float(lab[1]), float(lab[2]))
 
 
 class DestinationModel(_Model):
@@ -239,6 +278,7 @@ class Scene(_Model):
             color=c.color,
             opacity=c.opacity,
             edge_color=None,
+            center_color=c.center_color,
             dome=c.dome,
             gloss=c.gloss,
         )
@@ -436,6 +476,27 @@ def random_scene(
         bx, by = pl.center_m[0] + c * x - s * y, pl.center_m[1] + s * x + c * y
         cols.append(ColonyModel(id=k, x_m=bx, y_m=by, **fields))
     return Scene(name=f"random-{seed}", plate=pl, colonies=cols)
+
+
+def blue_white_scene(seed: int, blue_fraction: float = 0.5) -> Scene:
+    """A blue/white screening plate: `random_scene(seed)`'s colonies coloured as on X-gal.
+
+    About `blue_fraction` of the colonies are blue (lacZ intact: X-gal cleaved), with a darker
+    centre, the rest white (the inserts a lab picks); each colony's `colour` says which.
+    """
+    base = random_scene(seed, n_isolated=16, n_groups=2)
+    rng = np.random.default_rng(seed + 7)
+    cols = []
+    for c in base.colonies:
+        blue = bool(rng.random() < blue_fraction)
+        jitter = rng.normal(0, 0.015, 3)
+        body = np.clip(np.asarray(XGAL_BLUE if blue else XGAL_WHITE) + jitter, 0, 1)
+        cols.append(c.model_copy(update={
+            "color": tuple(float(v) for v in body),
+            "center_color": XGAL_BLUE_CENTRE if blue else None,
+            "colour": "blue" if blue else "white",
+        }))  # fmt: skip
+    return base.model_copy(update={"name": "blue-white", "colonies": cols})
 
 
 # --------------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ __all__ = ["COLOURS", "FEATURES", "MAX_SELECT_LEN", "SelectError", "Selection", 
            "parse_selection"]
 
 COLOURS: tuple[str, ...] = get_args(ColourClass)
-"""The colour classes a colony's mean colour is named by (vision's `features.colour_class`)."""
+"""The colour classes a colony's mean colour is named by (`colour_class`)."""
 COLOUR_ALIASES: dict[str, str] = {"cream": "white", "beige": "white"}
 """Other names a selection may use for a class: X-gal's "white" colonies look cream on LB."""
 
@@ -384,6 +384,38 @@ def parse_selection(text: str) -> Selection:
 
 
 # ------------------------------------------------------------------------------- the features
+
+
+def colour_class(lightness: float, a_star: float, b_star: float) -> str:
+    """The named class of a mean colour in CIE L*a*b* (L* 0-100, a* and b* about -128..127).
+
+    - `blue`: b* below -4 (blue is the one colony colour on the blue side of b*: X-gal's blue,
+      also teal and violet colonies);
+    - `brown`: dark (L* under 45), or under 60 with a warm hue (20-110 deg) and some chroma;
+    - `red`: chroma 25 or more with a hue under 40 deg or over 330 (pink, red, orange-red);
+    - `yellow`: chroma 35 or more with a hue of 40-110 deg;
+    - `white`: light (L* 60 or more) with chroma under 35: white, cream and beige (the "white"
+      of blue/white screening, which on LB agar looks cream; `cream` names the same class);
+    - else `other`.
+
+    The hue here is the angle of (a*, b*) in degrees.
+    """
+    chroma = math.hypot(a_star, b_star)
+    hue = math.degrees(math.atan2(b_star, a_star)) % 360
+    if b_star < -4:
+        return "blue"
+    if lightness < 45:
+        return "brown"
+    if lightness < 60 and chroma >= 10 and 20 <= hue <= 110:
+        return "brown"
+    if chroma >= 25 and (hue < 40 or hue > 330):
+        return "red"
+    if chroma >= 35 and 40 <= hue <= 110:
+        return "yellow"
+    if lightness >= 60 and chroma < 35:
+        return "white"
+    return "other"
+
 
 
 def colony_features(colony: Any, mm_per_px: float) -> dict[str, Any]:

@@ -2,7 +2,7 @@
 
 `measure_features` gives each colony its equivalent diameter, the gap from its edge to the
 nearest other colony's edge, the gap from its edge to the dish's edge and its mean colour in CIE
-L*a*b* with a named class (`colour_class`). Pixels become millimetres elsewhere: the orchestrator
+L*a*b* with a named class (`select.colour_class`). Pixels become millimetres elsewhere: the orchestrator
 with the camera model at the capture pose, `vision segment --select` with the dish's known
 diameter or `--mm-per-px` (docs/architecture.md, Selection). Pure numpy/OpenCV.
 """
@@ -14,39 +14,9 @@ import math
 import cv2
 import numpy as np
 
+from colonypick.services.common.select import colour_class
 from colonypick.services.vision.colony import ColonyProps, PixelFeatures
 from colonypick.services.vision.dish import DishRegion
-
-
-def colour_class(lightness: float, a_star: float, b_star: float) -> str:
-    """The named class of a mean colour in CIE L*a*b* (L* 0-100, a* and b* about -128..127).
-
-    - `blue`: b* below -4 (blue is the one colony colour on the blue side of b*: X-gal's blue,
-      also teal and violet colonies);
-    - `brown`: dark (L* under 45), or under 60 with a warm hue (20-110 deg) and some chroma;
-    - `red`: chroma 25 or more with a hue under 40 deg or over 330 (pink, red, orange-red);
-    - `yellow`: chroma 35 or more with a hue of 40-110 deg;
-    - `white`: light (L* 60 or more) with chroma under 35: white, cream and beige (the "white"
-      of blue/white screening, which on LB agar looks cream; `cream` names the same class);
-    - else `other`.
-
-    The hue here is the angle of (a*, b*) in degrees.
-    """
-    chroma = math.hypot(a_star, b_star)
-    hue = math.degrees(math.atan2(b_star, a_star)) % 360
-    if b_star < -4:
-        return "blue"
-    if lightness < 45:
-        return "brown"
-    if lightness < 60 and chroma >= 10 and 20 <= hue <= 110:
-        return "brown"
-    if chroma >= 25 and (hue < 40 or hue > 330):
-        return "red"
-    if chroma >= 35 and 40 <= hue <= 110:
-        return "yellow"
-    if lightness >= 60 and chroma < 35:
-        return "white"
-    return "other"
 
 
 def mean_colours(mean_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
