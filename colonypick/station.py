@@ -309,7 +309,7 @@ class Station:
         """Start a run (or resume the unfinished one) and return the orchestrator's `RunReply`.
 
         `fields` are those of `RunRequest`: `plate`, `strategy`, `destination`, `max_colonies`,
-        `dry_run`.
+        `select`, `dry_run`.
         """
         request = RunRequest(**fields)
         reply = self._call(self.keys.orchestrator_run, request, RunReply, timeout_s)

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from colonypick.schemas.keys import SERVICES
 from colonypick.services.common.exitcodes import USAGE, ExitCode
+from colonypick.services.common.select import SELECT_HELP, selection_arg
 from colonypick.services.common.output import print_json
 
 if TYPE_CHECKING:
@@ -57,6 +58,7 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--destination", default=None, metavar="NAME",
                    help="destination by name (the station config's; default: its default one)")
     p.add_argument("--max-colonies", type=int, default=None, help="pick at most this many")
+    p.add_argument("--select", type=selection_arg, default=None, metavar="EXPR", help=SELECT_HELP)
     p.add_argument("--dry-run", action="store_true",
                    help="hover, capture, segment, select and plan, write the record with the "
                    "plan; pick nothing (the arm goes no further than the hover pose)")
@@ -83,7 +85,12 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("demo", help="pick a full simulated plate end to end, with a report")
     p.add_argument("--json", action="store_true", help="print the figures as JSON last")
-    p.add_argument("--scene", default=None, help="scene file (default: the built-in scene)")
+    p.add_argument("--scene", default=None,
+                   help="scene: a file, or a shipped one by name (default, blue-white; "
+                   "default: default)")
+    p.add_argument("--select", type=selection_arg, default=None, metavar="EXPR",
+                   help=SELECT_HELP + "; the JSON then says how many the scene's truth selects "
+                   "(selected) and how many picks missed it (picked_not_selected, must be 0)")
     p.add_argument("--runs-dir", default="runs", help="where the report goes")
     p.add_argument("--port", type=int, default=None, help="router port (default: a free one)")
     p.add_argument("--timeout", type=float, default=900.0, help="give up after [s]")
@@ -166,6 +173,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 strategy=args.strategy,
                 destination=args.destination,
                 max_colonies=args.max_colonies,
+                select=args.select,
                 dry_run=args.dry_run,
             )
         except RemoteError as exc:
@@ -430,13 +438,15 @@ def cmd_stop(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """`up --sim`, one full plate picked, a report, everything stopped."""
+    from colonypick.sim.scene import scene_path
     from colonypick.stack.demo import DemoError, run_demo
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s [demo] %(levelname)s %(message)s")
     try:
         figures = run_demo(
-            scene_path=args.scene,
+            scene_path=scene_path(args.scene),
             runs_dir=args.runs_dir,
+            select=args.select,
             port=args.port,
             timeout_s=args.timeout,
             log_children=not args.quiet,
@@ -448,6 +458,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print_json({"error": str(exc)})
         return ExitCode.ERROR
     ok = figures["pickable"] > 0 and figures["picked"] == figures["pickable"]
+    ok = ok and not figures.get("picked_not_selected")
     print(
         f"demo: picked {figures['picked']} of {figures['pickable']} pickable colonies "
         f"({figures['colonies_in_scene']} in the scene), inside rate {figures['inside_rate']}, "

@@ -18,6 +18,12 @@ Figures (the JSON keys of `colonypick demo --json`):
   plan time shared over the picks plus the pick's own IK time [ms];
 - `cycle_s_per_colony_median`: start to end of one pick (approach, sample, retract, dispense) [s];
 - `wall_s`: the whole demo, start-up and shut-down included [s]; `report`: path of report.md.
+
+With `--select EXPR` (docs/architecture.md, Selection), also:
+
+- `select`: the expression; `selected`: scene colonies that meet it by the scene's truth (their
+  `colour`, their size, gaps and rim from the outlines);
+- `picked_not_selected`: picks that landed in a scene colony that does not meet it (must be 0).
 """
 
 from __future__ import annotations
@@ -127,6 +133,66 @@ def score_run(journal: Journal, run_id: str, scene: Any) -> list[ScoredPick]:
     return out
 
 
+def truth_features(scene: Any) -> dict[int, dict[str, Any]]:
+    """The selection features of each scene colony by the scene's truth (id -> features).
+
+    Size from the outline (equivalent diameter, area, 4*pi*area/perimeter^2), `isolation_mm`
+    from the outlines' gaps (None alone), `rim_mm` from the dish's inner radius, the colour class
+    and hue / lightness of the colony's body colour, a score of 1.
+    """
+    import math
+
+    import cv2
+    import numpy as np
+
+    gaps = scene.gaps_m()
+    cx, cy = scene.plate.center_m
+    out: dict[int, dict[str, Any]] = {}
+    for c in scene.colonies:
+        poly = scene.outline_base(c, 180)
+        x, y = poly[:, 0], poly[:, 1]
+        area = 0.5 * abs(float(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1))))
+        per = float(np.linalg.norm(poly - np.roll(poly, 1, axis=0), axis=1).sum())
+        d = 2 * math.sqrt(area / math.pi)
+        rgb = np.asarray(c.color, np.float32).reshape(1, 1, 3)
+        lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2Lab).reshape(3)
+        hue = float(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV).reshape(3)[0])
+        gap = gaps.get(c.id, math.inf)
+        rim = scene.plate.dish_radius_m - math.hypot(c.x_m - cx, c.y_m - cy) - d / 2
+        out[c.id] = {
+            "diameter_mm": d * 1000, "area_mm2": area * 1e6,
+            "circularity": min(1.0, 4 * math.pi * area / per**2),
+            "isolation_mm": None if math.isinf(gap) else max(0.0, gap) * 1000,
+            "rim_mm": max(0.0, rim) * 1000, "score": 1.0, "hue": hue,
+            "lightness": float(lab[0]), "colour": c.colour_name(),
+        }  # fmt: skip
+    return out
+
+
+def selection_figures(
+    journal: Journal, run_id: str, scene: Any, select: str
+) -> dict[str, Any]:
+    """`select`, `selected` and `picked_not_selected` of a run with a selection (see above).
+
+    A pick is matched to the scene colony its planned target lies in (or nearest to).
+    """
+    from colonypick.services.common.select import parse_selection
+    from colonypick.sim.scoring import match_colony
+
+    sel = parse_selection(select)
+    truth = truth_features(scene)
+    meets = {i for i, f in truth.items() if sel.holds(f)}
+    footprints = scene.footprints()
+    wrong = 0
+    for p in journal.picks(run_id):
+        if p.outcome != "picked" or p.target is None:
+            continue
+        fp = match_colony(p.target, footprints)
+        if fp is None or fp.colony_id not in meets:
+            wrong += 1
+    return {"select": select, "selected": len(meets), "picked_not_selected": wrong}
+
+
 def figures_of(
     journal: Journal, run_id: str, scene: Any, scores: list[ScoredPick], wall_s: float, report: str
 ) -> dict[str, Any]:
@@ -192,6 +258,7 @@ def run_demo(
     log_children: bool = True,
     station: str = "local",
     startup_timeout_s: float = 240.0,
+    select: str | None = None,
 ) -> dict[str, Any]:
     """Run the demo end to end and return its figures (see the module docstring).
 
@@ -226,7 +293,7 @@ def run_demo(
             deadline = time.monotonic() + 60
             while True:
                 try:
-                    run_id = client.start_run(plate=scene.name).run_id
+                    run_id = client.start_run(plate=scene.name, select=select).run_id
                     break
                 except CallError as exc:
                     if time.monotonic() > deadline:
@@ -249,6 +316,8 @@ def run_demo(
         outlines = [Outline(c.id, scene.outline_base(c, 90)) for c in scene.colonies]
         report = Path(runs_dir) / run_id / "report.md"
         figs = figures_of(journal, run_id, scene, scores, time.monotonic() - t0, str(report))
+        if select is not None:
+            figs.update(selection_figures(journal, run_id, scene, select))
         hit = {s.scene_colony for s in scores if s.inside}
         extra = {
             "scene colonies hit inside (ground truth)": f"{len(hit)} of {len(scene.colonies)}",

@@ -19,19 +19,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Union, get_args
+from functools import lru_cache
+from typing import Any, Union
 
-from lark import Lark, Token, Transformer, v_args
-from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, VisitError
-
-from colonypick.schemas.orchestrator import MAX_SELECT_LEN
-from colonypick.schemas.vision import ColourClass
+# lark and the schemas are imported when an expression is first parsed: `--select`'s argparse
+# type lives here, and `colonypick --help` must stay fast
 
 __all__ = ["COLOURS", "FEATURES", "MAX_SELECT_LEN", "SelectError", "Selection", "colony_features",
            "parse_selection"]
 
-COLOURS: tuple[str, ...] = get_args(ColourClass)
-"""The colour classes a colony's mean colour is named by (`colour_class`)."""
+COLOURS: tuple[str, ...] = ("white", "blue", "yellow", "red", "brown", "other")
+"""The colour classes a colony's mean colour is named by (`colour_class`); the same as
+`schemas.vision.ColourClass` (tests/common/test_select.py checks)."""
 COLOUR_ALIASES: dict[str, str] = {"cream": "white", "beige": "white"}
 """Other names a selection may use for a class: X-gal's "white" colonies look cream on LB."""
 
@@ -62,6 +61,9 @@ FEATURE_HELP: dict[str, str] = {
 """One line per feature, for `--help` and error messages."""
 
 
+MAX_SELECT_LEN = 1024
+"""Longest expression [characters]: `schemas.orchestrator.MAX_SELECT_LEN` (the tests check)."""
+
 _GRAMMAR = r"""
 ?start: or_expr
 ?or_expr: and_expr (_OR and_expr)*
@@ -91,7 +93,6 @@ NAME: /[A-Za-z_][A-Za-z0-9_]*/
 %ignore WS
 """
 
-_PARSER = Lark(_GRAMMAR, parser="lalr", propagate_positions=True, maybe_placeholders=False)
 
 Value = Union[float, str]
 
@@ -248,80 +249,89 @@ class Selection:
 # ------------------------------------------------------------------------------- the parser
 
 
-class _Build(Transformer[Token, Node]):
-    """Tree -> `Node`, checking names and types with the columns of the source."""
+@lru_cache(maxsize=1)
+def _machinery() -> tuple[Any, Any]:
+    """The LALR parser of the grammar and the tree builder class (built once, on first use)."""
+    from lark import Lark, Token, Transformer, v_args
 
-    def __init__(self, text: str) -> None:
-        super().__init__()
-        self.text = text
+    parser = Lark(_GRAMMAR, parser="lalr", propagate_positions=True, maybe_placeholders=False)
 
-    def _src(self, meta: Any) -> str:
-        return self.text[meta.start_pos:meta.end_pos]
+    class _Build(Transformer[Token, Node]):
+        """Tree -> `Node`, checking names and types with the columns of the source."""
 
-    def _fail(self, message: str, column: int | None) -> SelectError:
-        return SelectError(message, self.text, column)
+        def __init__(self, text: str) -> None:
+            super().__init__()
+            self.text = text
 
-    def number(self, items: list[Token]) -> Token:
-        return items[0]
+        def _src(self, meta: Any) -> str:
+            return self.text[meta.start_pos:meta.end_pos]
 
-    def string(self, items: list[Token]) -> Token:
-        return items[0]
+        def _fail(self, message: str, column: int | None) -> SelectError:
+            return SelectError(message, self.text, column)
 
-    def _name(self, tok: Token) -> str:
-        name = str(tok)
-        if name not in FEATURES:
-            raise self._fail(
-                f"unknown feature {name!r}; known: {', '.join(FEATURES)}", tok.column)
-        return name
+        def number(self, items: list[Token]) -> Token:
+            return items[0]
 
-    def _value(self, name: str, tok: Token, op: str) -> Value:
-        kind = FEATURES[name]
-        if tok.type == "SIGNED_NUMBER":
-            if kind != "number":
-                raise self._fail(f"{name} is a colour name, compared with the number {tok}; "
-                                 f"write e.g. {name} == \"white\"", tok.column)
-            val = float(tok)
-            if not math.isfinite(val):
-                raise self._fail(f"{tok} is not a finite number", tok.column)
-            return val
-        s = _unquote(str(tok))
-        if kind != "colour":
-            raise self._fail(f"{name} is a number, compared with the string {tok}", tok.column)
-        s = COLOUR_ALIASES.get(s, s)
-        if s not in COLOURS:
-            known = ", ".join([*COLOURS, *COLOUR_ALIASES])
-            raise self._fail(f"unknown colour {s!r}; known: {known}", tok.column)
-        return s
+        def string(self, items: list[Token]) -> Token:
+            return items[0]
 
-    @v_args(meta=True)
-    def comparison(self, meta: Any, items: list[Token]) -> Clause:
-        name_tok, op_tok, val_tok = items
-        name = self._name(name_tok)
-        op = str(op_tok)
-        if FEATURES[name] == "colour" and op not in ("==", "!="):
-            raise self._fail(f"a colour is compared with == or != (or in [..]), not {op}",
-                             op_tok.column)
-        return Clause(name, op, (self._value(name, val_tok, op),), self._src(meta))
+        def _name(self, tok: Token) -> str:
+            name = str(tok)
+            if name not in FEATURES:
+                raise self._fail(
+                    f"unknown feature {name!r}; known: {', '.join(FEATURES)}", tok.column)
+            return name
 
-    @v_args(meta=True)
-    def membership(self, meta: Any, items: list[Token]) -> Clause:
-        name_tok, op_tok, *vals = items
-        name = self._name(name_tok)
-        op = "not in" if op_tok.type == "NOTIN" else "in"
-        values = tuple(self._value(name, v, op) for v in vals)
-        return Clause(name, op, values, self._src(meta))
+        def _value(self, name: str, tok: Token, op: str) -> Value:
+            kind = FEATURES[name]
+            if tok.type == "SIGNED_NUMBER":
+                if kind != "number":
+                    raise self._fail(f"{name} is a colour name, compared with the number {tok}; "
+                                     f"write e.g. {name} == \"white\"", tok.column)
+                val = float(tok)
+                if not math.isfinite(val):
+                    raise self._fail(f"{tok} is not a finite number", tok.column)
+                return val
+            s = _unquote(str(tok))
+            if kind != "colour":
+                raise self._fail(f"{name} is a number, compared with the string {tok}", tok.column)
+            s = COLOUR_ALIASES.get(s, s)
+            if s not in COLOURS:
+                known = ", ".join([*COLOURS, *COLOUR_ALIASES])
+                raise self._fail(f"unknown colour {s!r}; known: {known}", tok.column)
+            return s
 
-    @v_args(meta=True)
-    def negation(self, meta: Any, items: list[Node]) -> Not:
-        return Not(items[0], self._src(meta))
+        @v_args(meta=True)
+        def comparison(self, meta: Any, items: list[Token]) -> Clause:
+            name_tok, op_tok, val_tok = items
+            name = self._name(name_tok)
+            op = str(op_tok)
+            if FEATURES[name] == "colour" and op not in ("==", "!="):
+                raise self._fail(f"a colour is compared with == or != (or in [..]), not {op}",
+                                 op_tok.column)
+            return Clause(name, op, (self._value(name, val_tok, op),), self._src(meta))
 
-    @v_args(meta=True)
-    def and_expr(self, meta: Any, items: list[Node]) -> Bool:
-        return Bool("and", tuple(items), self._src(meta))
+        @v_args(meta=True)
+        def membership(self, meta: Any, items: list[Token]) -> Clause:
+            name_tok, op_tok, *vals = items
+            name = self._name(name_tok)
+            op = "not in" if op_tok.type == "NOTIN" else "in"
+            values = tuple(self._value(name, v, op) for v in vals)
+            return Clause(name, op, values, self._src(meta))
 
-    @v_args(meta=True)
-    def or_expr(self, meta: Any, items: list[Node]) -> Bool:
-        return Bool("or", tuple(items), self._src(meta))
+        @v_args(meta=True)
+        def negation(self, meta: Any, items: list[Node]) -> Not:
+            return Not(items[0], self._src(meta))
+
+        @v_args(meta=True)
+        def and_expr(self, meta: Any, items: list[Node]) -> Bool:
+            return Bool("and", tuple(items), self._src(meta))
+
+        @v_args(meta=True)
+        def or_expr(self, meta: Any, items: list[Node]) -> Bool:
+            return Bool("or", tuple(items), self._src(meta))
+
+    return parser, _Build
 
 
 def _unquote(s: str) -> str:
@@ -337,7 +347,7 @@ def _unquote(s: str) -> str:
     return "".join(out)
 
 
-def _expected(exc: UnexpectedInput) -> str:
+def _expected(exc: Any) -> str:
     want = sorted(getattr(exc, "expected", None) or getattr(exc, "allowed", None) or [])
     nice = {
         "NAME": "a feature name", "OP": "a comparison (==, !=, <, <=, >, >=)",
@@ -355,8 +365,12 @@ def parse_selection(text: str) -> Selection:
         raise SelectError("the selection is empty", str(text), None)
     if len(text) > MAX_SELECT_LEN:
         raise SelectError(f"longer than {MAX_SELECT_LEN} characters", text[:80] + "...", None)
+    from lark import Token
+    from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, VisitError
+
+    parser, build = _machinery()
     try:
-        tree = _PARSER.parse(text)
+        tree = parser.parse(text)
     except UnexpectedCharacters as exc:
         ch = text[exc.pos_in_stream] if exc.pos_in_stream < len(text) else ""
         raise SelectError(f"unexpected {ch!r}", text, exc.column) from None
@@ -372,7 +386,7 @@ def parse_selection(text: str) -> Selection:
         what = f"unexpected {str(tok)!r}" if tok is not None else "unexpected input"
         raise SelectError(f"{what}; expected {_expected(exc)}", text, col) from None
     try:
-        root = _Build(text).transform(tree)
+        root = build(text).transform(tree)
     except VisitError as exc:
         if isinstance(exc.orig_exc, SelectError):
             raise exc.orig_exc from None
@@ -421,6 +435,9 @@ def colour_class(lightness: float, a_star: float, b_star: float) -> str:
 def colony_features(colony: Any, mm_per_px: float) -> dict[str, Any]:
     """The selection features of a `vision.Colony` whose pixels are `mm_per_px` mm wide.
 
+    Any object with its `area_px`, `circularity`, `score` and `features` (vision's
+    `ColonyProps` too).
+
     Numbers rounded to 4 significant digits (a journal's reader needs no more); features vision
     did not measure (an old service) are None, and a selection naming them drops the colony.
     """
@@ -444,3 +461,26 @@ def colony_features(colony: Any, mm_per_px: float) -> dict[str, Any]:
 
 def _round(v: float) -> float:
     return float(f"{v:.4g}")
+
+
+SELECT_HELP = (
+    "pick only the colonies that meet this expression over their features in physical units: "
+    + ", ".join(FEATURES) + "; with or, and, not, ( ), ==, !=, <, <=, >, >=, in [..]; e.g. "
+    '\'colour == "white" and diameter_mm >= 0.8 and isolation_mm >= 1 and rim_mm >= 5\''
+)
+"""The `--help` of every `--select` flag."""
+
+
+def selection_arg(text: str) -> str:
+    """The argparse `type` of `--select`: the expression, checked; a bad one is a usage error.
+
+    Raises:
+        argparse.ArgumentTypeError: the `SelectError` text (the column and a caret).
+    """
+    import argparse
+
+    try:
+        parse_selection(text)
+    except SelectError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text

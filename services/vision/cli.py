@@ -14,6 +14,7 @@ from typing import Any
 
 from colonypick.services.common.exitcodes import USAGE, ExitCode
 from colonypick.services.common.output import print_json
+from colonypick.services.common.select import SELECT_HELP, selection_arg
 from colonypick.services.vision.defaults import (
     BACKENDS,
     INPUT_HEADROOM,
@@ -208,6 +209,13 @@ def cmd_segment(args: argparse.Namespace) -> int:
     except NoDishError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return ExitCode.ERROR
+    selection: dict[str, Any] | None = None
+    if args.select is not None:
+        try:
+            selection = _apply_selection(args, out)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return ExitCode.USAGE
     cols = out.result.colonies
     if args.overlay:
         ov = overlay(img, out.result, out.dish)
@@ -216,14 +224,60 @@ def cmd_segment(args: argparse.Namespace) -> int:
         from colonypick.services.vision.service import to_reply
 
         reply = to_reply(out, img.shape[1], img.shape[0], seg.name, 0.0)
-        print_json(reply.model_dump_json())
+        if selection is None:
+            print_json(reply.model_dump_json())
+        else:
+            print_json({**reply.model_dump(mode="json"), "selection": selection})
     else:
         print(f"{len(cols)} colonies, {sum(c.pickable for c in cols)} pickable "
               f"({out.model_ms + out.post_ms:.1f} ms)")
+        if selection is not None:
+            print(f"selection {selection['expression']}: {selection['n_selected']} selected; "
+                  f"{selection['mm_per_px']:.4g} mm/px ({selection['scale']})")
         for c in cols:
             print(f"  #{c.id:<4} pick ({c.pick[0]:.1f}, {c.pick[1]:.1f}) area {c.area_px:.0f} px "
                   f"circ {c.circularity:.2f} {'ok' if c.pickable else c.reject_reason}")
     return ExitCode.OK
+
+
+DISH_MM = 87.0
+"""Inner diameter of a 90 mm Petri dish [mm]: the agar disc the dish finder measures."""
+
+
+def _apply_selection(args: argparse.Namespace, out: Any) -> dict[str, Any]:
+    """Judge every colony of `out` by `--select`; a pickable one that fails becomes unpickable.
+
+    Millimetres from `--mm-per-px`, else from the dish found in the frame: its radius is that of
+    the agar disc, `--dish-mm` across (within about 2 % on the simulated plates; the camera model
+    at the capture pose, as the orchestrator uses, is better where there is one). Returns the
+    `selection` summary of the JSON: expression, mm_per_px, scale, n_selected, and per colony its
+    features and verdict.
+
+    Raises:
+        ValueError: no scale (no --mm-per-px and no dish found).
+    """
+    from colonypick.services.common.select import colony_features, parse_selection
+
+    if args.mm_per_px is not None:
+        if args.mm_per_px <= 0:
+            raise ValueError("--mm-per-px must be positive")
+        mm_per_px, scale = float(args.mm_per_px), "--mm-per-px"
+    elif out.dish is not None and out.dish.radius_px > 0:
+        mm_per_px = args.dish_mm / (2 * out.dish.radius_px)
+        scale = f"the dish found in the frame, {args.dish_mm:g} mm across"
+    else:
+        raise ValueError("--select needs millimetres: no dish was found in the frame; give "
+                         "--mm-per-px")
+    sel = parse_selection(args.select)
+    per: list[dict[str, Any]] = []
+    for c in out.result.colonies:
+        feats = colony_features(c, mm_per_px)  # a ColonyProps reads as a vision.Colony
+        why = sel.explain(feats)
+        if why is not None and c.pickable:
+            c.pickable, c.reject_reason = False, f"not selected: {why}"
+        per.append({"id": c.id, "selected": why is None, "reason": why, "features": feats})
+    return {"expression": args.select, "mm_per_px": mm_per_px, "scale": scale,
+            "n_selected": sum(p["selected"] for p in per), "colonies": per}
 
 
 def cmd_quantize(args: argparse.Namespace) -> int:
@@ -366,6 +420,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("image")
     p.add_argument("--json", action="store_true", help="print the SegmentReply JSON")
     p.add_argument("--overlay", default=None, help="write the overlay PNG here")
+    p.add_argument("--select", type=selection_arg, default=None, metavar="EXPR",
+                   help=SELECT_HELP + "; a colony that fails it is not pickable, its reason "
+                   "naming the clause (millimetres: --mm-per-px, else the dish found in the frame "
+                   "and --dish-mm)")
+    p.add_argument("--mm-per-px", type=float, default=None,
+                   help="the frame's scale at the agar [mm/px] for --select (default: from the "
+                   "dish found in the frame and --dish-mm)")
+    p.add_argument("--dish-mm", type=float, default=DISH_MM,
+                   help="inner diameter of the dish (the agar disc vision finds) for --select's "
+                   "millimetres [mm]")
     _post_flags(p)
     p.set_defaults(func=cmd_segment)
 
