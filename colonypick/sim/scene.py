@@ -55,7 +55,8 @@ def scene_path(name_or_path: str | None) -> str | None:
     if name_or_path is None:
         return None
     shipped = SCENES_DIR / f"{name_or_path}.yaml"
-    if "/" not in name_or_path and not name_or_path.endswith((".yaml", ".yml")) and shipped.exists():
+    plain = "/" not in name_or_path and not name_or_path.endswith((".yaml", ".yml"))
+    if plain and shipped.exists():
         return str(shipped)
     return name_or_path
 

@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from colonypick.schemas.keys import SERVICES
 from colonypick.services.common.exitcodes import USAGE, ExitCode
-from colonypick.services.common.select import SELECT_HELP, selection_arg
 from colonypick.services.common.output import print_json
+from colonypick.services.common.select import SELECT_HELP, selection_arg
 
 if TYPE_CHECKING:
     from colonypick.schemas.orchestrator import StatusReply

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Union
+from typing import Any
 
 # lark and the schemas are imported when an expression is first parsed: `--select`'s argparse
 # type lives here, and `colonypick --help` must stay fast
@@ -94,7 +94,7 @@ NAME: /[A-Za-z_][A-Za-z0-9_]*/
 """
 
 
-Value = Union[float, str]
+Value = float | str
 
 
 class SelectError(ValueError):
@@ -201,7 +201,7 @@ class Bool:
         return out
 
 
-Node = Union[Clause, Not, Bool]
+Node = Clause | Not | Bool
 
 
 def _show(name: str, v: Any) -> str:
@@ -372,7 +372,8 @@ def parse_selection(text: str) -> Selection:
     try:
         tree = parser.parse(text)
     except UnexpectedCharacters as exc:
-        ch = text[exc.pos_in_stream] if exc.pos_in_stream < len(text) else ""
+        pos = int(exc.pos_in_stream or 0)
+        ch = text[pos] if pos < len(text) else ""
         raise SelectError(f"unexpected {ch!r}", text, exc.column) from None
     except UnexpectedEOF as exc:
         raise SelectError(f"the expression ends too soon; expected {_expected(exc)}", text,

@@ -2,9 +2,9 @@
 
 `measure_features` gives each colony its equivalent diameter, the gap from its edge to the
 nearest other colony's edge, the gap from its edge to the dish's edge and its mean colour in CIE
-L*a*b* with a named class (`select.colour_class`). Pixels become millimetres elsewhere: the orchestrator
-with the camera model at the capture pose, `vision segment --select` with the dish's known
-diameter or `--mm-per-px` (docs/architecture.md, Selection). Pure numpy/OpenCV.
+L*a*b* with a named class (`select.colour_class`). Pixels become millimetres elsewhere: the
+orchestrator with the camera model at the capture pose, `vision segment --select` with the dish's
+known diameter or `--mm-per-px` (docs/architecture.md, Selection). Pure numpy/OpenCV.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def neighbour_gaps(colonies: list[ColonyProps], reach_px: float) -> list[float |
     dist, idx = cKDTree(xy).query(xy, k=k)
     approx = (dist[:, 1:] - r[:, None] - r[idx[:, 1:]]).min(axis=1)
     out: list[float | None] = []
-    for c, g in zip(colonies, approx.tolist()):
+    for c, g in zip(colonies, approx.tolist(), strict=True):
         if c.nearest_neighbour_px is not None:
             out.append(float(c.nearest_neighbour_px))
         else:
@@ -55,8 +55,10 @@ def neighbour_gaps(colonies: list[ColonyProps], reach_px: float) -> list[float |
 
 def measure_features(colonies: list[ColonyProps], dish: DishRegion | None, reach_px: float
                      ) -> None:
-    """Set `features` of every colony (see the module docstring); `reach_px` as in
-    :func:`neighbour_gaps` (the reach of `picks.nearest_neighbours`)."""
+    """Set `features` of every colony (see the module docstring).
+
+    `reach_px`: as in :func:`neighbour_gaps` (the reach of `picks.nearest_neighbours`).
+    """
     if not colonies:
         return
     lab, hue = mean_colours(np.array([c.mean_rgb for c in colonies]))

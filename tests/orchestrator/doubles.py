@@ -368,5 +368,5 @@ def _with_features(colonies: list[Colony], labels: np.ndarray, data: bytes) -> l
     return [
         c.model_copy(update={"mean_rgb": p.mean_rgb,
                              "features": ColonyFeatures(**asdict(p.features))})
-        for c, p in zip(colonies, props)
+        for c, p in zip(colonies, props, strict=True)
     ]
