@@ -406,8 +406,8 @@ def colour_class(lightness: float, a_star: float, b_star: float) -> str:
 
     - `blue`: b* below -4 (blue is the one colony colour on the blue side of b*: X-gal's blue,
       also teal and violet colonies);
+    - `red`: chroma 40 or more with a hue under 45 deg or over 330 (red, deep pink, orange-red);
     - `brown`: dark (L* under 45), or under 60 with a warm hue (20-110 deg) and some chroma;
-    - `red`: chroma 25 or more with a hue under 40 deg or over 330 (pink, red, orange-red);
     - `yellow`: chroma 35 or more with a hue of 40-110 deg;
     - `white`: light (L* 60 or more) with chroma under 35: white, cream and beige (the "white"
       of blue/white screening, which on LB agar looks cream; `cream` names the same class);
@@ -419,12 +419,12 @@ def colour_class(lightness: float, a_star: float, b_star: float) -> str:
     hue = math.degrees(math.atan2(b_star, a_star)) % 360
     if b_star < -4:
         return "blue"
+    if chroma >= 40 and (hue < 45 or hue > 330):
+        return "red"
     if lightness < 45:
         return "brown"
     if lightness < 60 and chroma >= 10 and 20 <= hue <= 110:
         return "brown"
-    if chroma >= 25 and (hue < 40 or hue > 330):
-        return "red"
     if chroma >= 35 and 40 <= hue <= 110:
         return "yellow"
     if lightness >= 60 and chroma < 35:

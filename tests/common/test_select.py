@@ -114,3 +114,46 @@ def test_the_feature_list_is_the_documented_one() -> None:
     assert set(FEATURES) == {"diameter_mm", "area_mm2", "circularity", "isolation_mm", "rim_mm",
                              "score", "colour", "hue", "lightness"}
     assert {"white", "blue", "yellow", "red", "brown"} <= set(COLOURS)
+
+
+def test_the_vocabulary_is_the_schemas() -> None:
+    from typing import get_args
+
+    from colonypick.schemas import orchestrator, vision
+    from colonypick.services.common import select
+
+    assert get_args(vision.ColourClass) == COLOURS
+    assert select.MAX_SELECT_LEN == orchestrator.MAX_SELECT_LEN
+    with pytest.raises(ValueError):
+        orchestrator.RunRequest(select="hue > 1 or " * 200)
+
+
+@pytest.mark.parametrize(("rgb", "name"), [
+    ((0.30, 0.45, 0.72), "blue"),  # X-gal blue (colonypick.sim.plate.XGAL_BLUE)
+    ((0.18, 0.30, 0.58), "blue"),
+    ((0.95, 0.93, 0.86), "white"),  # X-gal white
+    ((0.94, 0.90, 0.78), "white"),  # cream
+    ((0.95, 0.82, 0.20), "yellow"),
+    ((0.85, 0.20, 0.20), "red"),
+    ((0.45, 0.30, 0.15), "brown"),
+    ((0.20, 0.70, 0.25), "other"),  # green
+])
+def test_colour_classes_of_known_colours(rgb: tuple[float, float, float], name: str) -> None:
+    import cv2
+    import numpy as np
+
+    from colonypick.services.common.select import colour_class
+
+    lab = cv2.cvtColor(np.float32(rgb).reshape(1, 1, 3), cv2.COLOR_RGB2Lab).reshape(3)
+    assert colour_class(*(float(v) for v in lab)) == name
+
+
+@pytest.mark.parametrize("command", [["run"], ["demo"], ["vision", "segment", "x.png"]])
+def test_a_bad_select_is_a_usage_error_that_points_at_the_column(command: list[str]) -> None:
+    from tests.conftest import run_cli
+
+    r = run_cli(*command, "--select", 'colour == "white" and diameter > 1', timeout=120)
+    assert r.returncode == 64, r.stderr
+    assert "column 23: unknown feature 'diameter'" in r.stderr
+    assert r.stderr.rstrip().endswith(" " * 22 + "^")
+    assert r.stdout == ""
