@@ -185,8 +185,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if rep.resumed:
             print(
                 f"run {rep.run_id} resumed: the orchestrator finishes its unfinished run first; "
-                "this run's --plate/--strategy/--destination/--max-colonies were not applied "
-                "(`colonypick abort` drops it)",
+                "this run's --plate/--strategy/--destination/--max-colonies/--select were not "
+                "applied (`colonypick abort` drops it)",
                 file=sys.stderr,
             )
         else:

@@ -77,3 +77,38 @@ def test_the_colours_and_sizes_on_a_blue_white_plate_are_the_scenes(
     assert kept == set(whites)
     blue_why = sel.explain(found[blues[0]][1])
     assert blue_why == 'colour == "white" (colour is blue)'
+
+
+def test_vision_segment_select_keeps_the_white_colonies_in_mm_from_the_dish(
+        frame: tuple, tmp_path) -> None:
+    import json
+
+    import cv2
+
+    from tests.conftest import run_cli
+
+    scene, r, _T, rgb, labels = frame
+    png = tmp_path / "bw.png"
+    cv2.imwrite(str(png), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    out = run_cli("vision", "segment", str(png), "--threads", "1", "--json", "--select",
+                  'colour == "white" and diameter_mm >= 1', timeout=180)
+    assert out.returncode == 0, out.stderr
+    reply = json.loads(out.stdout)
+    sel = reply["selection"]
+    # the dish's agar disc is 87 mm across: the scale within 3 % of the camera's at the agar
+    f = r.camera.fx / HEIGHT_M / 1000  # px per mm at the agar, near the centre
+    assert sel["mm_per_px"] == pytest.approx(1 / f, rel=0.03)
+    truth = {c.id: c for c in scene.colonies}
+    ids = r.label_ids(labels)
+    verdict = {v["id"]: v for v in sel["colonies"]}
+    for c in reply["colonies"]:
+        sid = ids.get(int(labels[round(c["centroid"]["v"]), round(c["centroid"]["u"])]))
+        if sid is None:
+            continue
+        white = truth[sid].colour == "white"
+        assert verdict[c["id"]]["selected"] == white  # every colony here is over 1.8 mm
+        if not white:
+            assert not c["pickable"]
+            assert c["reject_reason"] in ("isolation", "edge") or c["reject_reason"].startswith(
+                'not selected: colour == "white" (colour is blue')
+    assert reply["n_pickable"] == sum(c["pickable"] for c in reply["colonies"])
