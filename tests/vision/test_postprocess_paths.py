@@ -191,6 +191,8 @@ def test_colonies_should_not_depend_on_where_the_plate_sits_in_the_frame(
         bx, by, bw, bh = db.pop("bbox")
         assert (bx - dx, by - dy, bw, bh) == a.bbox
         assert db.pop("mean_rgb") == pytest.approx(a.mean_rgb)
+        fa, fb = da.pop("features"), db.pop("features")  # size, gaps, colour: as unmoved
+        assert fb.pop("colour") == fa.pop("colour") and fb == pytest.approx(fa)
         for k in ("id", "centroid", "pick", "bbox", "mean_rgb", "reject_reason", "pickable"):
             da.pop(k)
             db.pop(k, None)
