@@ -2,11 +2,12 @@
 
 `colour == "white" and diameter_mm >= 0.8 and diameter_mm <= 3 and isolation_mm >= 1` is parsed
 by a real grammar (lark, LALR), never `eval`: the only names are the features of `FEATURES`, the
-only values numbers and strings, the only operators `or`, `and`, `not`, parentheses, `==`, `!=`,
-`<`, `<=`, `>`, `>=` and `in [..]` / `not in [..]`. An unknown name, a string compared with a
-number feature, an unknown colour class or an order comparison of a colour is refused when the
-expression is parsed, with the column (1-based) where it is wrong: `SelectError`, a usage error
-(exit 64 on the command line, `invalid_request` on the bus). docs/architecture.md, Selection.
+only values numbers and strings (in double or single quotes), the only operators `or`, `and`,
+`not`, parentheses, `==`, `!=`, `<`, `<=`, `>`, `>=` and `in [..]` / `not in [..]`. An unknown
+name, a string compared with a number feature, an unknown colour class or an order comparison of
+a colour is refused when the expression is parsed, with the column (1-based) where it is wrong:
+`SelectError`, a usage error (exit 64 on the command line, `invalid_request` on the bus).
+docs/architecture.md, Selection.
 
 A parsed `Selection` judges one colony's features (a dict of name to number, string or None):
 `explain(features)` is None when the colony is selected, else the reason naming the clause that
@@ -78,6 +79,7 @@ membership: NAME IN "[" value ("," value)* "]"
           | NAME NOTIN "[" value ("," value)* "]"
 ?value: SIGNED_NUMBER -> number
       | ESCAPED_STRING -> string
+      | SQ_STRING -> string
 
 _OR.2: /or\b/
 _AND.2: /and\b/
@@ -86,6 +88,7 @@ NOTIN.3: /not\s+in\b/
 IN.2: /in\b/
 OP: "==" | "!=" | "<=" | ">=" | "<" | ">"
 NAME: /[A-Za-z_][A-Za-z0-9_]*/
+SQ_STRING: /'(?:[^'\\]|\\.)*'/
 
 %import common.SIGNED_NUMBER
 %import common.ESCAPED_STRING
@@ -351,7 +354,8 @@ def _expected(exc: Any) -> str:
     want = sorted(getattr(exc, "expected", None) or getattr(exc, "allowed", None) or [])
     nice = {
         "NAME": "a feature name", "OP": "a comparison (==, !=, <, <=, >, >=)",
-        "SIGNED_NUMBER": "a number", "ESCAPED_STRING": "a \"string\"", "LPAR": "(",
+        "SIGNED_NUMBER": "a number", "ESCAPED_STRING": "a \"string\"", "SQ_STRING": "a 'string'",
+        "LPAR": "(",
         "RPAR": ")", "LSQB": "[", "RSQB": "]", "COMMA": ",", "IN": "in", "NOTIN": "not in",
         "_AND": "and", "_OR": "or", "_NOT": "not", "$END": "the end",
     }

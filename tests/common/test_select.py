@@ -29,6 +29,8 @@ def test_the_lab_example_keeps_white_and_names_the_clause_that_drops_blue() -> N
     ('colour == "white"', True, False),
     ('colour != "white"', False, True),
     ('colour == "cream"', True, False),  # cream is white's other name
+    ("colour == 'white'", True, False),  # single quotes too (inside a shell's double ones)
+    ("colour in ['blue', \"red\"]", False, True),
     ('colour in ["blue", "red"]', False, True),
     ('colour not in ["blue", "red"]', True, False),
     ("hue < 100", True, False),
@@ -77,6 +79,7 @@ def test_an_unknown_feature_fails_and_a_missing_neighbour_is_farthest() -> None:
     ("colour.__class__ == 1", 7, "unexpected '.'"),
     ("diameter_mm > hue", 15, "unexpected"),
     ("lambda: 1", 7, "unexpected ':'"),
+    ("colour == 'white", 11, "unexpected"),
     ("diameter_mm > 1; hue < 2", 16, "unexpected ';'"),
 ])
 def test_bad_expressions_are_refused_at_parse_time_with_the_column(
