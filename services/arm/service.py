@@ -53,6 +53,9 @@ from colonypick.services.common.service import Service, run_service
 
 log = logging.getLogger(__name__)
 
+SYRINGE_SLACK_UL = 0.2
+"""How far past empty or full [uL] a stroke may go (rounding of the plunger's position)."""
+
 MAX_DURATION_S = 600.0
 """The longest move duration the firmware takes (``M`` accepts 0..600000 ms)."""
 
@@ -297,14 +300,17 @@ class ArmHandlers:
         delta = req.volume_ul / self.cfg.ul_per_m()
         target = now + delta if req.action == "aspirate" else now - delta
         lo, hi = cal.effective_limits()
-        if target > hi + self.map.tolerance:
+        # the slack is a volume, not the joint map's angle tolerance (1e-4 m of plunger is 5 uL:
+        # a 2 uL dispense from an empty syringe was clamped to nothing and answered as done)
+        slack = SYRINGE_SLACK_UL / self.cfg.ul_per_m()
+        if target > hi + slack:
             raise ServiceError(
                 "out_of_limits",
                 f"aspirating {req.volume_ul:.1f} uL would overfill the syringe "
                 f"(holds {self.held_ul(now):.1f} of {self.held_ul(hi):.1f} uL)",
                 {"held_ul": self.held_ul(now), "capacity_ul": self.held_ul(hi)},
             )
-        if target < lo - self.map.tolerance:
+        if target < lo - slack:
             raise ServiceError(
                 "out_of_limits",
                 f"cannot dispense {req.volume_ul:.1f} uL: "

@@ -74,6 +74,10 @@ STROKE_NOT_DONE = 0.1
 """Share of a stroke under which an interrupted stroke counts as not done (sent again)."""
 
 
+MOVE_SHORT_TOLERANCE = 0.005
+"""A move whose reached joint is further than this from its target [rad, m] stopped short."""
+
+
 class ColonyFailed(Exception):
     """The colony cannot be picked; the run goes on. `code` is the error class."""
 
@@ -421,6 +425,19 @@ class StationClient:
         with self._lock:
             self._joints.update(reached)
         self._emit("arm.move.completed", reached=reached, elapsed_s=rep.elapsed_s)
+        short = {
+            k: abs(reached[k] - v)
+            for k, v in target.items()
+            if k in reached and abs(reached[k] - v) > MOVE_SHORT_TOLERANCE
+        }
+        if rep.reached is not None and short:
+            # an arm/stop (or a stall) ends a move where it is, and the arm answers it: the
+            # needle is not where the pick needs it, so nothing may be drawn or pushed there
+            worst = max(short, key=lambda k: short[k])
+            raise RunFault(
+                f"the arm stopped short of its target ({worst} {short[worst]:.3f} off; "
+                "arm/stop, or a stall): check the arm, then resume"
+            )
         return reached
 
     def syringe(self, action: str, volume_ul: float) -> SyringeReply:

@@ -43,6 +43,7 @@ from colonypick.schemas.vision import SegmentReply
 from colonypick.services.common.geometry import GeometryError, HandEyeCorrection, PinholeCamera
 from colonypick.services.common.select import colony_features, parse_selection
 from colonypick.services.orchestrator.client import (
+    STROKE_DONE,
     ColonyFailed,
     DeviceFault,
     Frame,
@@ -802,6 +803,7 @@ class PickMachine:
                     run_id, cid, phase_time=("retract", time.perf_counter() - t0)
                 )
                 t0 = time.perf_counter()
+            self._check_sample(cid)
             self._set_state("DISPENSE")
             st.move(q_slot_above)
             st.move(q_slot)
@@ -859,6 +861,23 @@ class PickMachine:
             raise RunFault(
                 f"the syringe holds {held:.1f} uL (the sample of a pick that failed after its "
                 f"aspirate) before colony {colony_id}: empty it, then resume"
+            )
+
+    def _check_sample(self, colony_id: int) -> None:
+        """ColonyFailed when the syringe no longer holds the colony's sample, before its dispense.
+
+        A firmware reboot (the arm service killed, the cable pulled: an Uno resets when its port
+        is opened) drives the plunger home wherever the needle is, and the sample is gone. The
+        colony is then failed, not dispensed: its well stays used (it is past `sampled`), and
+        nothing is recorded as picked that no well holds. RunFault as `_held_before` when the
+        volume is unknown or the firmware rebooted since the run last knew it.
+        """
+        held = self._held_before(colony_id, "dispense")
+        if held < STROKE_DONE * self.cfg.dispense_ul:
+            raise ColonyFailed(
+                "sample_lost",
+                f"the syringe holds {held:.1f} uL before the dispense of {self.cfg.dispense_ul:g} "
+                "uL: the sample was lost (a firmware reboot empties it); the well is kept as used",
             )
 
     def _held_before(self, colony_id: int, action: str) -> float:

@@ -179,6 +179,19 @@ def test_syringe_aspirates_and_dispenses_microlitres(arm, session):
     rep = call(session, K.arm_syringe, SyringeRequest(action="dispense", volume_ul=100),
                SyringeReply, 20)
     assert rep.held_ul == pytest.approx(50, abs=1.0)
+    # a dispense of more than it holds is refused, even by the 2 uL of one colony's sample
+    # (the joint map's 1e-4 m tolerance is 5 uL of plunger: it used to be clamped and "done")
+    with pytest.raises(RemoteError) as e:
+        call(session, K.arm_syringe, SyringeRequest(action="dispense", volume_ul=52),
+             SyringeReply, 10)  # fmt: skip
+    assert e.value.error.code == "out_of_limits"
+    rep = call(session, K.arm_syringe, SyringeRequest(action="dispense", volume_ul=50),
+               SyringeReply, 20)  # fmt: skip
+    assert rep.held_ul == pytest.approx(0, abs=0.2)
+    with pytest.raises(RemoteError) as e:
+        call(session, K.arm_syringe, SyringeRequest(action="dispense", volume_ul=2),
+             SyringeReply, 10)  # fmt: skip
+    assert e.value.error.code == "out_of_limits" and "holds 0.0" in e.value.error.message
 
 
 def test_stop_holds_a_move_where_it_is(arm, session):

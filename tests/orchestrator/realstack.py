@@ -214,7 +214,11 @@ class Orch:
             st = self.status()
             if st.state not in ("IDLE", "DONE"):
                 self.control("abort")
-                self.wait_state("IDLE", "DONE", timeout_s=60)
+                # an abort from FAULT passes through FAULT on its way to IDLE
+                deadline = time.monotonic() + 60
+                while self.status().state not in ("IDLE", "DONE"):
+                    assert time.monotonic() < deadline, f"the abort never ended: {self.status()}"
+                    time.sleep(0.05)
             self.stop()
         self._events_sub.undeclare()
 

@@ -138,13 +138,6 @@ def test_a_pause_waits_for_the_needle_to_come_up_resume_goes_on_and_abort_ends(
     assert outcomes.count("picked") == 1 and None not in outcomes and "skipped" in outcomes
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 17 part 6 found: arm/stop mid-move makes the arm service answer the move with "
-    "the joints where it stopped (no error), and the orchestrator takes the move as done: it "
-    "draws the sample in the air above the colony and journals the colony as picked there "
-    "(services/orchestrator/machine.py _pick_down checks no reached joints against the sent ones)",
-)
 def test_an_arm_stop_while_the_needle_goes_down_draws_no_sample_where_it_stopped(
     real_stack: RealStack, orch: Orch
 ) -> None:
@@ -166,6 +159,8 @@ def test_an_arm_stop_while_the_needle_goes_down_draws_no_sample_where_it_stopped
     if max(abs(stopped.joints[k] - v) for k, v in sent.items()) < 0.005:
         pytest.skip("the stop reached the firmware after the descent had ended")
     st = orch.wait_state("DONE", "FAULT", "PAUSED", timeout_s=120)
+    # the move that stopped short is a FAULT for the person, not a pick
+    assert st.state == "FAULT" and "stopped short" in (st.reason or ""), st
     # no sample drawn where the arm stopped: a colony journalled as sampled (or picked) was
     # sampled just under the agar, inside its colony
     sampled = [p for p in orch.journal().picks(rep.run_id) if p.reached_point is not None]
