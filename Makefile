@@ -11,7 +11,7 @@ APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-de
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 STAMP := $(VENV)/.installed
 
-.PHONY: setup apt demo test lint bench clean
+.PHONY: setup apt demo test lint bench mutants clean
 
 setup: $(STAMP)
 
@@ -43,6 +43,13 @@ lint: setup
 
 bench: setup
 	$(BIN)/python bench/bus.py
+
+# mutation testing of the safety code (cosmic-ray, the `mutants` extra) and the firmware's checks,
+# in temporary copies of the checkout; the last stdout line is the JSON summary (tools/mutants/)
+mutants: setup
+	@$(BIN)/python -c 'import cosmic_ray' 2>/dev/null || \
+		$(BIN)/python -m pip install -q -c constraints.txt -e '.[mutants]'
+	$(BIN)/python tools/mutants/run.py
 
 clean:
 	rm -rf $(VENV) build firmware/build runs .pytest_cache .mypy_cache .ruff_cache
