@@ -38,7 +38,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +109,8 @@ def run(cmd: list[str], cwd: Path, timeout_s: float) -> tuple[int | None, str]:
                          stderr=subprocess.STDOUT, text=True, start_new_session=True)
     with _live_lock:
         _live.add(p)
+    if _stop.is_set():  # started while the run was being stopped
+        _killpg(p)
     try:
         out, _ = p.communicate(timeout=timeout_s)
         return p.returncode, out[-3000:]
@@ -124,6 +126,10 @@ def run(cmd: list[str], cwd: Path, timeout_s: float) -> tuple[int | None, str]:
 def _killpg(p: subprocess.Popen[str]) -> None:
     with contextlib.suppress(ProcessLookupError):
         os.killpg(p.pid, signal.SIGKILL)
+
+
+def _interrupted(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def kill_live() -> None:
@@ -145,8 +151,13 @@ def check_copy_imports(copy: Path) -> None:
 
 
 def pytest_cmd(tests: tuple[str, ...]) -> list[str]:
-    """The fast test command of a group or mutant: stop at the first failure."""
-    return [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
+    """The fast test command of a group or mutant: stop at the first failure.
+
+    Without hypothesis's pytest plugin, whose import is half of pytest's start here (none of
+    these tests uses it; a test that did would still run, without the plugin's options).
+    """
+    return [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
+            "-p", "no:hypothesispytest", *tests]
 
 
 def run_tests(copy: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[bool, str]:
@@ -353,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
                 jobs.append((g.name, lambda c, w, g=g: run_group(c, w, g)))
     if "named" in parts:
         jobs.append(("named", lambda c, w: run_mutants(c, NAMED, "named")))
+    for sig in (signal.SIGINT, signal.SIGTERM):  # a kill cleans up as Ctrl-C does (even where
+        signal.signal(sig, _interrupted)  # a background job was started with SIGINT ignored)
     t0 = time.monotonic()
     tmp = Path(tempfile.mkdtemp(prefix="colonypick-mutants-"))
     results: list[dict[str, Any]] = []
@@ -377,6 +390,12 @@ def main(argv: list[str] | None = None) -> int:
         with ThreadPoolExecutor(max_workers=slots.qsize()) as ex:
             futures = [ex.submit(job, fn) for _name, fn in jobs]
             try:
+                # short waits: the main thread must run to take Ctrl-C (a blocked wait never does)
+                while not all(f.done() for f in futures):
+                    wait(futures, timeout=0.5, return_when=FIRST_EXCEPTION)
+                    for f in futures:
+                        if f.done() and f.exception() is not None:
+                            raise f.exception()  # type: ignore[misc]
                 for f in futures:
                     results += f.result()
             except BaseException:
@@ -397,4 +416,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt as exc:
+        log(f"interrupted ({exc or 'Ctrl-C'}): the copies are removed, the checkout is untouched")
+        sys.exit(130)
