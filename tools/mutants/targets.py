@@ -51,7 +51,8 @@ ACL_TESTS = (
 )
 
 GROUPS: tuple[Group, ...] = (
-    Group("arm-protocol", "services/arm/protocol.py", ("tests/arm/test_protocol.py",),
+    Group("arm-protocol", "services/arm/protocol.py",
+          ("tests/arm/test_protocol.py", "tests/arm/test_protocol_edges.py"),
           functions=("crc8", "encode", "decode", "feed", "parse_status", "host_silent",
                      "stopped", "moving")),
     Group("arm-jointmap", "services/arm/jointmap.py",
@@ -63,7 +64,8 @@ GROUPS: tuple[Group, ...] = (
     Group("journal-picks", "services/orchestrator/journal.py",
           ("tests/orchestrator/test_journal.py",),
           functions=("begin_pick", "finish_pick")),
-    Group("vision-rim", "services/vision/picks.py", (RIM,), functions=("reject_reason",)),
+    Group("vision-rim", "services/vision/picks.py", ("tests/vision/test_pick_filters.py", RIM),
+          functions=("reject_reason",)),
     Group("acl", "colonypick/secure.py", ACL_TESTS,
           functions=("arm_motion", "_always", "grants", "_in_table_order")),
 )
