@@ -79,6 +79,8 @@ def test_the_line_reader_keeps_each_line_from_its_last_dollar() -> None:
     assert r.feed(b"$1 A*00\n$2 B*00\n") == [b"$1 A*00", b"$2 B*00"]
     assert r.feed(b"\n\r\n") == []  # blank lines are dropped, not returned
     assert r.feed(b"noise$3 C*00\nx") == [b"$3 C*00"] and r.dropped == 5
+    assert r.feed(b"\n#$5 E*00\n") == [b"x", b"$5 E*00"] and r.dropped == 6  # one byte of noise
+    assert r.feed(b"x") == []
     assert r.pending == 1
     assert r.feed(b"y\n") == [b"xy"]  # a line without `$` is kept whole (decode refuses it)
     assert r.feed(b"$4") == [] and r.feed(b" D*00\n") == [b"$4 D*00"]  # split across chunks
@@ -96,3 +98,5 @@ def test_an_overlong_line_is_cut_to_its_last_frame_or_dropped() -> None:
     assert r.feed(b"$0123456789") == [] and r.pending == 0  # the frame itself is too long
     r = LineReader(max_line=10)
     assert r.feed(b"xx$23456789") == [] and r.pending == 9  # 9 from its `$`: within the bound
+    r = LineReader(max_line=10)
+    assert r.feed(b"x$123456789") == [] and r.pending == 10  # 10 from its `$`: on the bound
