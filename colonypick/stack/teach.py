@@ -13,9 +13,12 @@ ruamel.yaml's round trip):
 
 Every jog is a tip target in the `base` frame, solved by `ik/solve` with the syringe pointing
 down and checked by the arm service against its limits like any motion; a target IK cannot
-reach, or below the bench (z < 0), leaves the arm where it is, with the reason. Jogs start after
-`o` has put the tip above the station file's plate centre (so the first motion is a known one,
-not a jump from wherever the arm was). Space stops the arm at once (`arm/stop`).
+reach, below the bench (z < 0), or whose solution turns any joint by more than `MAX_JOG_RAD`
+(another arm configuration: the needle would sweep) leaves the arm where it is, with the reason.
+Jogs start after `o` has put the tip above the station file's plate centre (so the first motion
+is a known one, not a jump from wherever the arm was). A jog is at most 10 mm and waits for its
+move; keys pressed meanwhile are dropped, so a held key never queues motions. Space, between
+jogs, stops the arm (`arm/stop`).
 
 Keys: arrows move x/y (up: away from the base, +x; left: +y), Page Up / Page Down move z,
 `[` / `]` make the step smaller / larger (0.1 to 10 mm), `o` go to the start point, `p` `g` `a`
@@ -40,6 +43,7 @@ PITCH_M = 0.009
 A1_TO_H12_M = math.hypot(7 * PITCH_M, 11 * PITCH_M)
 A1_TO_H12_SLACK_M = 0.003
 START_ABOVE_M = 0.03  # the start point: this far above the agar, over the plate centre
+MAX_JOG_RAD = 0.35  # a jog's solution may turn a joint by at most this (20 deg) [rad]
 
 
 class TeachError(RuntimeError):
@@ -119,6 +123,9 @@ def write_station_file(path: Path, orchestrator: dict[str, Any]) -> None:
                     dest = dests[name] = CommentedMap()
                 for k, v in fields.items():
                     dest[k] = flow(v) if isinstance(v, list) else v
+                for k in ("slots", "pitch_m", "rows", "cols"):  # the taught grid replaces them
+                    if k in dest:
+                        del dest[k]
         else:
             section[key] = flow(value) if isinstance(value, list) else value
     tmp = path.with_name(path.name + ".tmp")
@@ -187,6 +194,16 @@ class Teacher:
         if res.solution is None:
             why = res.error.message if res.error else "no solution"
             raise TeachError(f"cannot reach {_mm(target)}: {why}")
+        now = arm_joints(self.joints())
+        if self.started:  # a jog, not the start move: no jump to another configuration
+            turn = {k: abs(v - now[k]) for k, v in arm_joints(res.solution.joints).items()
+                    if k in now}  # fmt: skip
+            worst = max(turn, key=lambda k: turn[k]) if turn else None
+            if worst is not None and turn[worst] > MAX_JOG_RAD:
+                raise TeachError(
+                    f"{_mm(target)} needs {worst} turned by {turn[worst]:.2f} rad: another arm "
+                    "configuration; jog in smaller steps or press o"
+                )
         try:
             moved = call(
                 self.station.session, self.station.keys.arm_move,
@@ -235,6 +252,14 @@ class Teacher:
         """Record the tip's point as `plate`, `agar`, `a1` or `h12`."""
         if self.tip is None:
             raise TeachError("nothing to record yet: press o, then jog")
+        dest = self.cfg.destinations.get(self.destination)
+        if what in ("a1", "h12") and dest is not None and (
+            dest.kind != "plate96" or dest.slots is not None
+        ):
+            raise TeachError(
+                f"{self.destination} is a {dest.kind}{' of explicit slots' if dest.slots else ''}"
+                " in the station file: a and h teach a 96-well plate's grid"
+            )
         self.taught.points[what] = self.tip
         return self.tip
 
@@ -277,6 +302,7 @@ def _loop(scr: Any, teacher: Teacher, path: Path) -> int:
             scr.addstr(5 + k, 2, f"{label:<13} {_mm(p) if p else '-'}")
         scr.addstr(10, 0, message[: max(10, curses.COLS - 1)])
         scr.refresh()
+        curses.flushinp()  # keys pressed during the last move are dropped, never queued
         key = scr.getch()
         try:
             if key in moves:

@@ -65,8 +65,17 @@ def cmd_view(args: argparse.Namespace) -> int:
     runs_dir = Path(cfg.runs_dir)
     journal = Path(cfg.journal_file())
     hub = Hub(session, bus.station, runs_dir.resolve(), journal.resolve(), cfg.destinations)
-    app = create_app(hub, token)
+    hosts = (
+        {f"{h}:{args.port}" for h in ("127.0.0.1", "localhost", "[::1]")}
+        if _loopback(args.host)
+        else None
+    )
+    app = create_app(hub, token, hosts)
     shown = "localhost" if _loopback(args.host) else args.host
+    if args.host in ("0.0.0.0", "::", ""):
+        import socket
+
+        shown = socket.getfqdn() or socket.gethostname()  # an address a phone can open
     url = f"http://{shown}:{args.port}/" + (f"?token={token}" if token else "")
     where = config_file(args.config)
     print(f"colonypick view of station {bus.station}: open {url}"

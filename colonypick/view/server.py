@@ -30,6 +30,7 @@ import logging
 import secrets
 import threading
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,7 @@ STATIC = Path(__file__).resolve().parent / "static"
 STATUS_HZ = 4.0
 EVENTS_KEPT = 200
 COOKIE = "colonypick_view"
+BUTTONS = ThreadPoolExecutor(max_workers=4, thread_name_prefix="view-button")
 
 
 @dataclass
@@ -311,8 +313,19 @@ class Hub:
                 s.undeclare()
 
 
-def create_app(hub: Hub, token: str | None = None) -> Any:
-    """The FastAPI app of the page; `token` (when set) is asked of every request."""
+def create_app(hub: Hub, token: str | None = None, hosts: set[str] | None = None) -> Any:
+    """The FastAPI app of the page.
+
+    Args:
+        hub: the bus side.
+        token: when set, asked of every request (query `token`, then the cookie).
+        hosts: when set, the only `Host` headers answered (on loopback: a page of another site
+            cannot reach the view through DNS rebinding).
+
+    Every POST must be `application/json` (a form of another site cannot send it without a
+    preflight the view never grants) and, when the browser names its `Origin`, come from the
+    view's own: no other page open in the bench PC's browser can press a button.
+    """
     from fastapi import FastAPI, HTTPException
     from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
     from fastapi.staticfiles import StaticFiles
@@ -323,10 +336,23 @@ def create_app(hub: Hub, token: str | None = None) -> Any:
 
     @app.middleware("http")
     async def guard(request: Request, call_next: Any) -> Any:
+        host = request.headers.get("host", "")
+        if hosts is not None and host not in hosts:
+            return JSONResponse({"error": f"this view does not answer for host {host!r}"},
+                                status_code=403)  # fmt: skip
+        if request.method not in ("GET", "HEAD"):
+            kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+            if kind != "application/json":
+                return JSONResponse({"error": "a POST must be application/json"},
+                                    status_code=415)  # fmt: skip
+            origin = request.headers.get("origin")
+            if origin is not None and origin != f"http://{host}":
+                return JSONResponse({"error": f"requests from {origin} are refused"},
+                                    status_code=403)  # fmt: skip
         if token is None:
             return await call_next(request)
         given = request.query_params.get("token") or request.cookies.get(COOKIE) or ""
-        if not hmac.compare_digest(given, token):
+        if not hmac.compare_digest(given.encode(), token.encode()):
             return JSONResponse({"error": "this page needs the token `colonypick view` printed"},
                                 status_code=401)  # fmt: skip
         response = await call_next(request)
@@ -342,7 +368,8 @@ def create_app(hub: Hub, token: str | None = None) -> Any:
 
     async def blocking(fn: Any, *args: Any) -> Any:
         try:
-            return await asyncio.to_thread(fn, *args)
+            # the buttons' own threads: open streams waiting in the default pool never delay Stop
+            return await asyncio.get_running_loop().run_in_executor(BUTTONS, lambda: fn(*args))
         except RemoteError as exc:
             raise HTTPException(409, f"{exc.error.code}: {exc.error.message}") from exc
         except bus.CallError as exc:
@@ -355,8 +382,9 @@ def create_app(hub: Hub, token: str | None = None) -> Any:
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
-    if hub.runs_dir is not None and hub.runs_dir.is_dir():
-        app.mount("/records", StaticFiles(directory=hub.runs_dir, html=True), name="records")
+    if hub.runs_dir is not None:  # also when the first run has not made the folder yet
+        app.mount("/records", StaticFiles(directory=hub.runs_dir, html=True, check_dir=False),
+                  name="records")  # fmt: skip
 
     @app.get("/api/stream")
     async def stream(request: Request) -> Any:

@@ -579,10 +579,13 @@ class ArmDriver:
         latched beside it is for a person to read. Then it stays, and every move is refused
         (`HostSilence` again) until `clear_faults` (the arm service's home does it).
         """
-        flags = st
+        # the flags of now, not of the status that reported the stop: a fault latched since
+        # would be wiped unseen by the F below
+        flags = None
+        with contextlib.suppress(LinkError, protocol.ProtocolError):
+            flags = self.status()
         if flags is None:
-            with contextlib.suppress(LinkError, protocol.ProtocolError):
-                flags = self.status()
+            flags = st
         others = [n for n in (flags.fault_names() if flags else []) if n != "host_silent"]
         if flags is not None and not others:
             with contextlib.suppress(LinkError):

@@ -302,7 +302,8 @@ class ArmHandlers:
         lo, hi = cal.effective_limits()
         # the slack is a volume, not the joint map's angle tolerance (1e-4 m of plunger is 5 uL:
         # a 2 uL dispense from an empty syringe was clamped to nothing and answered as done)
-        slack = SYRINGE_SLACK_UL / self.cfg.ul_per_m()
+        # ...and at least one centidegree of the plunger's servo (a coarse plunger rounds more)
+        slack = max(SYRINGE_SLACK_UL / self.cfg.ul_per_m(), 0.01 / cal.scale)
         if target > hi + slack:
             raise ServiceError(
                 "out_of_limits",

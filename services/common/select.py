@@ -139,9 +139,11 @@ class Clause:
         """Whether the clause is true of `features` (a None feature makes it false)."""
         v = features.get(self.name)
         if v is None:
-            if self.name != "isolation_mm":
+            # isolation_mm present and None: measured, and no neighbour (farther than any gap);
+            # absent: not measured (an old vision service, no back-projection), which fails
+            if self.name != "isolation_mm" or self.name not in features:
                 return False
-            v = math.inf  # no neighbour: farther than any gap
+            v = math.inf
         if self.op == "in":
             return v in self.values
         if self.op == "not in":
@@ -451,7 +453,7 @@ def colony_features(colony: Any, mm_per_px: float) -> dict[str, Any]:
     def mm(px: float | None) -> float | None:
         return None if px is None else _round(px * mm_per_px)
 
-    return {
+    out = {
         "diameter_mm": mm(f.diameter_px) if f else None,
         "area_mm2": _round(colony.area_px * mm_per_px * mm_per_px),
         "circularity": _round(colony.circularity),
@@ -462,6 +464,9 @@ def colony_features(colony: Any, mm_per_px: float) -> dict[str, Any]:
         "lightness": _round(f.lightness) if f else None,
         "colour": f.colour if f else None,
     }
+    if f is None:
+        del out["isolation_mm"]  # not measured: unlike None (measured, no neighbour), it fails
+    return out
 
 
 def _round(v: float) -> float:

@@ -74,8 +74,12 @@ STROKE_NOT_DONE = 0.1
 """Share of a stroke under which an interrupted stroke counts as not done (sent again)."""
 
 
-MOVE_SHORT_TOLERANCE = 0.005
-"""A move whose reached joint is further than this from its target [rad, m] stopped short."""
+MOVE_SHORT_TOLERANCE = 1e-3
+"""A move whose reached joint is further than this from its target [rad, m] stopped short.
+
+The firmware's reached position is its own commanded one (hobby servos report none), which ends
+on the target to within a centidegree (1.7e-4 rad); 1e-3 rad is about 0.2 mm of tip on the
+reference arm, under the 0.5 mm the needle goes into the agar."""
 
 
 class ColonyFailed(Exception):
@@ -431,12 +435,12 @@ class StationClient:
             if k in reached and abs(reached[k] - v) > MOVE_SHORT_TOLERANCE
         }
         if rep.reached is not None and short:
-            # an arm/stop (or a stall) ends a move where it is, and the arm answers it: the
+            # an arm/stop ends a move where it is, and the arm answers it: the
             # needle is not where the pick needs it, so nothing may be drawn or pushed there
             worst = max(short, key=lambda k: short[k])
             raise RunFault(
-                f"the arm stopped short of its target ({worst} {short[worst]:.3f} off; "
-                "arm/stop, or a stall): check the arm, then resume"
+                f"the arm stopped short of its target ({worst} {short[worst]:.4f} off; "
+                "arm/stop?): check the arm, then resume"
             )
         return reached
 

@@ -111,6 +111,7 @@ CREATE TABLE IF NOT EXISTS picks (
     finished_s REAL,
     held_before_ul REAL,
     dispense_before_ul REAL,
+    intent_boot_s REAL,
     PRIMARY KEY (run_id, colony_id),
     FOREIGN KEY (run_id, colony_id) REFERENCES detections(run_id, colony_id)
 );
@@ -210,6 +211,7 @@ class PickRecord:
     finished_s: float | None = None
     held_before_ul: float | None = None  # syringe volume when the aspirate was sent [uL]
     dispense_before_ul: float | None = None  # syringe volume when the dispense was sent [uL]
+    intent_boot_s: float | None = None  # the arm's firmware run (`booted_s`) of the last intent
     destination: str | None = None  # the named destination the slot belongs to
     well: str | None = None  # the slot's name: A1..H12 on a 96-well plate, S1.. on a dish
 
@@ -275,6 +277,8 @@ class Journal:
                 self._db.execute(f"ALTER TABLE picks ADD COLUMN {col}")
         if "dispense_before_ul" not in cols:  # schema 1: no dispense intent
             self._db.execute("ALTER TABLE picks ADD COLUMN dispense_before_ul REAL")
+        if "intent_boot_s" not in cols:  # written before intents named the firmware run
+            self._db.execute("ALTER TABLE picks ADD COLUMN intent_boot_s REAL")
         dcols = {r["name"] for r in self._db.execute("PRAGMA table_info(detections)")}
         if "features" not in dcols:  # written before selection by features
             self._db.execute("ALTER TABLE detections ADD COLUMN features TEXT")
@@ -523,6 +527,7 @@ class Journal:
             finished_s=r["finished_s"],
             held_before_ul=r["held_before_ul"],
             dispense_before_ul=r["dispense_before_ul"],
+            intent_boot_s=r["intent_boot_s"],
             destination=r["destination"],
             well=r["well"],
         )
@@ -633,13 +638,16 @@ class Journal:
         phase_time: tuple[str, float] | None = None,
         held_before_ul: float | None = None,
         dispense_before_ul: float | None = None,
+        intent_boot_s: float | None = None,
     ) -> None:
         """Store what was measured on an unfinished pick; `phase` only moves forward.
 
         `phase_time` is (phase name, seconds) and adds to that phase's time. `held_before_ul` /
         `dispense_before_ul` are the syringe volumes read just before the aspirate / dispense was
-        sent [uL], stored with its intent (`aspirating` / `dispensing`). `aspirate` is accepted
-        as schema 1's name of `aspirating`.
+        sent [uL], stored with its intent (`aspirating` / `dispensing`), and `intent_boot_s` the
+        arm's firmware run they were read in (`ArmState.booted_s`: compared for equality only,
+        as it is another machine's clock). `aspirate` is accepted as schema 1's name of
+        `aspirating`.
         """
         if phase is not None:
             phase = PHASE_ALIASES.get(phase, phase)
@@ -668,6 +676,7 @@ class Journal:
             for name, vol in (
                 ("held_before_ul", held_before_ul),
                 ("dispense_before_ul", dispense_before_ul),
+                ("intent_boot_s", intent_boot_s),
             ):
                 if vol is not None:
                     sets.append(f"{name}=?")

@@ -151,6 +151,13 @@ class RunClient(StationClient):
             return None
         return float(latest[0].booted_s), float(latest[0].held_ul)
 
+    def arm_names_boots(self) -> bool | None:
+        """Whether a fresh arm/state of a connected arm tells its firmware run; None: no state."""
+        latest = self._arm_state.get(max_age_s=2.0)
+        if latest is None or not latest[0].connected:
+            return None
+        return latest[0].booted_s is not None
+
     def check_boot(self, colony_id: int | None, what: str) -> None:
         """RunFault when the arm's firmware rebooted since the run last knew its syringe.
 
@@ -207,6 +214,9 @@ class RunClient(StationClient):
             # the volume before was read under the firmware run the run knows (`_held_before`)
             self.check_boot(None, f"{action} (its reply lost)")
             done = super().stroke_done(action, before_ul, volume_ul)
+            # the volume it judged from must be of the same firmware run (a reboot while it
+            # waited for a connected arm/state would read the boot's 0 uL)
+            self.check_boot(None, f"{action} (its reply lost)")
             if done is not None or not (was_missing or self.missing(["arm"])):
                 return done
             logger.info("the arm is out of reach: its %s is judged once it is back", action)
@@ -831,14 +841,19 @@ class PickMachine:
         crash at any point leaves either no intent (nothing sent) or one a resume can judge.
         """
         held = self._held_before(colony_id, action)
+        boot = self.station.arm_boot()  # the firmware run that volume belongs to
+        boot_s = None if boot is None else boot[0]
         test_kill_point(f"{action}.before_intent")
         if action == "aspirate":
-            self.journal.update_pick(run_id, colony_id, phase="aspirating", held_before_ul=held)
+            self.journal.update_pick(
+                run_id, colony_id, phase="aspirating", held_before_ul=held, intent_boot_s=boot_s
+            )
             volume = self.cfg.aspirate_ul
         else:
             self.journal.update_pick(
-                run_id, colony_id, phase="dispensing", dispense_before_ul=held
-            )
+                run_id, colony_id, phase="dispensing", dispense_before_ul=held,
+                intent_boot_s=boot_s,
+            )  # fmt: skip
             volume = self.cfg.dispense_ul
         test_kill_point(f"{action}.intent")
         self.station.syringe(action, volume)
@@ -914,9 +929,21 @@ class PickMachine:
                 "colony %d: its %s intent has no volume; sending it again", rec.colony_id, action
             )
             return False
-        # the intent's volume is of the firmware run before a reboot since the pick began
-        boot = self.station.arm_boot()
-        if boot is not None and rec.started_s is not None and boot[0] > rec.started_s:
+        # the intent's volume is of the firmware run it names: any other run (a reboot since)
+        # tells nothing about the stroke. Equality only: booted_s is the arm host's clock.
+        boot = self._fresh_boot()
+        if boot is None and self.station.arm_names_boots() is False:
+            pass  # an arm service older than booted_s: nothing to compare (as before it)
+        elif boot is None:
+            raise RunFault(
+                f"colony {rec.colony_id}: cannot tell whether its {action} happened (no fresh "
+                "arm/state of a connected arm names its firmware run); check the arm, then resume"
+            )
+        elif rec.intent_boot_s is not None:
+            if boot[0] != rec.intent_boot_s:
+                raise RunFault(reboot_message(rec.colony_id, action, boot[1]))
+        elif rec.started_s is not None and boot[0] > rec.started_s:
+            # an intent journalled before it named its firmware run: the older, same-host rule
             raise RunFault(reboot_message(rec.colony_id, action, boot[1]))
         done = self.station.stroke_done(action, before, volume)
         if done is None:
@@ -929,6 +956,20 @@ class PickMachine:
             "happened" if done else "did not happen; sending it",
         )  # fmt: skip
         return done
+
+    def _fresh_boot(self) -> tuple[float, float] | None:
+        """`arm_boot()`, waiting (PAUSED while the arm is missing) up to `FRESH_STATE_WAIT_S`."""
+        deadline = time.monotonic() + FRESH_STATE_WAIT_S
+        boot = self.station.arm_boot()
+        while boot is None and time.monotonic() < deadline:
+            if self.station.arm_names_boots() is False:
+                return None  # connected, fresh, and it names no firmware runs
+            if self.station.missing(["arm"]):
+                self.need(["arm"])
+                deadline = time.monotonic() + FRESH_STATE_WAIT_S
+            time.sleep(0.05)
+            boot = self.station.arm_boot()
+        return boot
 
     def _after_fault_homing(self, run_id: str, colony_id: int) -> None:
         """Fail a colony that was mid-stroke when its run faulted, keeping its well.

@@ -65,7 +65,9 @@ class PlateMap:
     def cell(self, w: PlateWell, sources: Mapping[str, set[str]]) -> str:
         """The CSV cell of a used well: `SOURCE:COLONY`, `@RUN` added when the name is shared."""
         text = f"{w.source}:{w.colony_id}"
-        return text + f"@{w.run_id}" if len(sources.get(w.source, ())) > 1 else text
+        text = text + f"@{w.run_id}" if len(sources.get(w.source, ())) > 1 else text
+        # a plate named "=..." must not become a spreadsheet formula when the CSV is opened
+        return "'" + text if text[:1] in ("=", "+", "-", "@", "\t", "\r") else text
 
 
 def _grid(kind: str, layout: DestinationConfig | None) -> tuple[int, int]:

@@ -160,6 +160,13 @@ class Orchestrator:
                 except SelectError as exc:
                     raise ServiceError("invalid_request", str(exc), exc.details()) from None
             unfinished = self.journal.unfinished_run(self.cfg.bus.station)
+            if unfinished is not None and req.dry_run:
+                # a dry run must never turn into the resumed run, which picks
+                raise ServiceError(
+                    "invalid_request",
+                    f"run {unfinished.run_id} is unfinished: resume or abort it before a dry run",
+                    {"run_id": unfinished.run_id},
+                )
             if unfinished is not None:
                 self.machine.launch(unfinished.run_id)
                 return RunReply(

@@ -55,6 +55,9 @@ def test_every_operator(expr: str, white: bool, blue: bool) -> None:
 def test_an_unknown_feature_fails_and_a_missing_neighbour_is_farthest() -> None:
     assert not parse_selection("rim_mm >= 0").holds({**WHITE, "rim_mm": None})
     assert parse_selection("isolation_mm >= 100").holds({**WHITE, "isolation_mm": None})
+    # not measured at all (an old vision service, no back-projection): it fails, never passes
+    unmeasured = {k: v for k, v in WHITE.items() if k != "isolation_mm"}
+    assert not parse_selection("isolation_mm >= 1").holds(unmeasured)
     why = parse_selection("rim_mm >= 5").explain({**WHITE, "rim_mm": None})
     assert why == "rim_mm >= 5 (rim_mm is unknown)"
     why = parse_selection("not (hue > 1 and rim_mm > 1)").explain(WHITE)

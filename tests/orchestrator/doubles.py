@@ -86,6 +86,7 @@ class World:
     lose_held_aspirate: bool = False  # ...and that aspirate never reached the syringe
     state_muted: bool = False  # no arm/state while set: the arm is up but tells no volume
     syringe_calls: int = 0  # aspirate commands received
+    spill_on_move: int | None = None  # at this move (1-based) the syringe empties (a reboot)
     held_reply: threading.Event = field(default_factory=threading.Event)
     release: threading.Event = field(default_factory=threading.Event)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -285,6 +286,8 @@ class Station:
             w.moves += 1
             if w.fault_on_move is not None and w.moves == w.fault_on_move:
                 raise ServiceError("device_fault", "servo 2 stalled")
+            if w.spill_on_move is not None and w.moves == w.spill_on_move:
+                w.held_ul = 0.0  # the plunger went home: the sample is on the bench
         time.sleep(w.move_s)
         with w.lock:
             w.joints.update(req.joints)

@@ -10,6 +10,7 @@ import subprocess
 from pathlib import Path
 
 import cv2
+import pytest
 
 from colonypick.services.orchestrator import report as report_mod
 from colonypick.stack.supervisor import colonypick_argv
@@ -145,3 +146,19 @@ def test_a_dry_run_plans_and_records_but_moves_no_further_than_the_hover_pose(
     st = h.wait_state("DONE")
     assert st.run_id == rep.run_id and st.wells == ["A1", "A2", "A3"]
     assert st.counts.planned == 3 and st.counts.picked == 3
+
+
+def test_a_dry_run_never_turns_into_the_unfinished_run_it_would_resume(harness) -> None:  # noqa: F811
+    from colonypick.services.common.bus import RemoteError
+    from tests.orchestrator.doubles import World
+
+    h = harness(World(colonies=list(COLONIES), move_s=0.3), auto_resume=False, **named())
+    rep = h.run()
+    h.wait_state("APPROACH", "SAMPLE", "RETRACT", "DISPENSE")
+    h.stop_orchestrator()  # the run is left unfinished in the journal
+    h.start_orchestrator()
+    moves = h.world.moves
+    with pytest.raises(RemoteError) as exc:
+        h.run(dry_run=True)
+    assert exc.value.error.code == "invalid_request" and rep.run_id in exc.value.error.message
+    assert h.status().state == "IDLE" and h.world.moves == moves  # nothing was resumed

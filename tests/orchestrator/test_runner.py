@@ -750,3 +750,17 @@ def test_a_run_and_a_resume_at_once_start_one_run_thread(router, tmp_path) -> No
         orch.close()
         journal.close()
         session.close()
+
+
+def test_a_sample_lost_before_its_dispense_fails_the_colony_and_keeps_its_well(harness) -> None:
+    # moves: hover, above, down, (aspirate), back up: the syringe empties during that retract,
+    # as when the arm's firmware reboots with a sample in it; slow moves let arm/state tell it
+    h = harness(World(colonies=[COLONIES[0]], move_s=0.4, spill_on_move=4))
+    rep = h.run()
+    st = h.wait_state("DONE")
+    assert st.counts.picked == 0 and st.counts.failed == 1
+    j = h.journal()
+    (p,) = j.picks(rep.run_id)
+    assert p.outcome == "failed" and "sample_lost" in (p.reason or "")
+    assert h.world.dispenses == []  # nothing pushed into the well
+    assert [w.colony_id for w in j.used_wells("default")] == [p.colony_id]  # the well stays used
