@@ -9,9 +9,9 @@ import pytest
 
 pytest.importorskip("fastapi")
 
-from fastapi.testclient import TestClient  # noqa: E402
+from fastapi.testclient import TestClient
 
-from colonypick.view.server import Hub, create_app  # noqa: E402
+from colonypick.view.server import Hub, create_app
 
 LOCAL = {"127.0.0.1:8080", "localhost:8080", "[::1]:8080"}
 
