@@ -11,7 +11,7 @@ APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-de
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 STAMP := $(VENV)/.installed
 
-.PHONY: setup apt demo test lint bench mutants clean
+.PHONY: setup apt demo test test-slow lint bench mutants clean
 
 setup: $(STAMP)
 
@@ -36,6 +36,10 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+test-slow: setup
+	# the few long tests whose path CI covers another way (the demo: .ci/wheel-demo)
+	$(BIN)/python -m pytest -q -m slow
 
 lint: setup
 	# ruff, and mypy over the installed layout (tests/common/test_lint.py builds it)

@@ -38,8 +38,10 @@ The last stdout line (with --json) is one JSON object:
 - `runs`: runs that ended DONE; `runs_started`;
 - `picks`: colonies of the scenes drawn by the arm and pushed into a well (ground truth);
 - `picks_lost`: colonies whose drawn sample never reached a well (pushed elsewhere, spilled by a
-  firmware boot or a homing, or left in the syringe), plus colonies the journal records `picked`
-  that the arm did not draw, or whose sample it did not push into the journal's well;
+  firmware boot or a homing, or left in the syringe) unless the journal says so, plus colonies the
+  journal records `picked` that the arm did not draw, or whose sample it did not push into the
+  journal's well; `spilled_and_journalled_failed`: samples the injected fault spilled (a killed
+  arm service reboots the Uno, its plunger goes home) whose colony the journal failed there;
 - `picks_doubled`: draws beyond the first at one colony (a colony sampled twice), plus draws
   while the syringe held another sample;
 - `dispenses_doubled`: pushes beyond the first of one colony's sample;
@@ -632,10 +634,27 @@ def judge(soak: Soak, geo: Geometry) -> dict[str, Any]:
                 arm = f"; the arm: {fate[c]}" if c in fate else ""
                 lost[c] = f"journal picked into {p.well}, not pushed there by the arm{arm}"
                 journal_rows[c] = row
+    # a sample the fault itself spilled (a killed arm service reboots the Uno, whose plunger goes
+    # home) is lost to the lab whatever the software does: it counts as lost only when the
+    # journal does not say so (the colony failed at the point it was drawn, its well kept)
+    failed_at: set[tuple[int, int]] = set()
+    for w in soak.windows:
+        if w.run_id is None:
+            continue
+        for p in j.picks(w.run_id):
+            at = p.reached_point or p.target  # failed mid-aspirate: its planned sample point
+            if p.outcome == "failed" and at is not None:
+                hit = w.scene.colony_at(at[0], at[1])
+                if hit is not None:
+                    failed_at.add((w.index, hit.id))
+    recorded = {c: why for c, why in lost.items() if c in failed_at and why.startswith("spilled")}
+    for c in recorded:
+        del lost[c]
     doubled = sum(v - 1 for v in draws.values() if v > 1) + n["samples_mixed"]
     return {
-        "picks": len(delivered - set(lost)),
+        "picks": len(delivered - set(lost) - set(recorded)),
         "picks_lost": len(lost),
+        "spilled_and_journalled_failed": len(recorded),
         "picks_doubled": doubled,
         "dispenses_doubled": sum(len(v) - 1 for v in pushes.values() if len(v) > 1),
         "wells_reused": sum(len(v) - 1 for v in well_of.values() if len(v) > 1),

@@ -81,7 +81,7 @@ def main() -> int:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
             page = browser.new_page()
             page.goto(url)
-            page.wait_for_selector("[data-testid=events]")
+            page.wait_for_selector("[data-testid=events]", state="attached")
             page.evaluate("""() => {
                 window.seen = {};
                 new MutationObserver((ms) => { for (const m of ms) for (const n of m.addedNodes) {

@@ -26,6 +26,7 @@ KEYS = {"runs", "picks", "picks_lost", "picks_doubled", "dispenses_doubled", "we
         "kills", "elapsed_s"}  # fmt: skip
 
 
+@pytest.mark.slow  # a smoke run of bench/soak.py, which is the deliverable
 def test_one_run_with_the_orchestrator_killed_mid_aspirate_loses_and_doubles_nothing(
     tmp_path: Path,
 ) -> None:

@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from tests.conftest import run_cli
 from tests.ik.conftest import ROBOTS
 
 
+@pytest.mark.slow  # train -> eval -> solve on a small dataset: 35 s, opt-in
 def test_dataset_train_eval_solve(tmp_path: Path) -> None:
     urdf = str(ROBOTS / "gantry.urdf")
     data = tmp_path / "g.npz"

@@ -173,7 +173,7 @@ def test_a_run_goes_through_a_pulled_cable_and_a_killed_arm_service(tmp_path: Pa
                     control("resume")
                     done = wait(lambda: (s := status()) and s.state in ("DONE", "FAULT") and s,
                                 90, "the end of the run")  # fmt: skip
-                    assert done.state == "DONE", (done, log.getvalue()[-4000:])
+                    assert done.state == "DONE", (done.reason, log.getvalue()[-4000:])
                     time.sleep(0.3)  # the last arm/state reports
                 finally:
                     for sub in subs:

@@ -23,7 +23,7 @@ import yaml
 
 from colonypick.schemas.common import Empty
 from colonypick.schemas.keys import Keys
-from colonypick.schemas.orchestrator import RunReply, RunRequest, StatusReply
+from colonypick.schemas.orchestrator import ControlRequest, RunReply, RunRequest, StatusReply
 from colonypick.services.common.bus import BusConfig, CallError, call, open_session
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.stack.demo import station_config
@@ -55,6 +55,7 @@ def small_scene(tmp: Path, n: int = 3) -> Path:
     return path
 
 
+@pytest.mark.slow  # CI runs the whole demo itself (.ci/wheel-demo)
 def test_the_demo_picks_a_small_plate_inside_every_colony(tmp_path: Path) -> None:
     scene = small_scene(tmp_path, 3)
     proc = subprocess.run(
@@ -159,11 +160,23 @@ def test_sigkill_each_service_mid_run_under_colonypick_up(tmp_path: Path) -> Non
                 while _pids(port).get(victim) in (None, pid):
                     assert time.monotonic() < deadline, f"{victim} did not come back"
                     time.sleep(0.5)
+            # the arm service's restart rebooted its firmware: the run asks a person before
+            # its next syringe decision (FAULT "...rebooted..."), who resumes, as here
             deadline = time.monotonic() + 300
-            while (st := _status(session, keys)) is None or st.state not in ("DONE", "FAULT"):
+            resumes = 0
+            while True:
+                st = _status(session, keys)
+                if st is not None and st.state == "FAULT" and "rebooted" in (st.reason or ""):
+                    assert resumes < 3, st
+                    call(session, keys.orchestrator_control, ControlRequest(action="resume"),
+                         StatusReply, timeout_s=10)  # fmt: skip
+                    resumes += 1
+                elif st is not None and st.state in ("DONE", "FAULT"):
+                    break
                 assert time.monotonic() < deadline, "the run did not finish"
                 time.sleep(0.2)
         assert st.state == "DONE", st
+        assert ("arm" in killed) == (resumes >= 1)  # a reboot is never passed over silently
         assert st.run_id == run.run_id
     finally:
         up.send_signal(signal.SIGTERM)
