@@ -263,16 +263,16 @@ def test_unreachable_is_never_sent_again(client) -> None:
 def test_transient_failures_pause_the_run_after_three_in_a_row(client) -> None:
     c = client()
     reply = MoveReply(accepted=True, commanded={"base_yaw": 0.1}, servo_deg={"base_yaw": 90.0},
-                      reached={"base_yaw": 0.099}, elapsed_s=0.1)  # fmt: skip
+                      reached={"base_yaw": 0.0995}, elapsed_s=0.1)  # fmt: skip
     busy = ServiceError("not_ready", "homing")
     script = Script(busy, busy, busy, busy, reply)
     c.serve(c.client.keys.arm_move, MoveRequest, script)
-    assert _move(c) == {"base_yaw": 0.099}
+    assert _move(c) == {"base_yaw": 0.0995}
     assert script.calls == 5
     assert all(r.joints == {"base_yaw": 0.1} for r in script.requests)  # never the plunger
     assert c.waits.slept == [c.cfg.retry_wait_s] * 2  # the first two wait quietly
     assert c.waits.pauses == ["arm answered not_ready: homing"] * 2  # then the run shows why
-    assert c.client.current_joints() == {"base_yaw": 0.099}  # no arm/state: the last move's
+    assert c.client.current_joints() == {"base_yaw": 0.0995}  # no arm/state: the last move's
     assert c.names()[-1] == "arm.move.completed"
 
 
