@@ -23,25 +23,12 @@ from colonypick.schemas.arm import ArmState
 from colonypick.services.common.bus import BusConfig, BusError, Latest, open_session
 from colonypick.stack.demo import station_config, wait_alive
 from colonypick.stack.supervisor import STACK_SERVICES, colonypick_argv, free_port
+from tests.orchestrator.test_stack import small_scene
 
 CHROMIUM = Path("/usr/bin/chromium")
 REPO = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed")
-
-
-def _scene(tmp: Path, n: int) -> Path:
-    from colonypick.sim.scene import load_scene, save_scene
-
-    scene = load_scene()
-    keep = set(scene.isolated(4e-3)[:n])
-    plate = scene.plate.model_copy(update={"marker": 0})
-    small = scene.model_copy(
-        update={"plate": plate, "colonies": [c for c in scene.colonies if c.id in keep]}
-    )
-    path = tmp / "scene.yaml"
-    save_scene(small, path)
-    return path
 
 
 def _session(port: int, up: subprocess.Popen[bytes], timeout_s: float = 60.0) -> object:
@@ -78,7 +65,7 @@ def test_the_page_starts_watches_pauses_resumes_aborts_and_stops_a_real_run(
 
     from colonypick.sim.scene import load_scene
 
-    scene_path = _scene(tmp_path, 8)
+    scene_path = small_scene(tmp_path, 8)
     cfg = station_config(load_scene(scene_path), str(scene_path), tmp_path, str(tmp_path / "runs"))
     cfg["camera"] = {**cfg.get("camera", {}), "preview_hz": 4.0}
     station = tmp_path / "station.yaml"

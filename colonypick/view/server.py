@@ -283,8 +283,7 @@ class Hub:
                     "outcome": None if p is None else (p.outcome or p.phase),
                     "reason": (p.reason if p is not None else d.reason) or "",
                 })  # fmt: skip
-            image = Path(run.image_path) if run.image_path else None
-            has = bool(image and image.is_file())
+            has = _photo(run) is not None
             return {"run_id": run_id, "has_image": has, "colonies": colonies}
 
     def image(self, station: str, run_id: str) -> Path | None:
@@ -299,8 +298,7 @@ class Hub:
                 run = j.run(run_id)
             except JournalError:
                 return None
-        p = Path(run.image_path) if run.image_path else None
-        return p if p is not None and p.is_file() else None
+        return _photo(run)
 
     def close(self) -> None:
         """Stop polling and undeclare the subscriptions."""
@@ -311,6 +309,12 @@ class Hub:
         for s in self._subs:
             with contextlib.suppress(Exception):
                 s.undeclare()
+
+
+def _photo(run: Any) -> Path | None:
+    """A journal run's captured photo when it is on this machine."""
+    p = Path(run.image_path) if run.image_path else None
+    return p if p is not None and p.is_file() else None
 
 
 def create_app(hub: Hub, token: str | None = None, hosts: set[str] | None = None) -> Any:
