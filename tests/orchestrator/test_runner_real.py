@@ -106,7 +106,9 @@ def test_a_full_run_closed_mid_pick_resumes_and_picks_every_reachable_colony_onc
     dest = real_stack.station_cfg["orchestrator"]["default_destination"]
     assert sorted(w.well for w in j.used_wells(dest)) == sorted(wells)
     # the firmware's syringe: one draw then one dispense per colony, never two samples at once
-    assert _volumes(real_stack, since) == [1, -1] * 3
+    assert wait_for(lambda: _volumes(real_stack, since) == [1, -1] * 3, timeout=10), _volumes(
+        real_stack, since
+    )
     names = [e.event for e in orch.events]
     assert names.count("arm.aspirate.started") == 3 and names.count("arm.dispense.started") == 3
 
@@ -124,7 +126,10 @@ def test_a_pause_waits_for_the_needle_to_come_up_resume_goes_on_and_abort_ends(
     picks = orch.journal().picks(rep.run_id)
     assert [p.outcome for p in picks].count("picked") == 1
     assert [p for p in picks if p.outcome is None and p.phase != "pending"] == []
-    assert _volumes(real_stack, since) == [1, -1]
+    # the firmware's stroke reaches this test on arm/state, which may trail the run's PAUSED
+    assert wait_for(lambda: _volumes(real_stack, since) == [1, -1], timeout=10), _volumes(
+        real_stack, since
+    )
     held = len(real_stack.states())
     assert orch.wait_state("PAUSED").counts.picked == 1  # it holds
     assert not any(s.moving for s in real_stack.states()[held:])

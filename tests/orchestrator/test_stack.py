@@ -186,12 +186,19 @@ def test_sigkill_each_service_mid_run_under_colonypick_up(tmp_path: Path) -> Non
     assert len(killed) >= 4, killed
     j = Journal(cfg["orchestrator"]["journal_path"])
     picks = j.picks(run.run_id)
-    assert picks and all(p.outcome == "picked" for p in picks), [
-        (p.colony_id, p.reason) for p in picks
-    ]
-    hit = [scene.colony_at(p.reached_point[0], p.reached_point[1]) for p in picks]
+    # every colony picked, but for one case: the arm's SIGKILL landed after a colony's sample was
+    # drawn (the status read that set the kill off is late on a loaded machine), so its sample
+    # went with the reboot's homing. That colony is failed, not drawn again, and keeps its well.
+    failed = [p for p in picks if p.outcome != "picked"]
+    assert len(failed) <= ("arm" in killed), [(p.colony_id, p.reason) for p in picks]
+    for p in failed:
+        assert p.outcome == "failed" and "sampled" in (p.reason or ""), p
+        assert p.well is not None, p
+    done = [p for p in picks if p.outcome == "picked"]
+    assert done and len({p.well for p in picks if p.well}) == len([p for p in picks if p.well])
+    hit = [scene.colony_at(p.reached_point[0], p.reached_point[1]) for p in done]
     ids = [c.id for c in hit if c is not None]
-    assert len(ids) == len(picks) and len(set(ids)) == len(ids)  # inside, each colony once
+    assert len(ids) == len(done) and len(set(ids)) == len(ids)  # inside, each colony once
     text = (tmp_path / "up.log").read_text()
     for victim in killed:
         assert f"{victim} exited with -9" in text
