@@ -127,6 +127,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     from colonypick.stack.supervisor import (
         STACK_SERVICES,
         Supervisor,
+        port_taken,
         secure_problem,
         stack_specs,
     )
@@ -153,6 +154,16 @@ def cmd_up(args: argparse.Namespace) -> int:
         if problem:
             print(f"error: {problem}", file=sys.stderr)
             return USAGE
+    if port_taken(args.port):
+        # without its router, the services would join the one already there: two stacks, two
+        # orchestrators on one station
+        print(
+            f"error: port {args.port} on 127.0.0.1 is taken: is a stack up already? "
+            f"(colonypick status --connect tcp/127.0.0.1:{args.port}); "
+            "another port: --port N",
+            file=sys.stderr,
+        )
+        return ExitCode.ERROR
     specs = stack_specs(
         args.port,
         station=args.station or "local",

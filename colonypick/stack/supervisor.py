@@ -95,6 +95,17 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def port_taken(port: int, host: str = "127.0.0.1") -> bool:
+    """Something listens on `host:port` already (a bind as the router's would fail)."""
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a router binds
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
 class Supervisor:
     """Starts, watches, restarts and stops a list of child processes.
 

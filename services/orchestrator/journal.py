@@ -242,6 +242,47 @@ def _load(text: str | None) -> Any:
     return None if text is None else json.loads(text)
 
 
+class JournalInUse(JournalError):
+    """Another orchestrator process holds the journal (one station, one orchestrator)."""
+
+
+class JournalLock:
+    """The orchestrator's hold on its journal: an exclusive `flock` on `<journal>.lock`.
+
+    Two orchestrators on one journal would run the same run twice (each resumes it, each claims
+    its wells). The lock is the process's for as long as it lives: the kernel drops it when the
+    process ends, however it ends, so a restarted orchestrator takes it at once. Readers (the
+    report, the view) take no lock. Raises `JournalInUse` naming the holder's pid.
+    """
+
+    def __init__(self, journal_path: str | Path) -> None:
+        import fcntl
+        import os
+
+        self.path = Path(f"{journal_path}.lock")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f: Any = open(self.path, "a+", encoding="utf-8")  # noqa: SIM115
+        try:
+            fcntl.flock(self._f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._f.seek(0)
+            holder = self._f.read().strip() or "unknown"
+            self._f.close()
+            raise JournalInUse(
+                f"another orchestrator (pid {holder}) has the journal {journal_path} open: "
+                "one station has one orchestrator; stop the other first"
+            ) from None
+        self._f.seek(0)
+        self._f.truncate()
+        self._f.write(f"{os.getpid()}\n")
+        self._f.flush()
+
+    def close(self) -> None:
+        """Let the journal go (idempotent)."""
+        if not self._f.closed:
+            self._f.close()
+
+
 class Journal:
     """The SQLite journal of one station; safe to share between threads of one process.
 
