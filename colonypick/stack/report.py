@@ -51,7 +51,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"error: no journal at {path} (give --journal FILE or --config)", file=sys.stderr)
         return ExitCode.USAGE
     try:
-        journal = Journal(path)
+        journal = Journal(path, readonly=True)
     except JournalError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return ExitCode.ERROR

@@ -239,14 +239,25 @@ class Hub:
             return None
         return p if p.is_file() else None
 
-    def runs(self, station: str) -> list[dict[str, Any]]:
-        """Past runs of `station` from its journal, newest first (empty when unreadable)."""
-        from colonypick.services.orchestrator.journal import Journal
+    def journal(self, station: str) -> Any:
+        """`station`'s journal opened read-only (a `Journal`), or None: none here, unreadable."""
+        from colonypick.services.orchestrator.journal import Journal, JournalError
 
         path = self.journal_file(station)
         if path is None:
+            return None
+        try:
+            return Journal(path, readonly=True)
+        except JournalError as exc:
+            logger.warning("the journal of %s cannot be read: %s", station, exc)
+            return None
+
+    def runs(self, station: str) -> list[dict[str, Any]]:
+        """Past runs of `station` from its journal, newest first (empty when unreadable)."""
+        journal = self.journal(station)
+        if journal is None:
             return []
-        with Journal(path) as j:
+        with journal as j:
             out = []
             for r in reversed(j.runs()):
                 c = j.counts(r.run_id)
@@ -262,12 +273,12 @@ class Hub:
 
     def plan(self, station: str, run_id: str) -> dict[str, Any] | None:
         """The run's colonies and picks for the overlay (pixels), or None without a journal."""
-        from colonypick.services.orchestrator.journal import Journal, JournalError
+        from colonypick.services.orchestrator.journal import JournalError
 
-        path = self.journal_file(station)
-        if path is None:
+        journal = self.journal(station)
+        if journal is None:
             return None
-        with Journal(path) as j:
+        with journal as j:
             try:
                 run = j.run(run_id)
             except JournalError:
@@ -288,12 +299,12 @@ class Hub:
 
     def image(self, station: str, run_id: str) -> Path | None:
         """The run's captured photo on this machine, or None."""
-        from colonypick.services.orchestrator.journal import Journal, JournalError
+        from colonypick.services.orchestrator.journal import JournalError
 
-        path = self.journal_file(station)
-        if path is None:
+        journal = self.journal(station)
+        if journal is None:
             return None
-        with Journal(path) as j:
+        with journal as j:
             try:
                 run = j.run(run_id)
             except JournalError:

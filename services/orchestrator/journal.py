@@ -290,10 +290,19 @@ class Journal:
     after a call keeps what the call wrote.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, readonly: bool = False) -> None:
+        """Open (create, migrate) the journal at `path`.
+
+        `readonly=True` is for readers beside a live orchestrator (the report, the view): the file
+        must exist at this colonypick's schema, nothing is created or migrated, and a write
+        fails in SQLite. Raises `JournalError` for a missing, older or newer journal.
+        """
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
+        if readonly:
+            self._open_readonly()
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._db = sqlite3.connect(
             str(self.path), isolation_level=None, check_same_thread=False, timeout=10.0
         )
@@ -334,6 +343,29 @@ class Journal:
                 "UPDATE meta SET value=? WHERE key='schema_version' AND CAST(value AS INTEGER) < ?",
                 (str(SCHEMA_VERSION), SCHEMA_VERSION),
             )
+
+    def _open_readonly(self) -> None:
+        from urllib.parse import quote
+
+        if not self.path.is_file():
+            raise JournalError(f"no journal at {self.path}")
+        uri = f"file:{quote(str(self.path.resolve()))}?mode=ro"
+        self._db = sqlite3.connect(uri, uri=True, check_same_thread=False, timeout=10.0)
+        self._db.row_factory = sqlite3.Row
+        try:
+            row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            self._db.close()
+            raise JournalError(f"{self.path} is not a colonypick journal: {exc}") from exc
+        version = int(row[0]) if row is not None else 0
+        if version != SCHEMA_VERSION:
+            self._db.close()
+            raise JournalError(
+                f"{self.path} is at journal schema {version}, this colonypick reads "
+                f"{SCHEMA_VERSION}: "
+                + ("upgrade colonypick" if version > SCHEMA_VERSION else
+                   "let this colonypick's orchestrator open it once (it migrates it)")
+            )  # fmt: skip
 
     def schema_version(self) -> int:
         """The schema version the journal file is at (after this opening's migration)."""

@@ -296,3 +296,28 @@ def test_a_journal_of_a_newer_schema_is_refused_not_misread(tmp_path: Path) -> N
     db = sqlite3.connect(path)  # and the file is left as it was
     assert db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "99"
     db.close()
+
+
+def test_a_read_only_reader_sees_a_live_writers_picks_and_cannot_change_or_migrate_anything(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "journal.sqlite"
+    with pytest.raises(JournalError, match="no journal"):
+        Journal(path, readonly=True)
+    assert not path.exists()  # a reader creates nothing
+    j = _planned(tmp_path, 3)
+    reader = Journal(path, readonly=True)
+    _pick_through(j, 1)  # the orchestrator writes on while the reader is open
+    assert [p.outcome for p in reader.picks("r1")] == ["picked", None, None]
+    with pytest.raises(sqlite3.OperationalError, match="readonly"):
+        reader.finish_pick("r1", 2, "skipped")
+    assert [p.outcome for p in j.picks("r1")] == ["picked", None, None]
+    reader.close()
+    # a journal of an older schema is left for the orchestrator to migrate, not misread
+    j._db.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
+    j.close()
+    with pytest.raises(JournalError, match="schema 1.*migrates it"):
+        Journal(path, readonly=True)
+    raw = sqlite3.connect(path)
+    assert raw.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "1"
+    raw.close()
