@@ -21,7 +21,9 @@ DEFAULT_PORT = "/dev/ttyACM0"
 class ArmConfig(ServiceConfig):
     """The serial link, the joint map, the syringe and the state stream of the arm service."""
 
-    path_fields: ClassVar[tuple[str, ...]] = ("calibration", "sim_link", "firmware_dir")
+    path_fields: ClassVar[tuple[str, ...]] = (
+        "calibration", "sim_link", "firmware_dir", "rig_file", "truth_path",
+    )
 
     backend: Backend = Field(
         default="serial",
@@ -43,6 +45,16 @@ class ArmConfig(ServiceConfig):
     firmware_dir: Path | None = Field(
         default=None,
         description="The firmware/ folder to build with backend `sim` (default: the package's).",
+    )
+    rig_file: Path | None = Field(
+        default=None,
+        description="With backend `sim` only: the imperfect rig's errors (a RigErrors YAML, "
+        "colonypick/sim/rig.py) the simulated servos carry; none = the exact servos of before.",
+    )
+    truth_path: Path | None = Field(
+        default=None,
+        description="With `rig_file`: append what the simulated arm really did at each syringe "
+        "stroke here (JSON lines of TruthRow).",
     )
     state_hz: float = Field(default=20.0, ge=10.0, le=50.0, description="arm/state rate [Hz].")
     stream_hz: int = Field(
@@ -85,6 +97,20 @@ class ArmConfig(ServiceConfig):
             data = {k: v for k, v in data.items() if k != "port"}
             data["backend"] = "sim"
         return data
+
+    @model_validator(mode="after")
+    def _rig_is_sim_only(self) -> ArmConfig:
+        """A rig and its truth describe the simulated world: refuse them on real hardware."""
+        if self.backend != "sim":
+            named = [f for f in ("rig_file", "truth_path") if getattr(self, f) is not None]
+            if named:
+                raise ValueError(
+                    f"{' and '.join(named)} describe the simulated arm: they need `backend: sim`, "
+                    f"not `backend: {self.backend}`"
+                )
+        if self.truth_path is not None and self.rig_file is None:
+            raise ValueError("truth_path needs rig_file (the rig whose truth it records)")
+        return self
 
     def ul_per_m(self) -> float:
         """Microlitres per metre of plunger travel (the barrel's cross-section)."""

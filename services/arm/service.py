@@ -11,6 +11,12 @@ it reconnects. ``arm/state.booted_s`` changes at every connection and firmware r
 Uno's port reboots it), so a client can tell its syringe volume is the boot's. With
 ``backend: sim`` (``--sim``) the service builds the firmware and runs it in simavr itself, and
 restarts it if it dies.
+
+With a ``rig_file`` (sim only: docs/architecture.md, The imperfect rig) the simulated servos carry
+the rig's errors: every pulse the firmware emits goes through the rig's servo plant, and the
+service publishes `SimTruth` (true and believed joints, the true tip, the true tip at every
+aspirate so far) on ``colonypick/<station>/sim/truth`` with every ``arm/state``, and appends a
+`TruthRow` to ``truth_path`` at every syringe stroke. No decision of the service reads the truth.
 """
 
 from __future__ import annotations
@@ -45,11 +51,13 @@ from colonypick.services.arm.driver import (
 )
 from colonypick.services.arm.jointmap import JointMap, JointMapError
 from colonypick.services.arm.protocol import ProtocolError
-from colonypick.services.arm.simavr import FirmwareError, SimArm, build
+from colonypick.services.arm.simavr import FirmwareError, RigServos, SimArm, build, pulse_ranges
+from colonypick.services.common import bus
 from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.bus import ServiceError
 from colonypick.services.common.config import load_config
 from colonypick.services.common.service import Service, run_service
+from colonypick.sim import rig as rigmod
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +88,17 @@ class ArmHandlers:
         self._supervisor: threading.Thread | None = None
         self.last_fault: str | None = "not connected"
         self._lost: str | None = None  # why the link went down, until it is back
+        # the imperfect rig (sim only): the true arm's kinematics and the true tip at aspirates
+        self.rig: rigmod.RigErrors | None = None
+        self._world: rigmod.Kinematics | None = None
+        self._world_lock = threading.Lock()  # yourdfpy keeps one configuration
+        self.touches: list[rigmod.Vec3] = []
+        if cfg.rig_file is not None and cfg.backend == "sim":
+            from colonypick.robots import urdf
+
+            self.rig = rigmod.load_rig(cfg.rig_file)
+            nominal = urdf("reference_arm").read_text()
+            self._world = rigmod.Kinematics(rigmod.true_urdf(nominal, self.rig))
 
     # ---- life cycle ----
     def start(self) -> None:
@@ -107,7 +126,11 @@ class ArmHandlers:
         except FirmwareError as exc:
             raise RuntimeError(f"cannot build the firmware for the sim: {exc}") from exc
         log.info("firmware built: %s", res.summary())
-        self.sim = SimArm(res.elf, res.sim, link=self.cfg.sim_link).start()
+        servos = None
+        if self.rig is not None:
+            # the physical servo-to-joint relation: the shipped joint map, not the calibrated one
+            servos = RigServos(self.rig, ranges=pulse_ranges(self.cfg.firmware_dir))
+        self.sim = SimArm(res.elf, res.sim, link=self.cfg.sim_link, servos=servos).start()
         self.port = self.sim.port
         if self.driver is not None:
             self.driver.url = self.port
@@ -148,6 +171,8 @@ class ArmHandlers:
 
     def _on_reset(self, banner: object) -> None:
         log.warning("firmware reset: %s", banner)
+        if self.sim is not None:
+            self.sim.reboot_servos()
 
     def _supervise(self) -> None:
         while not self._stop.wait(self.cfg.reconnect_interval_s):
@@ -320,6 +345,8 @@ class ArmHandlers:
             )
         target = min(max(target, lo), hi)
         _, reached, elapsed = self._move({name: target}, None, req.wait, req.timeout_s)
+        if self.rig is not None:
+            self._record_stroke(req.action)
         plunger = (reached or {}).get(name, target)
         return SyringeReply(plunger_m=plunger, held_ul=self.held_ul(plunger), elapsed_s=elapsed)
 
@@ -383,6 +410,48 @@ class ArmHandlers:
             booted_s=d.booted_s if d is not None else None,
         )
 
+    # ---- the simulated world's truth (a rig only) ----
+    def true_joints(self) -> dict[str, float]:
+        """Where the simulated joints really are [rad, m] ({} without a rig or a pulse yet)."""
+        return self.sim.true_joints() if self.sim is not None else {}
+
+    def true_tip(self, joints: dict[str, float]) -> rigmod.Vec3 | None:
+        """The true needle tip in base [m] at true `joints` (None without every servo joint)."""
+        if self._world is None or not all(j in joints for j in rigmod.SERVO_JOINTS):
+            return None
+        with self._world_lock:
+            p = self._world.point(joints, "syringe_tip")
+        return (float(p[0]), float(p[1]), float(p[2]))
+
+    def _record_stroke(self, action: str) -> None:
+        """A syringe stroke: keep the true tip of an aspirate, append a truth row."""
+        if self.sim is not None and self.sim.servos is not None:
+            self.sim.servos.settle()  # the plunger's last width, fed as a position
+        true = self.true_joints()
+        if action == "aspirate":
+            tip = self.true_tip(true)
+            if tip is not None:
+                self.touches.append(tip)
+        if self.cfg.truth_path is not None:
+            row = rigmod.TruthRow(
+                wall=time.time(),
+                event="aspirate" if action == "aspirate" else "dispense",
+                believed=self._joints_now(),
+                true=true,
+            )
+            rigmod.append_truth(self.cfg.truth_path, row)
+
+    def truth(self, state: ArmState) -> rigmod.SimTruth:
+        """The `SimTruth` published beside `state` (believed = its joints)."""
+        true = self.true_joints()
+        return rigmod.SimTruth(
+            stamp=state.stamp,
+            joints=true,
+            believed=dict(state.joints),
+            tip=self.true_tip(true),
+            touches=list(self.touches),
+        )
+
     def info(self) -> ArmInfo:
         """Details for ``arm/info``."""
         limits = []
@@ -420,7 +489,16 @@ def setup(svc: Service, cfg: ArmConfig) -> ArmHandlers:
     # a stop must not wait behind a move, nor find its queue full of other callers' stops
     svc.answer("stop", arm.stop, workers=2, queue_depth=64)
     svc.info_extra = lambda: arm.info().model_dump(mode="json")
-    svc.publish_every("state", 1.0 / cfg.state_hz, arm.state)
+    produce = arm.state
+    if arm.rig is not None:
+        truth_pub = svc.publisher(rigmod.truth_key(svc.station))
+
+        def produce() -> ArmState:
+            st = arm.state()
+            bus.publish(truth_pub, arm.truth(st))
+            return st
+
+    svc.publish_every("state", 1.0 / cfg.state_hz, produce)
     return arm
 
 

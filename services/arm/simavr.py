@@ -13,6 +13,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -21,7 +22,11 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from colonypick.services.arm.jointmap import JointMap
+    from colonypick.sim.rig import RigErrors
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +166,167 @@ def build(with_sim: bool = True, directory: Path | None = None) -> BuildResult:
     )
 
 
+def pulse_ranges(sources: Path | None = None) -> dict[int, tuple[float, float]]:
+    """Each channel's (min, max) pulse width [us] from the firmware's ``src/channels.h``.
+
+    The linear map of 0..180 deg onto these widths is the firmware's (`pos_to_ticks`); the sim's
+    servo plant reads the pulses back through it. Raises `FirmwareError` when the table is missing.
+    """
+    path = (sources or firmware_dir()) / "src" / "channels.h"
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise FirmwareError(f"cannot read the channel table {path}: {exc}") from exc
+
+    def row(name: str) -> list[float]:
+        m = re.search(rf"#define\s+{name}\s+\{{([^}}]*)\}}", text)
+        if m is None:
+            raise FirmwareError(f"channels.h has no {name}")
+        return [float(v) for v in m.group(1).split(",")]
+
+    lo, hi = row("CH_PULSE_MIN_US"), row("CH_PULSE_MAX_US")
+    if len(lo) != len(hi):
+        raise FirmwareError("channels.h: CH_PULSE_MIN_US and CH_PULSE_MAX_US differ in length")
+    return {ch: (a, b) for ch, (a, b) in enumerate(zip(lo, hi, strict=True))}
+
+
+HOLD_S = 0.025
+"""A pulse width held longer than this [simulated s] (one 20 ms frame and a bit) is a position."""
+GLITCH_US = 0.2
+"""A one-frame width that comes back to within this [us] of the one before is jitter."""
+
+
+class RigServos:
+    """The simulated servos of an imperfect rig, between the firmware's pulses and the joints.
+
+    Every pulse width armsim measures is fed in order (`feed`); a servo channel (a joint of
+    ``rig.SERVO_JOINTS``) goes through `colonypick.sim.rig.pulse_to_deg` with the channel's own
+    pulse range and a `ServoPlant` (deadband, gain, zero); any other channel (the syringe's linear
+    actuator) is exact. `true_joints` turns the horns' true angles into joint values with the
+    NOMINAL joint map (the shipped one): how a servo is bolted to its joint does not change when a
+    lab calibrates. Thread-safe.
+    """
+
+    def __init__(
+        self,
+        rig: RigErrors,
+        joint_map: JointMap | None = None,
+        ranges: dict[int, tuple[float, float]] | None = None,
+    ) -> None:
+        from colonypick.services.arm.jointmap import JointMap
+        from colonypick.sim.rig import SERVO_JOINTS, ServoPlant
+
+        self.rig = rig
+        self.map = joint_map or JointMap.load()
+        self.ranges = ranges or pulse_ranges()
+        self.plant = ServoPlant(rig)
+        self._servo = set(SERVO_JOINTS)
+        self._exact: dict[str, float] = {}  # channels without a plant: servo deg as commanded
+        # channel -> (us, since simulated t, since wall time) of a width not yet fed
+        self._pending: dict[int, tuple[float, float, float]] = {}
+        self._committed: dict[int, float] = {}  # channel -> the last width fed to the plant [us]
+        self._lock = threading.Lock()
+        self.fed = 0
+        """Pulse widths fed since the last reset."""
+
+    def feed(self, channel: int, us: float, t: float | None = None) -> None:
+        """The firmware's pulse on `channel` is now `us` wide [us] since simulated time `t` [s].
+
+        Fed every change, in order. A width that lasted a single servo frame and then went back
+        to within `GLITCH_US` of the one before is dropped: the jitter of the simulated Uno's
+        interrupt latency (a UART interrupt delays an edge by up to about a microsecond, 0.1 deg,
+        for one 20 ms frame), which a real horn's inertia does not follow. Without `t` a width
+        goes straight to the plant.
+        """
+        try:
+            name = self.map.by_channel(channel)
+        except KeyError:
+            return  # a channel no joint uses
+        with self._lock:
+            self.fed += 1
+            if t is None:
+                self._pending.pop(channel, None)
+                self._commit(channel, name, us)
+                return
+            held = self._pending.get(channel)
+            if held is not None:
+                p_us, p_t, _ = held
+                before = self._committed.get(channel)
+                glitch = (
+                    t - p_t < HOLD_S
+                    and before is not None
+                    and abs(us - before) <= GLITCH_US < abs(p_us - before)
+                )
+                if not glitch:
+                    self._commit(channel, name, p_us)
+            self._pending[channel] = (us, t, time.monotonic())
+            self._tick(t)
+
+    def tick(self, t: float) -> None:
+        """Simulated time is `t` [s]: a width held for more than a frame reaches the plant."""
+        with self._lock:
+            self._tick(t)
+
+    def _tick(self, t: float | None = None, wall: float | None = None) -> None:
+        """Feed the widths held since simulated `t` - HOLD_S, or since `wall` - HOLD_S."""
+        for ch, (us, since, since_wall) in list(self._pending.items()):
+            if (t is not None and t - since >= HOLD_S) or (
+                wall is not None and wall - since_wall >= HOLD_S
+            ):
+                del self._pending[ch]
+                self._commit(ch, self.map.by_channel(ch), us)
+
+    def settle(self) -> None:
+        """Wait a frame and a bit (`HOLD_S`), then feed every width seen before the call.
+
+        For a look at the truth right after a motion ended (a syringe stroke): the last width
+        of the motion is then a position, not a glitch that could still come back. Costs about
+        30 ms.
+        """
+        start = time.monotonic()
+        time.sleep(HOLD_S + 0.005)
+        with self._lock:
+            self._tick(wall=start + HOLD_S)
+
+    def _commit(self, channel: int, name: str, us: float) -> None:
+        from colonypick.sim.rig import pulse_to_deg
+
+        self._committed[channel] = us
+        lo, hi = self.ranges.get(channel, (500.0, 2500.0))
+        deg = pulse_to_deg(us, lo, hi)
+        if name in self._servo:
+            self.plant.command(name, deg)
+        else:
+            self._exact[name] = deg
+
+    def servo_deg(self, name: str) -> float | None:
+        """Where joint `name`'s servo really is [deg] (None before its first pulse)."""
+        with self._lock:
+            if name in self._servo:
+                return self.plant.servo_deg(name)
+            return self._exact.get(name)
+
+    def true_joints(self) -> dict[str, float]:
+        """The true joint values [rad, m] of every joint that has had a pulse."""
+        with self._lock:
+            self._tick(wall=time.monotonic())  # armsim keeps simulated time to wall time
+        out: dict[str, float] = {}
+        for name, cal in self.map.joints.items():
+            deg = self.servo_deg(name)
+            if deg is not None:
+                out[name] = cal.from_servo(deg)
+        return out
+
+    def reset(self) -> None:
+        """The firmware rebooted: every horn starts afresh at its next pulse."""
+        with self._lock:
+            self.plant.reset()
+            self._exact.clear()
+            self._pending.clear()
+            self._committed.clear()
+            self.fed = 0
+
+
 class SimArm:
     """The compiled firmware running in simavr behind a pseudo-terminal (``armsim``).
 
@@ -174,6 +340,10 @@ class SimArm:
 
     With ``auto_reset=True`` the firmware is reset whenever a host opens the port, as a real Uno
     is (the DTR pulse of its USB chip). `unplug` and `plug` pull the cable and put it back.
+
+    With ``servos`` (an imperfect rig's `RigServos`; it implies ``pulses=True``) every measured
+    pulse width is fed to it in order, and `true_joints` says where the joints really are; a
+    start of the harness resets it (a new boot), as does `reboot_servos`.
     """
 
     def __init__(
@@ -184,6 +354,7 @@ class SimArm:
         pulses: bool = False,
         start_timeout_s: float = 10.0,
         auto_reset: bool = False,
+        servos: RigServos | None = None,
     ) -> None:
         if elf is None or sim is None:
             res = build(with_sim=True)
@@ -195,7 +366,8 @@ class SimArm:
         self.link = link
         self.ledger_path = os.environ.get(LEDGER_ENV) or None
         self._ledger: Any = None
-        self.report_pulses = pulses or self.ledger_path is not None
+        self.servos = servos
+        self.report_pulses = pulses or self.ledger_path is not None or servos is not None
         self.auto_reset = auto_reset
         self.plugged = False
         """The cable is in: the pty exists (False after `unplug`, until `plug`)."""
@@ -233,6 +405,8 @@ class SimArm:
         if self.auto_reset:
             cmd.append("--auto-reset")
         cmd.append(str(self.elf))
+        if self.servos is not None:
+            self.servos.reset()  # a new boot of the firmware
         self.proc = subprocess.Popen(
             cmd,
             stdout=subprocess.PIPE,
@@ -271,6 +445,8 @@ class SimArm:
                 ch, us, t = int(parts[1]), float(parts[2]), float(parts[3])
                 with self._lock:
                     self.pulses[ch] = (us, t)
+                    if self.servos is not None:
+                        self.servos.feed(ch, us, t)
                     if self.keep_log:
                         self.pulse_log.append((ch, us, t))
                     if self._ledger is not None:
@@ -283,6 +459,8 @@ class SimArm:
             elif len(parts) == 2 and parts[0] == "t":
                 with self._lock:
                     self.sim_time_s = float(parts[1])
+                    if self.servos is not None:
+                        self.servos.tick(self.sim_time_s)
             elif len(parts) == 2 and parts[0] == "pty":
                 with self._cable:
                     self.pty = parts[1]
@@ -344,6 +522,23 @@ class SimArm:
         with self._lock:
             p = self.pulses.get(channel)
         return None if p is None else p[0]
+
+    def true_joints(self) -> dict[str, float]:
+        """Where the joints really are [rad, m], from the pulses ({} without ``servos``)."""
+        return self.servos.true_joints() if self.servos is not None else {}
+
+    def reboot_servos(self) -> None:
+        """The firmware rebooted inside the harness (a reset): the servos start afresh.
+
+        Pulses arrive only on change, so each channel's last measured width is fed again: the
+        horn starts where the rebooted firmware tells it to be.
+        """
+        if self.servos is None:
+            return
+        with self._lock:
+            self.servos.reset()
+            for ch, (us, _t) in sorted(self.pulses.items()):
+                self.servos.feed(ch, us)  # at once: the horn starts where it is told
 
     def alive(self) -> bool:
         """The harness process is running."""

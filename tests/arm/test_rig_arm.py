@@ -1,0 +1,301 @@
+"""The simulated arm of an imperfect rig: the servo plant between the firmware's pulses and the
+joints, and the truth the arm service publishes and writes (real firmware in simavr, real Zenoh).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from colonypick.robots import urdf
+from colonypick.schemas.arm import (
+    ArmState,
+    MoveReply,
+    MoveRequest,
+    SyringeReply,
+    SyringeRequest,
+)
+from colonypick.schemas.keys import Keys
+from colonypick.services.arm.config import ArmConfig
+from colonypick.services.arm.driver import ArmDriver
+from colonypick.services.arm.jointmap import JointMap
+from colonypick.services.arm.service import ArmHandlers, setup
+from colonypick.services.arm.simavr import BuildResult, RigServos, SimArm
+from colonypick.services.common.bus import call
+from colonypick.services.common.config import ConfigError, load_config
+from colonypick.services.common.service import Service, run_service
+from colonypick.sim import rig as R  # noqa: N812 - short, as in the maths
+from tests.arm.conftest import needs_toolchain
+from tests.conftest import wait_for, wait_serving
+
+K = Keys("local")
+NOMINAL = urdf("reference_arm").read_text()
+SERVO_NAMES = ("base_yaw", "shoulder_pitch", "elbow_pitch", "wrist_pitch")
+TICK_DEG = 0.045
+"""The firmware's pulse resolution: Timer1 ticks of 0.5 us over 2000 us for 180 deg."""
+
+
+def tick_exact(servo_deg: float) -> float:
+    """The joint value [rad] whose servo angle is `servo_deg` rounded to whole 1 us pulses.
+
+    0.09 deg is 1 us of pulse: at such an angle the firmware's pulse is exact, so the only
+    difference left between the pulse and the firmware's position is the edges' jitter.
+    """
+    return math.radians(round((servo_deg - 90.0) / 0.09) * 0.09)
+
+
+class Rigged:
+    """The firmware in simavr with a rig's servos, and a driver on it."""
+
+    def __init__(self, built: BuildResult, rig: R.RigErrors) -> None:
+        self.map = JointMap.load()
+        self.sim = SimArm(built.elf, built.sim, servos=RigServos(rig)).start()
+        self.driver = ArmDriver(self.sim.port, limits=self.map.firmware_limits())
+        self.driver.connect()
+
+    def move(self, joints: dict[str, float]) -> dict[str, float]:
+        """Move, wait until idle and until the servos have settled; the believed joints."""
+        self.driver.move(self.map.to_cdeg(joints), 0)
+        st = self.driver.wait_idle(self.driver.reply_status_index, 20.0)
+        time.sleep(0.25)  # > the harness's 100 ms clock lines: the last width reaches the plant
+        return self.map.from_cdeg(st.current_cdeg)
+
+    def close(self) -> None:
+        self.driver.close()
+        self.sim.stop()
+
+
+@pytest.fixture
+def realistic() -> R.RigErrors:
+    return R.draw_rig("realistic", 7)
+
+
+@pytest.fixture
+def rigged(request, built) -> Iterator[Rigged]:
+    r = Rigged(built, request.param)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+# ---- the plant without the firmware -------------------------------------------------------------
+def test_a_one_frame_glitch_is_dropped_and_a_held_width_reaches_the_plant():
+    s = RigServos(R.draw_rig("ideal"))
+    s.feed(0, 1500.0, 0.00)
+    s.tick(0.10)
+    assert s.servo_deg("base_yaw") == pytest.approx(90.0)
+    s.feed(0, 1501.1, 0.12)  # an edge delayed by an interrupt, for one frame
+    s.feed(0, 1500.0, 0.14)
+    s.tick(0.30)
+    assert s.servo_deg("base_yaw") == pytest.approx(90.0)
+    s.feed(0, 1600.0, 0.32)  # a real step: held
+    assert s.servo_deg("base_yaw") == pytest.approx(90.0)  # not yet a frame old
+    s.tick(0.40)
+    assert s.servo_deg("base_yaw") == pytest.approx(9.0 + 90.0)
+    # a motion's steps each last one frame and never come back: every one reaches the plant
+    for i, us in enumerate((1610.0, 1620.0, 1630.0)):
+        s.feed(0, us, 0.42 + 0.02 * i)
+    assert s.servo_deg("base_yaw") == pytest.approx((1620.0 - 500) / 2000 * 180)
+    # the syringe's channel has its own pulse range (1000..2000 us) and no plant
+    s.feed(4, 1500.0)
+    assert s.servo_deg("syringe_plunger") == pytest.approx(90.0)
+    assert s.true_joints()["syringe_plunger"] == pytest.approx(0.025)
+
+
+def test_a_reset_starts_the_horns_afresh():
+    rig = R.RigErrors(joints={"base_yaw": R.JointError(backlash_deg=2.0)})
+    s = RigServos(rig)
+    s.feed(0, 1500.0)
+    s.feed(0, 1500.0 + 2000 / 180 * 5)  # 5 deg up: the horn lags 1 deg
+    assert s.servo_deg("base_yaw") == pytest.approx(94.0)
+    s.reset()
+    assert s.true_joints() == {}
+    s.feed(0, 1500.0 + 2000 / 180 * 5)
+    assert s.servo_deg("base_yaw") == pytest.approx(95.0)
+
+
+# ---- the firmware's pulses through the plant ----------------------------------------------------
+@needs_toolchain
+@pytest.mark.parametrize("rigged", [R.draw_rig("ideal")], indirect=True)
+def test_with_the_ideal_rig_the_true_tip_is_the_believed_tip(rigged):
+    nominal = R.Kinematics(NOMINAL)
+    target = {
+        "base_yaw": tick_exact(103.0),
+        "shoulder_pitch": tick_exact(72.0),
+        "elbow_pitch": tick_exact(117.0),
+        "wrist_pitch": tick_exact(81.0),
+    }
+    believed = rigged.move(target)
+    true = rigged.sim.true_joints()
+    for name in SERVO_NAMES:
+        # one 16 MHz cycle of edge jitter is 0.0056 deg
+        assert math.degrees(true[name] - believed[name]) == pytest.approx(0.0, abs=0.007)
+    gap_mm = 1000 * np.linalg.norm(nominal.point(true) - nominal.point(believed))
+    # within the edges' jitter of one CPU cycle (at the arm's reach, ~0.03 mm)
+    assert gap_mm < 0.05
+
+
+@needs_toolchain
+@pytest.mark.parametrize("rigged", [R.draw_rig("realistic", 7)], indirect=True)
+def test_a_realistic_rig_carries_each_servos_zero_and_gain(rigged, realistic):
+    target = {"base_yaw": tick_exact(110.0), "elbow_pitch": tick_exact(60.0)}
+    rigged.move({"base_yaw": tick_exact(100.0), "elbow_pitch": tick_exact(70.0)})
+    believed = rigged.move(target)  # base_yaw comes from below, elbow_pitch from above
+    true = rigged.sim.true_joints()
+    for name, side in (("base_yaw", -1.0), ("elbow_pitch", +1.0)):
+        e = realistic.joint(name)
+        b = 90.0 + math.degrees(believed[name])
+        horn = b + side * e.backlash_deg / 2  # the deadband lags on the side it came from
+        want = 90.0 + (horn - 90.0) * (1.0 + e.gain) + e.zero_deg
+        assert 90.0 + math.degrees(true[name]) == pytest.approx(want, abs=0.01), name
+        assert abs(want - b) > 0.3  # the drawn errors are not nothing at this angle
+
+
+@needs_toolchain
+@pytest.mark.parametrize("rigged", [R.draw_rig("realistic", 7)], indirect=True)
+def test_the_same_target_from_above_and_from_below_differs_by_the_backlash(rigged, realistic):
+    q = tick_exact(80.0)
+    rigged.move({"shoulder_pitch": q + math.radians(6)})
+    from_above = rigged.move({"shoulder_pitch": q})
+    t_above = rigged.sim.true_joints()["shoulder_pitch"]
+    rigged.move({"shoulder_pitch": q - math.radians(6)})
+    from_below = rigged.move({"shoulder_pitch": q})
+    t_below = rigged.sim.true_joints()["shoulder_pitch"]
+    assert from_above["shoulder_pitch"] == pytest.approx(from_below["shoulder_pitch"], abs=1e-9)
+    e = realistic.joint("shoulder_pitch")
+    gap = math.degrees(t_above - t_below)
+    assert gap == pytest.approx(e.backlash_deg * (1 + e.gain), abs=0.015)
+    assert gap > 0.5
+
+
+# ---- the arm service's truth --------------------------------------------------------------------
+class Service_:
+    """The arm service with ``backend: sim`` in a thread, on the test's router."""
+
+    def __init__(self, router, session: zenoh.Session, cfg: ArmConfig) -> None:
+        self.ready = threading.Event()
+        self.svc: Service | None = None
+        self.ctl: ArmHandlers | None = None
+
+        def on_ready(svc: Service, ctl: ArmHandlers) -> None:
+            self.svc, self.ctl = svc, ctl
+            self.ready.set()
+
+        self.thread = threading.Thread(
+            target=run_service, args=("arm", cfg, setup), kwargs={"ready": on_ready},
+            daemon=True,
+        )
+        self.thread.start()
+        assert self.ready.wait(30), "the arm service did not start"
+        wait_serving(session, "local", "arm")
+
+    def close(self) -> None:
+        if self.svc is not None:
+            self.svc.stop_event.set()
+        self.thread.join(timeout=10)
+
+
+def collect(session: zenoh.Session, key: str, model):
+    got: list = []
+    sub = session.declare_subscriber(
+        key, lambda s: got.append(model.model_validate_json(s.payload.to_bytes()))
+    )
+    return got, sub
+
+
+@needs_toolchain
+def test_the_sim_arm_publishes_its_truth_and_writes_a_row_at_every_stroke(
+    router, session, built, tmp_path, realistic
+):
+    R.save_rig(realistic, tmp_path / "rig.yaml")
+    truth_path = tmp_path / "truth.jsonl"
+    cfg = ArmConfig(
+        bus=router.client_config(), backend="sim", rig_file=tmp_path / "rig.yaml",
+        truth_path=truth_path,
+    )
+    svc = Service_(router, session, cfg)
+    truths, sub = collect(session, R.truth_key("local"), R.SimTruth)
+    try:
+        target = {"base_yaw": 0.3, "shoulder_pitch": -0.4, "elbow_pitch": 0.5}
+        call(session, K.arm_move, MoveRequest(joints=target), MoveReply, 20)
+        time.sleep(0.3)
+        call(session, K.arm_syringe, SyringeRequest(action="aspirate", volume_ul=50),
+             SyringeReply, 20)
+        call(session, K.arm_syringe, SyringeRequest(action="dispense", volume_ul=50),
+             SyringeReply, 20)
+        n = len(truths)
+        assert wait_for(lambda: len(truths) > n + 2, timeout=10), "no SimTruth on the bus"
+    finally:
+        sub.undeclare()
+        svc.close()
+    last = truths[-1]
+    for name, q in target.items():
+        assert last.believed[name] == pytest.approx(q, abs=1e-3)
+        assert abs(last.joints[name] - last.believed[name]) > math.radians(0.1), name
+    world = R.Kinematics(R.true_urdf(NOMINAL, realistic))
+    assert last.tip == pytest.approx(tuple(world.point(last.joints)), abs=1e-9)
+    believed_tip = R.Kinematics(NOMINAL).point(last.believed)
+    assert 1.0 < 1000 * np.linalg.norm(np.asarray(last.tip) - believed_tip) < 30.0
+    assert len(last.touches) == 1  # one aspirate, wherever the needle really was
+    # the same pose, within the edges' jitter of one CPU cycle (~0.03 mm)
+    assert last.touches[0] == pytest.approx(last.tip, abs=1e-4)
+
+    rows = R.read_truth(truth_path)
+    assert [r.event for r in rows] == ["aspirate", "dispense"]
+    for row in rows:
+        assert row.believed["base_yaw"] == pytest.approx(0.3, abs=1e-3)
+        # the arm did not move: the same true pose, within the edges' jitter (a cycle or two)
+        assert row.true["base_yaw"] == pytest.approx(last.joints["base_yaw"], abs=3e-4)
+    assert rows[0].believed["syringe_plunger"] == pytest.approx(0.001, abs=2e-5)  # 50 uL drawn
+    assert rows[0].true["syringe_plunger"] == pytest.approx(0.001, abs=2e-5)  # exact actuator
+
+
+@needs_toolchain
+def test_without_a_rig_there_is_no_truth(router, session, built, tmp_path):
+    svc = Service_(router, session, ArmConfig(bus=router.client_config(), backend="sim"))
+    truths, tsub = collect(session, R.truth_key("local"), R.SimTruth)
+    states, ssub = collect(session, K.arm_state, ArmState)
+    try:
+        assert wait_for(lambda: len(states) > 5, timeout=15)
+        call(session, K.arm_syringe, SyringeRequest(action="aspirate", volume_ul=20),
+             SyringeReply, 20)
+        assert svc.ctl is not None and svc.ctl.rig is None and svc.ctl.sim is not None
+        assert svc.ctl.sim.servos is None and svc.ctl.sim.true_joints() == {}
+    finally:
+        tsub.undeclare()
+        ssub.undeclare()
+        svc.close()
+    assert truths == []
+    assert list(tmp_path.iterdir()) == []
+
+
+# ---- the config -------------------------------------------------------------------------------
+def test_a_rig_is_refused_on_real_hardware_and_resolved_against_the_station_file(tmp_path):
+    station = tmp_path / "station.yaml"
+    station.write_text("arm:\n  backend: serial\n  rig_file: rig.yaml\n")
+    with pytest.raises(ConfigError, match=r"rig_file describe the simulated arm.*backend: sim"):
+        load_config(ArmConfig, station, "arm")
+    station.write_text("arm:\n  backend: sim\n  truth_path: truth.jsonl\n")
+    with pytest.raises(ConfigError, match="truth_path needs rig_file"):
+        load_config(ArmConfig, station, "arm")
+    station.write_text("arm:\n  backend: sim\n  rig_file: rig.yaml\n  truth_path: t.jsonl\n")
+    cfg = load_config(ArmConfig, station, "arm")
+    assert cfg.rig_file == tmp_path / "rig.yaml" and cfg.truth_path == tmp_path / "t.jsonl"
+    assert ArmConfig().rig_file is None and ArmConfig().truth_path is None
+
+
+def test_the_plant_reads_the_firmwares_channel_table(tmp_path: Path):
+    from colonypick.services.arm.simavr import FirmwareError, pulse_ranges
+
+    ranges = pulse_ranges()
+    assert ranges[0] == (500.0, 2500.0) and ranges[4] == (1000.0, 2000.0)
+    with pytest.raises(FirmwareError, match="channel table"):
+        pulse_ranges(tmp_path)
