@@ -14,6 +14,7 @@ from colonypick.services.common.config import ServiceConfig
 log = logging.getLogger(__name__)
 
 Backend = Literal["serial", "sim"]
+Approach = Literal["none", "below"]
 
 DEFAULT_PORT = "/dev/ttyACM0"
 
@@ -55,6 +56,16 @@ class ArmConfig(ServiceConfig):
         default=None,
         description="With `rig_file`: append what the simulated arm really did at each syringe "
         "stroke here (JSON lines of TruthRow).",
+    )
+    approach_from: Approach = Field(
+        default="none",
+        description="`below`: a move on which a servo would arrive turning down (its angle "
+        "falling) goes first to `backlash_margin_deg` below its target, then up to it, so every "
+        "servo arrives from the same side of its gear play (anti-backlash); `none`: straight.",
+    )
+    backlash_margin_deg: float = Field(
+        default=2.0, gt=0.0, le=10.0,
+        description="How far below the target [servo deg] an `approach_from: below` move turns.",
     )
     state_hz: float = Field(default=20.0, ge=10.0, le=50.0, description="arm/state rate [Hz].")
     stream_hz: int = Field(

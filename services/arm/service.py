@@ -294,9 +294,68 @@ class ArmHandlers:
             self._motion.release()
 
     # ---- handlers ----
+    def approach(self, joints: dict[str, float]) -> dict[str, float] | None:
+        """The first leg of an anti-backlash move to `joints` (``approach_from: below``).
+
+        Every servo joint of `joints` whose servo angle would fall (from where the firmware is
+        taking it now) is sent `backlash_margin_deg` below its target, the others straight to
+        theirs; None when no joint would arrive turning down (or the option is off). The syringe
+        is never approached: it has no play to take up.
+        """
+        if self.cfg.approach_from == "none" or self.driver is None:
+            return None
+        st = self.driver.last_status
+        if st is None:
+            return None
+        margin = self.cfg.backlash_margin_deg
+        pre = dict(joints)
+        down = False
+        for name, q in joints.items():
+            cal = self.map.joints.get(name)
+            if cal is None or name == self.cfg.syringe_joint or cal.channel >= len(st.target_cdeg):
+                continue  # an unknown joint is refused by the move itself
+            now_deg = st.target_cdeg[cal.channel] / 100.0
+            to_deg = cal.to_servo(q)
+            if to_deg < now_deg - 0.005:
+                pre[name] = cal.from_servo(to_deg - margin)
+                down = True
+        return pre if down else None
+
     def move(self, req: MoveRequest) -> MoveReply:
-        """arm/move: check, send, and (with ``wait``) reply with the joints as reached."""
-        targets, reached, elapsed = self._move(req.joints, req.duration_s, req.wait, req.timeout_s)
+        """arm/move: check, send, and (with ``wait``) reply with the joints as reached.
+
+        With ``approach_from: below`` a move on which a servo would arrive turning down is made
+        in two legs (`approach`): the first (with the request's duration) waited for, the last
+        (the margin) as fast as the firmware goes; both are checked before either is sent. An
+        arm/stop during the first leg holds the arm there, the last leg is not sent, and the reply
+        says where it was held.
+        """
+        t0 = time.monotonic()
+        pre = self.approach(req.joints)
+        if pre is not None:
+            legs = (
+                (req.joints, ""),
+                (pre, f" (the approach from {self.cfg.backlash_margin_deg:g} deg below the "
+                      "target: approach_from)"),
+            )  # fmt: skip
+            for leg, why in legs:
+                try:
+                    self.map.check(leg)
+                except JointMapError as exc:
+                    code = exc.code
+                    msg = f"{exc}{why}"
+                    raise ServiceError(code, msg, exc.details) from exc  # type: ignore[arg-type]
+            targets, reached, _ = self._move(pre, req.duration_s, True, req.timeout_s)
+            st = self.driver.last_status if self.driver is not None else None
+            stopped = st is not None and st.stopped
+            if not stopped:  # held by arm/stop on the way: the last leg is not sent
+                # the last leg is the margin's: as fast as the firmware goes
+                targets, reached, _ = self._move(req.joints, None, req.wait, req.timeout_s)
+            elapsed = time.monotonic() - t0
+        else:
+            targets, reached, elapsed = self._move(
+                req.joints, req.duration_s, req.wait, req.timeout_s
+            )
         servo = {self.map.by_channel(ch): c / 100.0 for ch, c in targets.items()}
         commanded = {n: self.map.joints[n].from_servo(deg) for n, deg in servo.items()}
         return MoveReply(

@@ -28,7 +28,7 @@ from colonypick.services.arm.driver import ArmDriver
 from colonypick.services.arm.jointmap import JointMap
 from colonypick.services.arm.service import ArmHandlers, setup
 from colonypick.services.arm.simavr import BuildResult, RigServos, SimArm
-from colonypick.services.common.bus import call
+from colonypick.services.common.bus import RemoteError, call
 from colonypick.services.common.config import ConfigError, load_config
 from colonypick.services.common.service import Service, run_service
 from colonypick.sim import rig as R  # noqa: N812 - short, as in the maths
@@ -290,6 +290,10 @@ def test_a_rig_is_refused_on_real_hardware_and_resolved_against_the_station_file
     cfg = load_config(ArmConfig, station, "arm")
     assert cfg.rig_file == tmp_path / "rig.yaml" and cfg.truth_path == tmp_path / "t.jsonl"
     assert ArmConfig().rig_file is None and ArmConfig().truth_path is None
+    assert ArmConfig().approach_from == "none"  # straight moves unless a station asks
+    station.write_text("arm:\n  approach_from: above\n")
+    with pytest.raises(ConfigError, match="approach_from"):
+        load_config(ArmConfig, station, "arm")
 
 
 def test_the_plant_reads_the_firmwares_channel_table(tmp_path: Path):
@@ -299,3 +303,43 @@ def test_the_plant_reads_the_firmwares_channel_table(tmp_path: Path):
     assert ranges[0] == (500.0, 2500.0) and ranges[4] == (1000.0, 2000.0)
     with pytest.raises(FirmwareError, match="channel table"):
         pulse_ranges(tmp_path)
+
+
+# ---- anti-backlash: every servo arrives from below ---------------------------------------------
+@needs_toolchain
+def test_approaching_from_below_takes_up_the_backlash(router, session, built, tmp_path, realistic):
+    R.save_rig(realistic, tmp_path / "rig.yaml")
+    cfg = ArmConfig(
+        bus=router.client_config(), backend="sim", rig_file=tmp_path / "rig.yaml",
+        approach_from="below",
+    )
+    svc = Service_(router, session, cfg)
+    assert svc.ctl is not None
+    ctl = svc.ctl
+    q = tick_exact(80.0)
+
+    def arrive(start: float) -> tuple[float, MoveReply]:
+        call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": start}), MoveReply, 20)
+        rep = call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": q}), MoveReply, 20)
+        time.sleep(0.25)
+        return ctl.true_joints()["shoulder_pitch"], rep
+
+    try:
+        t_above, down = arrive(q + math.radians(6))
+        t_below, up = arrive(q - math.radians(6))
+        with pytest.raises(RemoteError, match="approach_from") as err:
+            call(session, K.arm_move, MoveRequest(joints={"elbow_pitch": math.radians(-89.0)}),
+                 MoveReply, 20)
+        assert err.value.code == "out_of_limits"
+        st = ctl.driver.last_status if ctl.driver is not None else None
+        assert st is not None and not st.moving  # nothing of the refused move was sent
+    finally:
+        svc.close()
+    for rep in (down, up):
+        assert rep.reached is not None
+        assert rep.reached["shoulder_pitch"] == pytest.approx(q, abs=math.radians(0.02))
+    # without the approach the two differ by the whole play (>0.5 deg: the test above)
+    assert math.degrees(t_above - t_below) == pytest.approx(0.0, abs=0.015)
+    # the price: a second leg of the margin's 2 deg, and its round trip
+    assert down.elapsed_s > up.elapsed_s
+    print(f"\napproach from below: {down.elapsed_s:.3f} s down vs {up.elapsed_s:.3f} s up (6 deg)")
