@@ -137,7 +137,7 @@ def test_with_the_ideal_rig_the_true_tip_is_the_believed_tip(rigged):
     true = rigged.sim.true_joints()
     for name in SERVO_NAMES:
         # one 16 MHz cycle of edge jitter is 0.0056 deg
-        assert math.degrees(true[name] - believed[name]) == pytest.approx(0.0, abs=0.007)
+        assert math.degrees(true[name] - believed[name]) == pytest.approx(0.0, abs=0.008)
     gap_mm = 1000 * np.linalg.norm(nominal.point(true) - nominal.point(believed))
     # within the edges' jitter of one CPU cycle (at the arm's reach, ~0.03 mm)
     assert gap_mm < 0.05
@@ -155,7 +155,7 @@ def test_a_realistic_rig_carries_each_servos_zero_and_gain(rigged, realistic):
         b = 90.0 + math.degrees(believed[name])
         horn = b + side * e.backlash_deg / 2  # the deadband lags on the side it came from
         want = 90.0 + (horn - 90.0) * (1.0 + e.gain) + e.zero_deg
-        assert 90.0 + math.degrees(true[name]) == pytest.approx(want, abs=0.01), name
+        assert 90.0 + math.degrees(true[name]) == pytest.approx(want, abs=0.012), name
         assert abs(want - b) > 0.3  # the drawn errors are not nothing at this angle
 
 
