@@ -343,3 +343,30 @@ def test_approaching_from_below_takes_up_the_backlash(router, session, built, tm
     # the price: a second leg of the margin's 2 deg, and its round trip
     assert down.elapsed_s > up.elapsed_s
     print(f"\napproach from below: {down.elapsed_s:.3f} s down vs {up.elapsed_s:.3f} s up (6 deg)")
+
+
+@needs_toolchain
+def test_the_truth_uses_the_shipped_joint_map_whatever_calibration_the_service_uses(tmp_path):
+    # a lab's calibration that says base_yaw's zero is at 92 deg of its servo, on an ideal rig
+    jm = JointMap.load()
+    cal = jm.model_copy(deep=True)
+    cal.joints["base_yaw"] = cal.joints["base_yaw"].model_copy(update={"offset_deg": 92.0})
+    cal.save(tmp_path / "cal.yaml")
+    R.save_rig(R.draw_rig("ideal"), tmp_path / "rig.yaml")
+    cfg = ArmConfig(
+        backend="sim", calibration=tmp_path / "cal.yaml", rig_file=tmp_path / "rig.yaml"
+    )
+    arm = ArmHandlers(cfg)
+    arm.start()
+    try:
+        assert wait_for(lambda: arm.driver is not None and arm.driver.connected, timeout=20)
+        rep = arm.move(MoveRequest(joints={"base_yaw": 0.2}))
+        time.sleep(0.25)
+        true = arm.true_joints()
+    finally:
+        arm.close()
+    assert rep.reached is not None and rep.reached["base_yaw"] == pytest.approx(0.2, abs=1e-3)
+    assert rep.servo_deg["base_yaw"] == pytest.approx(92.0 + math.degrees(0.2), abs=0.01)
+    # the horn is where the pulse says; the shipped map (zero at 90 deg) makes that 2 deg more
+    want = 0.2 + math.radians(2.0)
+    assert true["base_yaw"] == pytest.approx(want, abs=math.radians(0.03))
