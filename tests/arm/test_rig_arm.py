@@ -370,3 +370,18 @@ def test_the_truth_uses_the_shipped_joint_map_whatever_calibration_the_service_u
     # the horn is where the pulse says; the shipped map (zero at 90 deg) makes that 2 deg more
     want = 0.2 + math.radians(2.0)
     assert true["base_yaw"] == pytest.approx(want, abs=math.radians(0.03))
+
+
+PLAY = R.RigErrors(joints={"shoulder_pitch": R.JointError(backlash_deg=1.2)})
+
+
+@needs_toolchain
+@pytest.mark.parametrize("rigged", [PLAY], indirect=True)
+def test_a_reboot_of_the_firmware_starts_the_servos_afresh(rigged):
+    q = tick_exact(100.0)
+    believed = rigged.move({"shoulder_pitch": q})  # up from 90: the horn lags 0.6 deg below
+    lagging = rigged.sim.true_joints()["shoulder_pitch"]
+    assert math.degrees(believed["shoulder_pitch"] - lagging) == pytest.approx(0.6, abs=0.01)
+    rigged.sim.reboot_servos()  # what the arm service does when the firmware's banner says reset
+    fresh = rigged.sim.true_joints()["shoulder_pitch"]
+    assert math.degrees(fresh - believed["shoulder_pitch"]) == pytest.approx(0.0, abs=0.01)
