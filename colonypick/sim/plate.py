@@ -748,6 +748,86 @@ def _draw_marker(spec: PlateSpec, tex: PlateTexture, seed: int) -> None:
 # --------------------------------------------------------------------------------------------
 # stage 2: view through a camera
 # --------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------
+# touch marks: what a needle leaves where it went down
+# --------------------------------------------------------------------------------------------
+NEEDLE_DIAMETER_M = 0.5e-3
+"""Outer diameter of the sampling needle [m] (a 25 G needle: 0.51 mm)."""
+SCAR_DIAMETER_M = 1.1e-3
+"""Diameter of the patch of colony a sampling touch disturbs and partly takes away [m]."""
+
+TouchKind = Literal["colony", "agar"]
+
+
+@dataclass(frozen=True)
+class TouchMark:
+    """One needle touch to draw on a plate texture.
+
+    Attributes:
+        x_m, y_m: where the tip went down, in the plate frame [m].
+        kind: `colony` (a dent: a dark, dull pit the size of the needle, the colony's material
+            partly taken away around it, the agar showing through) or `agar` (a faint dimple).
+    """
+
+    x_m: float
+    y_m: float
+    kind: TouchKind
+
+
+def with_touches(tex: PlateTexture, spec: PlateSpec, marks: list[TouchMark]) -> PlateTexture:
+    """A copy of `tex` with the marks `marks` drawn (`tex` itself is left as it is).
+
+    Deterministic: the same marks on the same texture give the same pixels. The labels are shared
+    with `tex` (a touched colony is still there). Marks outside the texture are skipped.
+    """
+    if not marks:
+        return tex
+    out = PlateTexture(tex.rgb.copy(), tex.alpha.copy(), tex.labels, tex.px_per_m, tex.origin_m)
+    agar = np.asarray(spec.agar.color, dtype=np.float32) * np.float32(spec.agar.opacity)
+    lx, ly = math.cos(spec.light_dir_rad), math.sin(spec.light_dir_rad)
+    for m in marks:
+        _draw_touch(out, m, agar, (lx, ly))
+    np.clip(out.rgb, 0.0, 1.0, out=out.rgb)
+    return out
+
+
+def _draw_touch(
+    tex: PlateTexture, m: TouchMark, agar: NDArray[np.float32], light: tuple[float, float]
+) -> None:
+    ppm = tex.px_per_m
+    h, w = tex.alpha.shape
+    cx, cy = _px(tex, m.x_m, m.y_m)
+    r_pit = NEEDLE_DIAMETER_M / 2 * ppm
+    r_scar = SCAR_DIAMETER_M / 2 * ppm if m.kind == "colony" else r_pit * 1.4
+    box = _roi(cx, cy, r_scar + 2, w, h)
+    if box is None:
+        return
+    x0, x1, y0, y1 = box
+    dx = np.arange(x0, x1, dtype=np.float32)[None, :] - np.float32(cx)
+    dy = np.arange(y0, y1, dtype=np.float32)[:, None] - np.float32(cy)
+    rho = np.sqrt(dx * dx + dy * dy)
+    col = tex.rgb[y0:y1, x0:x1]
+    alpha = tex.alpha[y0:y1, x0:x1]
+    # the side of the hollow facing the light is in shade, the far side lit
+    side = -(dx * np.float32(light[0]) + dy * np.float32(light[1])) / np.float32(max(r_scar, 1e-3))
+    if m.kind == "colony":
+        # material taken away: the colony thins towards the agar across the scar, fully at the pit
+        t = _clip01((np.float32(r_scar) - rho) / np.float32(max(r_scar - r_pit, 1e-3)))
+        scar = (np.float32(0.75) * t * t * (np.float32(3.0) - np.float32(2.0) * t))[..., None]
+        col[...] = col * (np.float32(1.0) - scar) + agar * (alpha[..., None] * scar)
+        # the pit itself: dark and dull where the needle went in, its walls shaded by the light
+        pit = _clip01(np.float32(r_pit) + np.float32(0.5) - rho)[..., None]
+        grey = col.mean(axis=-1, keepdims=True)
+        dull = col * np.float32(0.4) + grey * np.float32(0.6)
+        shade = np.float32(0.45) + np.float32(0.12) * np.clip(side, -1.0, 1.0)[..., None]
+        col[...] = col * (np.float32(1.0) - pit) + dull * shade * pit
+    else:
+        # a faint dimple in the agar: a shallow hollow, shaded on its side towards the light
+        g = np.exp(-((rho / np.float32(max(r_pit * 1.2, 0.5))) ** 2))[..., None]
+        f = np.float32(1.0) - np.float32(0.10) * g + np.float32(0.05) * g * side[..., None]
+        col[...] = col * f
+
+
 def render_view(
     texture: PlateTexture,
     camera: PinholeCamera,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,10 +38,12 @@ from colonypick.sim.plate import (
     Photometric,
     PlateSpec,
     PlateTexture,
+    TouchMark,
     photometric,
     render_texture,
     render_view,
     smooth_noise,
+    with_touches,
 )
 from colonypick.sim.scoring import Footprint
 
@@ -503,6 +506,15 @@ def blue_white_scene(seed: int, blue_fraction: float = 0.5) -> Scene:
 # --------------------------------------------------------------------------------------------
 # rendering
 # --------------------------------------------------------------------------------------------
+AGAR_TOUCH_M = 0.1e-3
+"""A tip this high above bare agar, or lower, touches it [m]."""
+
+
+def colony_height_m(c: ColonyModel) -> float:
+    """How high colony `c` stands above the agar [m] (0.2 mm flat .. 0.8 mm a full dome)."""
+    return 0.2e-3 + 0.6e-3 * c.dome
+
+
 class SceneRenderer:
     """Draws what a camera sees of a scene; the plate texture is rendered once and reused.
 
@@ -516,6 +528,7 @@ class SceneRenderer:
         self.camera = camera or scene.camera.camera()
         self._texture: PlateTexture | None = None
         self._background: NDArray[np.float32] | None = None
+        self._marked: tuple[tuple[TouchMark, ...], PlateTexture] | None = None
 
     @property
     def texture(self) -> PlateTexture:
@@ -535,20 +548,68 @@ class SceneRenderer:
             self._background = np.clip(bg, 0, 1)
         return self._background
 
+    def touch_marks(self, touches: Sequence[Sequence[float]]) -> list[TouchMark]:
+        """The marks the needle tips `touches` ((x, y, z) in base [m]) leave on this scene.
+
+        A tip over a colony marks it (a dent) when it went down to the colony's top
+        (`colony_height_m` above the agar) or lower; a tip over bare agar leaves a faint dimple
+        when it went down to within `AGAR_TOUCH_M` of the surface; a tip higher, or off the
+        agar, leaves nothing.
+        """
+        tex = self.texture
+        h, w = tex.labels.shape
+        marks: list[TouchMark] = []
+        for t in touches:
+            if len(t) != 3 or not all(math.isfinite(float(v)) for v in t):
+                raise ValueError(f"a touch is a finite (x, y, z) in base [m], not {t!r}")
+            x, y, z = (float(v) for v in t)
+            px, py = self.scene.to_plate(np.array([[x, y]]))[0]
+            col, row = (round(float(v)) for v in tex.to_pixels(np.float32(px), np.float32(py)))
+            if not (0 <= row < h and 0 <= col < w):
+                continue
+            if math.hypot(px, py) > self.scene.plate.dish_radius_m:
+                continue
+            above = z - self.scene.plate.agar_z_m
+            label = int(tex.labels[row, col])
+            if label > 0:
+                if above <= colony_height_m(self.scene.colonies[label - 1]):
+                    marks.append(TouchMark(float(px), float(py), "colony"))
+            elif above <= AGAR_TOUCH_M:
+                marks.append(TouchMark(float(px), float(py), "agar"))
+        return marks
+
+    def marked_texture(self, touches: Sequence[Sequence[float]] | None) -> PlateTexture:
+        """The plate texture with the marks of `touches` drawn (the last one is kept)."""
+        marks = tuple(self.touch_marks(touches or []))
+        if not marks:
+            return self.texture
+        if self._marked is None or self._marked[0] != marks:
+            self._marked = (marks, with_touches(self.texture, self.scene.plate_spec(), list(marks)))
+        return self._marked[1]
+
     def render(
-        self, base_T_camera: NDArray[np.float64], frame_seed: int = 0
+        self,
+        base_T_camera: NDArray[np.float64],
+        frame_seed: int = 0,
+        touches: Sequence[Sequence[float]] | None = None,
     ) -> tuple[NDArray[np.uint8], NDArray[np.uint16]]:
         """One frame from the camera pose.
 
         Args:
             base_T_camera: (4, 4) pose of the optical frame in base (from `ik/fk`).
             frame_seed: seed of this frame's sensor noise.
+            touches: needle tips (x, y, z) in base [m] that went down on the plate (the true tip
+                at every aspirate, `SimTruth.touches`): each leaves its mark (`touch_marks`).
 
         Returns:
             rgb: (H, W, 3) uint8; labels: (H, W) uint16, colony `scene.colonies[i]` = i + 1.
         """
         img, labels = render_view(
-            self.texture, self.camera, base_T_camera, self.scene.base_T_plate(), self.background()
+            self.marked_texture(touches),
+            self.camera,
+            base_T_camera,
+            self.scene.base_T_plate(),
+            self.background(),
         )
         cam = self.scene.camera
         params = Photometric(

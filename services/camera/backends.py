@@ -202,16 +202,27 @@ class ReplayBackend:
 class SimBackend:
     """Renders the scene as the camera link sees it at the joints `arm/state` reports.
 
-    At each grab: the newest arm state (subscribed), `ik/fk` of the camera link at those joints,
-    then the plate renderer through the scene camera's pinhole model.
+    Without a rig (or with the ideal one), at each grab: the newest arm state (subscribed),
+    `ik/fk` of the camera link at those joints, then the plate renderer through the scene camera's
+    pinhole model. With an imperfect rig (`colonypick.sim.rig.RigErrors`), what the true world
+    shows: the true scene (`true_scene`), from the true camera pose (FK of `true_urdf` at the true
+    joints of the newest `SimTruth` on `truth_key(station)`), through the true intrinsics
+    (`true_camera`); the frame still carries what a real camera service knows: the joints
+    `arm/state` reports and the nominal intrinsics (`header_intrinsics`, else the scene camera's),
+    and no camera pose. Whenever a `SimTruth` is on the bus, the needle's touches it lists
+    (`SimTruth.touches`) are drawn on the plate (`SceneRenderer.render(touches=...)`).
 
     Args:
         session: open Zenoh session.
         keys: the station's keys.
-        scene: a `colonypick.sim.scene.Scene`.
+        scene: a `colonypick.sim.scene.Scene` (the nominal one, as the station file has it).
         camera_link: URDF link of the camera's optical frame.
-        max_age_s: an arm state older than this is unknown [s].
+        max_age_s: an arm state (or a SimTruth) older than this is unknown [s].
         fk_timeout_s: timeout of the ik/fk call [s].
+        rig: the rig's errors; None or an ideal rig = the exact rig of before.
+        urdf_text: the nominal URDF of the arm (rig only); None = the shipped reference arm.
+        header_intrinsics: the intrinsics frames report with a rig (calibration's); None = the
+            scene camera's nominal ones.
     """
 
     source: Source = "sim"
@@ -224,19 +235,41 @@ class SimBackend:
         camera_link: str = "camera_optical",
         max_age_s: float = 2.0,
         fk_timeout_s: float = 2.0,
+        rig: Any = None,
+        urdf_text: str | None = None,
+        header_intrinsics: CameraIntrinsics | None = None,
     ) -> None:
+        from colonypick.sim import rig as rigs
         from colonypick.sim.scene import SceneRenderer
 
         self.session = session
         self.keys = keys
-        self.renderer = SceneRenderer(scene)
         self.camera_link = camera_link
         self.max_age_s = max_age_s
         self.fk_timeout_s = fk_timeout_s
+        self.rig: rigs.RigErrors | None = None if rig is None or rig.ideal else rig
+        self.kinematics: rigs.Kinematics | None = None
+        self.header_intrinsics = header_intrinsics
+        if self.rig is None:
+            self.renderer = SceneRenderer(scene)
+        else:
+            nominal_cam = scene.camera.camera()
+            world: Any = rigs.true_scene(scene, self.rig)
+            self.renderer = SceneRenderer(world, rigs.true_camera(nominal_cam, self.rig))
+            if urdf_text is None:
+                from colonypick.robots import urdf
+
+                urdf_text = urdf("reference_arm").read_text(encoding="utf-8")
+            self.kinematics = rigs.Kinematics(rigs.true_urdf(urdf_text, self.rig))
+            if self.header_intrinsics is None:
+                self.header_intrinsics = nominal_cam.to_intrinsics()
         self._state = bus.Latest(session, keys.arm_state, ArmState)
+        self._truth = bus.Latest(session, rigs.truth_key(keys.station), rigs.SimTruth)
         self._seq = 0
         self._lock = threading.Lock()
         self.last_labels: NDArray[np.uint16] | None = None
+        #: base_T_camera the last frame was rendered from (with a rig: the true pose).
+        self.last_pose: NDArray[np.float64] | None = None
 
     def camera_pose(self, joints: dict[str, float]) -> NDArray[np.float64]:
         """base_T_camera (4, 4) from `ik/fk` at `joints`.
@@ -277,14 +310,33 @@ class SimBackend:
             )
         state: ArmState = latest[0]
         joints = dict(state.joints)
-        T = self.camera_pose(joints)
+        if self.kinematics is None:
+            truth = self._truth.get()  # touch marks stay: any SimTruth, however old
+            touches = truth[0].touches if truth is not None else None
+            T = self.camera_pose(joints)
+            pose: NDArray[np.float64] | None = T
+            intr: CameraIntrinsics | None = self.renderer.camera.to_intrinsics()
+        else:
+            truth = self._truth.get(self.max_age_s)
+            if truth is None:
+                raise ServiceError(
+                    "not_ready",
+                    f"no sim/truth in the last {self.max_age_s:g} s: the simulated camera of an "
+                    "imperfect rig needs the arm's true joints",
+                )
+            touches = truth[0].touches
+            with self._lock:  # the URDF's scene graph is one state: one FK at a time
+                T = self.kinematics.pose(dict(truth[0].joints), self.camera_link)
+            pose = None  # a real camera does not know where it is
+            intr = self.header_intrinsics
         with self._lock:
             self._seq += 1
-            rgb, labels = self.renderer.render(T, frame_seed=self._seq)
+            rgb, labels = self.renderer.render(T, frame_seed=self._seq, touches=touches)
             self.last_labels = labels
-        intr = self.renderer.camera.to_intrinsics()
-        return Frame(rgb=rgb, stamp=time.time(), joints=joints, intrinsics=intr, camera_pose=T)
+            self.last_pose = T
+        return Frame(rgb=rgb, stamp=time.time(), joints=joints, intrinsics=intr, camera_pose=pose)
 
     def close(self) -> None:
-        """Stop listening to arm/state."""
+        """Stop listening to arm/state and sim/truth."""
         self._state.close()
+        self._truth.close()

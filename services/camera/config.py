@@ -18,7 +18,9 @@ Backend = Literal["device", "replay", "sim"]
 class CameraConfig(ServiceConfig):
     """Which camera backend to run and how."""
 
-    path_fields: ClassVar[tuple[str, ...]] = ("replay_dir", "scene", "intrinsics_file")
+    path_fields: ClassVar[tuple[str, ...]] = (
+        "replay_dir", "scene", "intrinsics_file", "rig_file", "urdf",
+    )  # fmt: skip
 
     backend: Backend = Field(
         default="device",
@@ -48,7 +50,19 @@ class CameraConfig(ServiceConfig):
     intrinsics_file: str | None = Field(
         default=None,
         description="Intrinsics JSON/YAML written by `colonypick camera calibrate`, sent in every "
-        "frame header (`sim` always sends its own exact intrinsics).",
+        "frame header (`sim` without `rig_file` always sends its own exact intrinsics).",
+    )
+    rig_file: str | None = Field(
+        default=None,
+        description="Rig errors YAML (`colonypick.sim.rig.RigErrors`) of an imperfect simulated "
+        "rig (`sim` only): the frames show the true world (true scene, camera pose and "
+        "intrinsics) and carry the nominal intrinsics (or `intrinsics_file`'s); None = the "
+        "exact rig.",
+    )
+    urdf: str | None = Field(
+        default=None,
+        description="Nominal URDF of the arm the true one is made from (`sim` with `rig_file`); "
+        "None = the shipped reference arm.",
     )
     camera_link: str = Field(default="camera_optical", description="URDF link of the camera (sim).")
     arm_state_max_age_s: float = Field(

@@ -147,6 +147,7 @@ def make_backend(cfg: CameraConfig, svc: Service | None = None) -> Backend:
         scene = load_scene(cfg.scene)
     except SceneError as exc:
         raise ConfigError(str(exc)) from exc
+    rig, urdf_text, header = _sim_rig(cfg, scene)
     return SimBackend(
         svc.session,
         svc.keys,
@@ -154,7 +155,42 @@ def make_backend(cfg: CameraConfig, svc: Service | None = None) -> Backend:
         camera_link=cfg.camera_link,
         max_age_s=cfg.arm_state_max_age_s,
         fk_timeout_s=cfg.fk_timeout_s,
+        rig=rig,
+        urdf_text=urdf_text,
+        header_intrinsics=header,
     )
+
+
+def _sim_rig(cfg: CameraConfig, scene: Any) -> tuple[Any, str | None, CameraIntrinsics | None]:
+    """The rig of `cfg.rig_file`, the nominal URDF text and the intrinsics frames report.
+
+    Raises:
+        ConfigError: a rig, URDF or intrinsics file that cannot be read.
+    """
+    if not cfg.rig_file:
+        return None, None, None
+    import yaml
+    from pydantic import ValidationError
+
+    from colonypick.sim.rig import load_rig
+
+    try:
+        rig = load_rig(cfg.rig_file)
+    except (OSError, ValueError, ValidationError, yaml.YAMLError) as exc:
+        raise ConfigError(f"camera rig_file {cfg.rig_file}: {exc}") from exc
+    urdf_text = None
+    if cfg.urdf:
+        try:
+            urdf_text = Path(cfg.urdf).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"camera urdf {cfg.urdf}: {exc}") from exc
+    header = None
+    if cfg.intrinsics_file:
+        from colonypick.services.camera.calibrate import load_intrinsics
+
+        cam = scene.camera
+        header = scale_intrinsics(load_intrinsics(cfg.intrinsics_file), cam.width, cam.height)
+    return rig, urdf_text, header
 
 
 def setup(svc: Service, cfg: CameraConfig, backend: Backend | None = None) -> CameraHandlers:
