@@ -753,7 +753,7 @@ def _draw_marker(spec: PlateSpec, tex: PlateTexture, seed: int) -> None:
 # --------------------------------------------------------------------------------------------
 NEEDLE_DIAMETER_M = 0.5e-3
 """Outer diameter of the sampling needle [m] (a 25 G needle: 0.51 mm)."""
-SCAR_DIAMETER_M = 1.1e-3
+SCAR_DIAMETER_M = 1.4e-3
 """Diameter of the patch of colony a sampling touch disturbs and partly takes away [m]."""
 
 TouchKind = Literal["colony", "agar"]
@@ -767,11 +767,13 @@ class TouchMark:
         x_m, y_m: where the tip went down, in the plate frame [m].
         kind: `colony` (a dent: a dark, dull pit the size of the needle, the colony's material
             partly taken away around it, the agar showing through) or `agar` (a faint dimple).
+        label: the texture label of the touched colony (the scar stays on it); 0 = any.
     """
 
     x_m: float
     y_m: float
     kind: TouchKind
+    label: int = 0
 
 
 def with_touches(tex: PlateTexture, spec: PlateSpec, marks: list[TouchMark]) -> PlateTexture:
@@ -812,19 +814,24 @@ def _draw_touch(
     side = -(dx * np.float32(light[0]) + dy * np.float32(light[1])) / np.float32(max(r_scar, 1e-3))
     if m.kind == "colony":
         # material taken away: the colony thins towards the agar across the scar, fully at the pit
-        t = _clip01((np.float32(r_scar) - rho) / np.float32(max(r_scar - r_pit, 1e-3)))
-        scar = (np.float32(0.75) * t * t * (np.float32(3.0) - np.float32(2.0) * t))[..., None]
+        # (most of it within 0.6 of the scar's radius, none past it; only on the touched colony)
+        r_core = 0.6 * r_scar
+        t = _clip01((np.float32(r_scar) - rho) / np.float32(max(r_scar - r_core, 1e-3)))
+        scar = np.float32(0.85) * t * t * (np.float32(3.0) - np.float32(2.0) * t)
+        if m.label > 0:
+            scar = scar * (tex.labels[y0:y1, x0:x1] == m.label)
+        scar = scar[..., None]
         col[...] = col * (np.float32(1.0) - scar) + agar * (alpha[..., None] * scar)
         # the pit itself: dark and dull where the needle went in, its walls shaded by the light
         pit = _clip01(np.float32(r_pit) + np.float32(0.5) - rho)[..., None]
         grey = col.mean(axis=-1, keepdims=True)
         dull = col * np.float32(0.4) + grey * np.float32(0.6)
-        shade = np.float32(0.45) + np.float32(0.12) * np.clip(side, -1.0, 1.0)[..., None]
+        shade = np.float32(0.3) + np.float32(0.1) * np.clip(side, -1.0, 1.0)[..., None]
         col[...] = col * (np.float32(1.0) - pit) + dull * shade * pit
     else:
         # a faint dimple in the agar: a shallow hollow, shaded on its side towards the light
         g = np.exp(-((rho / np.float32(max(r_pit * 1.2, 0.5))) ** 2))[..., None]
-        f = np.float32(1.0) - np.float32(0.10) * g + np.float32(0.05) * g * side[..., None]
+        f = np.float32(1.0) - np.float32(0.05) * g + np.float32(0.03) * g * side[..., None]
         col[...] = col * f
 
 

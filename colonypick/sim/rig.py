@@ -376,3 +376,109 @@ class SimTruth(_Model):
         default_factory=list,
         description="True tip in base [m] at every aspirate since the simulated arm started.",
     )
+
+
+# the second look (sim and hardware alike: it reads only two frames) -----------------------------
+def find_touch(
+    before: NDArray[np.uint8],
+    after: NDArray[np.uint8],
+    box: tuple[int, int, int, int],
+    min_change: float = 42.0,
+    min_px: int = 2,
+    margin_px: int = 24,
+    max_shift_px: int = 10,
+) -> tuple[float, float] | None:
+    """Where a needle touched the colony in `box`, from a frame before and one after; None: not.
+
+    The two frames (RGB uint8, same size, taken from about the same pose) are aligned on the box
+    and `margin_px` around it (the shift of least squared difference, up to `max_shift_px`,
+    subpixel), so an arm that came back a few pixels off does not read as a change. A touch is a
+    compact patch inside the box, at least `min_px` pixels, whose colour moved by `min_change` or
+    more (RGB distance, 0-255 levels) from every pixel of `before` within one pixel of it, so an
+    edge sampled a little elsewhere does not count: the dent a needle leaves
+    (`colonypick.sim.plate.TouchMark`: a dark pit, the colony's material taken away around it),
+    not the faint dimple of a needle that met bare agar.
+
+    Args:
+        before: (H, W, 3) uint8 RGB frame of the first look.
+        after: the same of the second look.
+        box: the colony's pixel box (x0, y0, x1, y1) in `before`, x1 and y1 exclusive.
+        min_change: how far a touched pixel's colour moved [RGB levels].
+        min_px: how many connected pixels a touch covers at least.
+        margin_px: context around the box used for the alignment [px].
+        max_shift_px: the largest shift between the looks that is aligned [px].
+
+    Returns:
+        The (u, v) pixel of `after` where the mark changed most, or None (not touched).
+
+    Raises:
+        ValueError: frames of different or non-RGB shape, or a box outside the frame or empty.
+    """
+    import cv2
+
+    a = np.asarray(before)
+    b = np.asarray(after)
+    if a.shape != b.shape or a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"before and after must be RGB frames of one size: {a.shape}, {b.shape}")
+    h, w = a.shape[:2]
+    x0, y0, x1, y1 = (int(v) for v in box)
+    if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+        raise ValueError(f"box {box} is empty or outside the {w}x{h} frame")
+    X0, Y0 = max(0, x0 - margin_px), max(0, y0 - margin_px)
+    X1, Y1 = min(w, x1 + margin_px), min(h, y1 + margin_px)
+    ca = a[Y0:Y1, X0:X1].astype(np.float32)
+    cb = b[Y0:Y1, X0:X1].astype(np.float32)
+    reach = max(1, min(max_shift_px, (min(ca.shape[:2]) - 4) // 2))
+    ga = np.asarray(cv2.cvtColor(ca, cv2.COLOR_RGB2GRAY), np.float32)
+    sx, sy = _align(ga, np.asarray(cv2.cvtColor(cb, cv2.COLOR_RGB2GRAY), np.float32), reach)
+    M = np.array([[1, 0, sx], [0, 1, sy]], np.float32)
+    cb = np.asarray(
+        cv2.warpAffine(cb, M, (cb.shape[1], cb.shape[0]), flags=cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE),
+        np.float32,
+    )  # fmt: skip
+    # the colour distance of each aligned pixel of `after` to the nearest of `before` within 1 px
+    pad = np.pad(ca, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    hh, ww = ca.shape[:2]
+    change = np.full((hh, ww), np.inf, np.float32)
+    for dy in range(3):
+        for dx in range(3):
+            d = np.linalg.norm(cb - pad[dy : dy + hh, dx : dx + ww], axis=2)
+            np.minimum(change, d, out=change)
+    inner = np.zeros(change.shape, bool)
+    inner[y0 - Y0 : y1 - Y0, x0 - X0 : x1 - X0] = True
+    hit = ((change >= min_change) & inner).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(hit, connectivity=8)
+    best: tuple[float, float] | None = None
+    most = -1.0
+    for i in range(1, n):
+        if stats[i, cv2.CC_STAT_AREA] < min_px:
+            continue
+        vals = np.where(lab == i, change, -np.inf)
+        r, c = np.unravel_index(int(np.argmax(vals)), vals.shape)
+        if float(vals[r, c]) > most:
+            most = float(vals[r, c])
+            best = (float(c + X0 - sx), float(r + Y0 - sy))
+    return best
+
+
+def _align(ga: NDArray[np.float32], gb: NDArray[np.float32], r: int) -> tuple[float, float]:
+    """The shift (dx, dy) [px] that moves grey image `gb` onto `ga` (least squares, subpixel)."""
+    h, w = ga.shape
+    core = ga[r : h - r, r : w - r]
+    ssd = np.empty((2 * r + 1, 2 * r + 1), np.float64)
+    for j in range(2 * r + 1):
+        for i in range(2 * r + 1):
+            d = gb[j : j + h - 2 * r, i : i + w - 2 * r] - core
+            ssd[j, i] = float(np.mean(d * d))
+    jj, ii = np.unravel_index(int(np.argmin(ssd)), ssd.shape)
+    j, i = int(jj), int(ii)
+
+    def vertex(lo: float, mid: float, hi: float) -> float:
+        den = lo - 2 * mid + hi
+        return 0.0 if den <= 0 else float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5))
+
+    fx = vertex(ssd[j, i - 1], ssd[j, i], ssd[j, i + 1]) if 0 < i < 2 * r else 0.0
+    fy = vertex(ssd[j - 1, i], ssd[j, i], ssd[j + 1, i]) if 0 < j < 2 * r else 0.0
+    # gb[y + s] matches ga[y]: warping gb by -s puts it on ga
+    return -(i - r + fx), -(j - r + fy)

@@ -573,7 +573,7 @@ class SceneRenderer:
             label = int(tex.labels[row, col])
             if label > 0:
                 if above <= colony_height_m(self.scene.colonies[label - 1]):
-                    marks.append(TouchMark(float(px), float(py), "colony"))
+                    marks.append(TouchMark(float(px), float(py), "colony", label))
             elif above <= AGAR_TOUCH_M:
                 marks.append(TouchMark(float(px), float(py), "agar"))
         return marks

@@ -25,7 +25,7 @@ from colonypick.services.common.config import ConfigError
 from colonypick.services.common.geometry import PinholeCamera, look_at
 from colonypick.services.common.service import Service
 from colonypick.sim import rig as rigs
-from colonypick.sim.scene import SceneRenderer, load_scene
+from colonypick.sim.scene import SceneRenderer, load_scene, scene_path
 from tests.conftest import wait_for, wait_serving
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -148,6 +148,15 @@ def test_ideal_rig_renders_the_frames_of_before(bus_config, client, tmp_path):
         assert np.array_equal(img, old)
         assert hdr.camera_pose is not None and np.allclose(hdr.camera_pose, T, atol=1e-12)
         assert hdr.intrinsics == load_scene().camera.camera().to_intrinsics()
+        # the touches a SimTruth lists are drawn on the exact rig too (the second look needs them)
+        c = max(load_scene().colonies, key=lambda c: c.radius_m)
+        tip = (c.x_m, c.y_m, load_scene().plate.agar_z_m)
+        world.touches = [tip]
+        assert wait_for(lambda: seen(cam, [tip]), timeout=10)
+        hdr2, img2 = capture(client, svc.keys)
+        marked, _ = SceneRenderer(load_scene()).render(T, frame_seed=hdr2.seq, touches=[tip])
+        assert np.array_equal(img2, marked)
+        assert not np.array_equal(img2, SceneRenderer(load_scene()).render(T, hdr2.seq)[0])
     finally:
         world.close()
         served.undeclare()
@@ -292,3 +301,53 @@ def test_a_tip_that_stayed_above_the_colony_leaves_no_mark():
         r.render(T, touches=[(c.x_m, float("nan"), z)])
     with pytest.raises(ValueError, match="finite"):
         r.render(T, touches=[(c.x_m, c.y_m)])
+
+
+# ---------------------------------------------------------------------------------------------
+# the second look: was the colony touched? (rig.find_touch, on two frames only)
+# ---------------------------------------------------------------------------------------------
+def jpeg(rgb):
+    _, buf = cv2.imencode(
+        ".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 92]
+    )
+    return np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+
+
+@pytest.mark.parametrize("name", ["default", "blue-white"])
+def test_find_touch_tells_a_touched_colony_from_a_missed_one(name):
+    scene = load_scene(scene_path(name))
+    rig = rigs.draw_rig("realistic", 5)
+    nominal_urdf = (ROOT / "robots" / "reference_arm.urdf").read_text()
+    kin = rigs.Kinematics(rigs.true_urdf(nominal_urdf, rig))
+    world = rigs.true_scene(scene, rig)
+    r = SceneRenderer(world, rigs.true_camera(scene.camera.camera(), rig))
+    first = kin.pose(HOVER, "camera_optical")
+    # the arm comes back to the hover pose through its backlash: the second look is a few px off
+    back = dict(HOVER, shoulder_pitch=HOVER["shoulder_pitch"] - np.radians(0.5))
+    back["elbow_pitch"] += np.radians(0.4)
+    second = kin.pose(back, "camera_optical")
+    before, labels = r.render(first, frame_seed=1)
+    before = jpeg(before)  # as the camera service sends them
+    z = world.plate.agar_z_m
+    isolated = set(scene.isolated(1.0e-3))
+    checked = 0
+    for i, c in enumerate(world.colonies):
+        if c.id not in isolated or i % 2:  # every other isolated colony: fast enough
+            continue
+        ys, xs = np.nonzero(labels == i + 1)
+        box = (int(xs.min()) - 1, int(ys.min()) - 1, int(xs.max()) + 2, int(ys.max()) + 2)
+        tip = (c.x_m - 0.3 * c.radius_m, c.y_m + 0.2 * c.radius_m, z - 0.0004)
+        beside = (c.x_m + c.radius_m + 0.0006, c.y_m, z - 0.0004)  # on the agar just beside it
+        touched = jpeg(r.render(second, frame_seed=2, touches=[tip])[0])
+        missed = jpeg(r.render(second, frame_seed=3, touches=[beside])[0])
+        found = rigs.find_touch(before, touched, box)
+        uv = r.camera.project([list(tip)], second)[0]
+        assert found is not None, c.id
+        assert np.hypot(found[0] - uv[0], found[1] - uv[1]) < 1.5  # where the needle went
+        assert rigs.find_touch(before, missed, box) is None, c.id
+        checked += 1
+    assert checked >= 4
+    with pytest.raises(ValueError, match="one size"):
+        rigs.find_touch(before, before[:10], (0, 0, 5, 5))
+    with pytest.raises(ValueError, match="outside"):
+        rigs.find_touch(before, before, (630, 0, 700, 5))
