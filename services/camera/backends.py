@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +27,9 @@ from colonypick.schemas.ik import FKReply, FKRequest
 from colonypick.schemas.keys import Keys
 from colonypick.services.common import bus
 from colonypick.services.common.bus import ServiceError
+
+if TYPE_CHECKING:
+    from colonypick.sim.rig import RigErrors
 
 logger = logging.getLogger(__name__)
 
@@ -235,7 +238,7 @@ class SimBackend:
         camera_link: str = "camera_optical",
         max_age_s: float = 2.0,
         fk_timeout_s: float = 2.0,
-        rig: Any = None,
+        rig: RigErrors | None = None,
         urdf_text: str | None = None,
         header_intrinsics: CameraIntrinsics | None = None,
     ) -> None:
