@@ -115,22 +115,32 @@ def blob_centres(rgb) -> np.ndarray:
     return cents[1:][stats[1:, cv2.CC_STAT_AREA] >= 12]
 
 
+def fk_routed(session, keys) -> bool:
+    """Whether `session` reaches an ik/fk queryable (routing settles after declaring)."""
+    try:
+        bus.call(session, keys.ik_fk, FKRequest(joints=dict(HOVER), links=[]), FKReply, 2.0)
+    except (bus.NoReply, bus.CallTimeout):
+        return False
+    return True
+
+
 def nearest(points: np.ndarray, uv) -> float:
     return float(np.min(np.hypot(points[:, 0] - uv[0], points[:, 1] - uv[1])))
 
 
 # ---------------------------------------------------------------------------------------------
 def test_ideal_rig_renders_the_frames_of_before(bus_config, client, tmp_path):
-    from colonypick.services.ik.kinematics import Kinematics
     from colonypick.services.ik.service import pose_from_matrix
 
-    kin = Kinematics.from_file(ROOT / "robots" / "reference_arm.urdf", "syringe_tip")
+    # ik/fk answered from the URDF (yourdfpy FK: what ik answers, as test_camera_service checks)
+    kin = rigs.Kinematics((ROOT / "robots" / "reference_arm.urdf").read_text())
+    lock = threading.Lock()
 
     def fk(req: FKRequest) -> FKReply:
-        q = np.array([req.joints.get(n, 0.0) for n in kin.joint_names])
-        return FKReply(
-            poses={k: pose_from_matrix(v) for k, v in kin.link_poses(q, req.links).items()}
-        )
+        with lock:
+            return FKReply(
+                poses={k: pose_from_matrix(kin.pose(dict(req.joints), k)) for k in req.links}
+            )
 
     rig_file = tmp_path / "ideal.yaml"
     rigs.save_rig(rigs.draw_rig("ideal", 3), rig_file)
@@ -139,11 +149,11 @@ def test_ideal_rig_renders_the_frames_of_before(bus_config, client, tmp_path):
     world = World(client, svc.keys)  # a SimTruth with other joints: the ideal rig ignores them
     try:
         assert cam.backend.rig is None and cam.backend.kinematics is None
+        assert wait_for(lambda: fk_routed(sess, svc.keys), timeout=10)
         assert wait_for(lambda: seen(cam, []), timeout=10)
         hdr, img = capture(client, svc.keys)
         # the pose of ik/fk at the believed joints, the scene camera, frame seed 1: the old path
-        q = np.array([HOVER.get(n, 0.0) for n in kin.joint_names])
-        T = kin.link_poses(q, ["camera_optical"])["camera_optical"]
+        T = kin.pose(HOVER, "camera_optical")
         old, _ = SceneRenderer(load_scene()).render(T, frame_seed=1)
         assert np.array_equal(img, old)
         assert hdr.camera_pose is not None and np.allclose(hdr.camera_pose, T, atol=1e-12)
@@ -230,6 +240,51 @@ def test_realistic_rig_shows_the_true_world_and_reports_the_nominal(bus_config, 
         world.close()
         svc.close()
         sess.close()
+
+
+def test_with_a_rig_the_header_carries_the_calibrated_intrinsics(bus_config, client, tmp_path):
+    from colonypick.schemas.camera import CameraIntrinsics
+    from colonypick.services.camera.calibrate import save_intrinsics
+
+    rig_file = tmp_path / "rig.yaml"
+    rigs.save_rig(rigs.draw_rig("realistic", 2), rig_file)
+    # what `camera calibrate` wrote, at twice the size the sim camera renders
+    calib = CameraIntrinsics(
+        width=1280, height=960, fx=1170.0, fy=1168.0, cx=645.0, cy=471.0,
+        dist=[-0.05, 0.01, 0.0, 0.0, 0.0],
+    )  # fmt: skip
+    intr_file = tmp_path / "intrinsics.json"
+    save_intrinsics(calib, intr_file)
+    svc, sess, cam = start(
+        bus_config, client, rig_file=str(rig_file), intrinsics_file=str(intr_file)
+    )
+    world = World(client, svc.keys)
+    try:
+        assert wait_for(lambda: seen(cam, []), timeout=10)
+        hdr, _ = capture(client, svc.keys)
+        assert hdr.intrinsics is not None and (hdr.intrinsics.width, hdr.intrinsics.height) == (
+            640, 480,
+        )  # fmt: skip
+        assert hdr.intrinsics.fx == pytest.approx(585.0) and hdr.intrinsics.cx == pytest.approx(
+            322.25
+        )
+        assert hdr.intrinsics.dist == calib.dist
+    finally:
+        world.close()
+        svc.close()
+        sess.close()
+
+
+def test_the_station_file_names_the_rig_relative_to_itself(tmp_path, monkeypatch):
+    from colonypick.services.common.config import load_config
+
+    (tmp_path / "lab").mkdir()
+    station = tmp_path / "lab" / "station.yaml"
+    station.write_text("camera: {backend: sim, rig_file: rig.yaml, urdf: arms/mine.urdf}\n")
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(CameraConfig, station, "camera")
+    assert Path(cfg.rig_file) == tmp_path / "lab" / "rig.yaml"
+    assert Path(cfg.urdf) == tmp_path / "lab" / "arms" / "mine.urdf"
 
 
 def test_a_bad_rig_file_is_a_config_error(bus_config, tmp_path):
