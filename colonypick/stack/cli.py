@@ -10,6 +10,8 @@
   arm at once (`arm/stop`). Each prints the resulting state (`--json`: the status as JSON).
 - `demo [--json]`: `up --sim`, the default scene's plate picked, a report in `runs/<id>/`,
   everything stopped; with `--json` the last stdout line is the figures as one JSON object.
+  `--rig realistic [--rig-seed N]` runs it on a rig with errors (calibrated in the loop first
+  unless `--no-calibrate`), `--scenes K [--seed S]` on K random scenes (`colonypick.stack.demo`).
 """
 
 from __future__ import annotations
@@ -96,6 +98,19 @@ def register_top_level(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=None, help="router port (default: a free one)")
     p.add_argument("--timeout", type=float, default=900.0, help="give up after [s]")
     p.add_argument("--quiet", action="store_true", help="do not copy the services' logs")
+    p.add_argument("--rig", choices=("ideal", "realistic"), default="ideal",
+                   help="the simulated rig: ideal (exact) or realistic (the errors of hobby "
+                   "hardware drawn from --rig-seed; docs/architecture.md, The imperfect rig)")
+    p.add_argument("--rig-seed", type=nonnegative_int, default=0, metavar="N",
+                   help="seed of the realistic rig's errors")
+    p.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=None,
+                   help="calibrate in the loop first (a nominal pass, calibration, the run); "
+                   "default: on for --rig realistic, off for ideal")
+    p.add_argument("--scenes", type=positive_int, default=None, metavar="K",
+                   help="run K random scenes (random_scene seeds --seed..--seed+K-1), figures "
+                   "per scene and over all; not with --scene")
+    p.add_argument("--seed", type=nonnegative_int, default=0, metavar="S",
+                   help="first random scene seed of --scenes")
     p.set_defaults(func=cmd_demo)
 
 
@@ -464,22 +479,48 @@ def cmd_stop(args: argparse.Namespace) -> int:
 # demo ---------------------------------------------------------------------------------------------
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """`up --sim`, one full plate picked, a report, everything stopped."""
-    from colonypick.sim.scene import scene_path
-    from colonypick.stack.demo import DemoError, run_demo
+def positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1."""
+    v = nonnegative_int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {v}")
+    return v
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s [demo] %(levelname)s %(message)s")
+
+def nonnegative_int(text: str) -> int:
+    """An argparse type: an integer of at least 0."""
     try:
-        figures = run_demo(
-            scene_path=scene_path(args.scene),
-            runs_dir=args.runs_dir,
-            select=args.select,
-            port=args.port,
-            timeout_s=args.timeout,
-            log_children=not args.quiet,
-            station=args.station or "local",
-        )
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, not {v}")
+    return v
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """`up --sim`, one full plate picked (or `--scenes K` random ones), a report, all stopped."""
+    from colonypick.sim.rig import draw_rig
+    from colonypick.sim.scene import scene_path
+    from colonypick.stack.demo import DemoError, run_demo, run_scenes
+
+    if args.scenes is not None and args.scene is not None:
+        print("error: --scenes draws its own scenes; give --scene or --scenes", file=sys.stderr)
+        return USAGE
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s [demo] %(levelname)s %(message)s")
+    kwargs: dict[str, Any] = {
+        "runs_dir": args.runs_dir, "select": args.select, "port": args.port,
+        "timeout_s": args.timeout, "log_children": not args.quiet,
+        "station": args.station or "local",
+        "rig": draw_rig(args.rig, args.rig_seed), "calibrate": args.calibrate,
+    }  # fmt: skip
+    try:
+        if args.scenes is not None:
+            many = run_scenes(args.scenes, args.seed, **kwargs)
+            figures = {**many["all"], "report": ", ".join(f["report"] for f in many["scenes"])}
+        else:
+            figures = run_demo(scene_path=scene_path(args.scene), **kwargs)
+            many = None
     except DemoError as exc:
         print(f"error: {exc}", file=sys.stderr)
         if args.json:
@@ -491,10 +532,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"demo: picked {figures['picked']} of {figures['pickable']} pickable colonies "
         f"({figures['colonies_in_scene']} in the scene), inside rate {figures['inside_rate']}, "
         f"mean error {figures['pick_error_mm_mean']} mm, touching colonies picked "
-        f"{figures['touching_picked']} of {figures['touching_in_scene']}; "
-        f"report {figures['report']}",
+        f"{figures['touching_picked']} of {figures['touching_in_scene']}, mixed picks "
+        f"{figures['mixed_picks']}, isolated missed {figures['isolated_missed']}, target error "
+        f"{figures['target_error_mm_mean']} mm (uncalibrated "
+        f"{figures['target_error_mm_mean_uncalibrated']} mm); report {figures['report']}",
         file=sys.stderr,
     )
     if args.json:
-        print_json(figures)
+        print_json(many if many is not None else figures)
     return ExitCode.OK if ok else ExitCode.ERROR

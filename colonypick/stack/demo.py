@@ -24,6 +24,35 @@ With `--select EXPR` (docs/architecture.md, Selection), also:
 - `select`: the expression; `selected`: scene colonies that meet it by the scene's truth (their
   `colour`, their size, gaps and rim from the outlines);
 - `picked_not_selected`: picks that landed in a scene colony that does not meet it (must be 0).
+
+Truth, not belief (docs/architecture.md, The imperfect rig). Every pick is judged where the needle
+REALLY went: the tip at the pick's aspirate stroke from the truth rows the simulated arm writes
+(`truth_path`: the true joints from the firmware's pulses through the servo plant, placed by FK of
+the TRUE URDF), against the TRUE scene (`rig.true_scene`: the dish moved, the agar higher or
+lower). With no truth file (the ideal rig's arm writes none, or an older run) the tip falls back
+to FK of the reached joints, as before. Footprints come from the true scene, so `inside_rate`,
+`pick_error_mm_*` and `touching_picked` above are truth figures too; a pick that lands inside a
+colony touching or merging with another is `mixed`, never `inside`. Added keys:
+
+- `rig`: the drawn errors (`RigErrors.model_dump()`; all zero for `--rig ideal`);
+- `tips_from_truth`: picks whose tip came from a truth row (the rest: the FK fallback);
+- `mixed_picks`: picked colonies whose tip landed inside a touching / merged colony (must be 0);
+- `wrong_colony_picks`: picks that landed inside another isolated colony than the one aimed at;
+- `isolated_in_scene`: colonies of the true scene isolated by the orchestrator's rule (their
+  nearest neighbour at least vision's `isolation_px` away, at the run's measured mm per pixel);
+  `isolated_missed`: how many of them no picked colony's tip landed in (`isolated_missed_ids`);
+- `target_error_mm_mean`, `target_error_mm_max`: true tip vs the planned pick point in the agar
+  plane (x, y) [mm], after calibration when the demo calibrated;
+- `target_error_mm_mean_uncalibrated`: the same figure MEASURED on a first pass of the same plate
+  with the nominal models only (its own journal); with `--no-calibrate` (or the ideal rig) the run
+  itself is uncalibrated and both figures are the same run's;
+- `calibrated`: whether the run used calibration; `calibration`: its residuals (`figures` of
+  `colonypick.stack.calibrate.calibrate_station`), None without;
+- `retries`, `verified_rate`: None until the second look (issue 20, part 3) exists.
+
+`--scenes K [--seed S]` runs K random scenes (`random_scene` seeds S..S+K-1), each with its own
+stack start and fresh journal, and returns `{"scenes": [figures of each], "all": {...}}`: counts
+summed, rates and means over every pick of every scene, `wall_s` the whole.
 """
 
 from __future__ import annotations
@@ -45,6 +74,8 @@ from colonypick.stack.supervisor import STACK_SERVICES, Supervisor, free_port, s
 
 if TYPE_CHECKING:
     from colonypick.schemas.orchestrator import StatusReply
+    from colonypick.sim.rig import RigErrors
+    from colonypick.sim.scoring import TruthScore
     from colonypick.station import Station
 
 logger = logging.getLogger(__name__)
@@ -55,18 +86,27 @@ class DemoError(RuntimeError):
 
 
 def station_config(
-    scene: Any, scene_path: str | None, workdir: Path, runs_dir: str
+    scene: Any,
+    scene_path: str | None,
+    workdir: Path,
+    runs_dir: str,
+    rig_file: Path | None = None,
+    truth_path: Path | None = None,
+    journal_name: str = "journal.sqlite",
 ) -> dict[str, Any]:
     """The station YAML for a scene: what the orchestrator must know of the simulated bench.
 
     The scene's destination becomes the station's one named destination: `plate-1` for a 96-well
-    plate, `dish-1` for a dish (the names of the simulated station), with the scene's slots.
+    plate, `dish-1` for a dish (the names of the simulated station), with the scene's slots. The
+    plate centre and agar height are the scene's, the NOMINAL ones, whatever the rig. With
+    `rig_file` the simulated devices are told the rig (`arm: {rig_file, truth_path}`, `camera:
+    {rig_file}`; docs/architecture.md, The imperfect rig).
     """
     kind = "plate96" if scene.destination.kind == "well_plate_96" else "dish"
     dest = "plate-1" if kind == "plate96" else "dish-1"
     orch: dict[str, Any] = {
         "runs_dir": runs_dir,
-        "journal_path": str(workdir / "journal.sqlite"),
+        "journal_path": str(workdir / journal_name),
         "plate_center_m": list(scene.plate.center_m),
         "agar_z_m": scene.plate.agar_z_m,
         "destinations": {
@@ -77,7 +117,23 @@ def station_config(
     cfg: dict[str, Any] = {"orchestrator": orch}
     if scene_path is not None:
         cfg["camera"] = {"scene": str(scene_path)}
+    if rig_file is not None:
+        cfg.setdefault("camera", {})["rig_file"] = str(rig_file)
+        cfg["arm"] = {"rig_file": str(rig_file)}
+        if truth_path is not None:
+            cfg["arm"]["truth_path"] = str(truth_path)
     return cfg
+
+
+def merge_config(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `extra` merged in, nested dicts key by key (extra wins); neither is changed."""
+    out = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge_config(out[k], v)
+        else:
+            out[k] = v
+    return out
 
 
 def wait_alive(
@@ -130,6 +186,100 @@ def score_run(journal: Journal, run_id: str, scene: Any) -> list[ScoredPick]:
             continue
         s = score_pick(p.reached_point, fp)
         out.append(ScoredPick(p.colony_id, fp.colony_id, s.error_m, s.inside))
+    return out
+
+
+#: The demo's URDF: the reference arm (its true one is `rig.true_urdf` of it).
+URDF_NAME = "reference_arm"
+#: The tip link scored.
+TIP_LINK = "syringe_tip"
+
+
+def tip_function(rig: RigErrors | None) -> Any:
+    """`joints -> true tip (3,) [m]`: FK of the TRUE URDF of the reference arm for `rig`."""
+    from colonypick.robots import urdf
+    from colonypick.sim.rig import Kinematics, RigErrors, true_urdf
+
+    text = true_urdf(urdf(URDF_NAME).read_text(), rig or RigErrors())
+    kin = Kinematics(text)
+    return lambda joints: kin.point(joints, TIP_LINK)
+
+
+def isolation_m(journal: Journal, run_id: str) -> float:
+    """The orchestrator's isolation rule in metres for a run.
+
+    Vision refuses a colony whose edge is closer than `isolation_px` (the run's, else the
+    schema's default) to another's; a pixel's size is the median `mm_per_px` the orchestrator
+    measured on the run's detections (0.25 mm without any).
+    """
+    from colonypick.schemas.vision import SegmentRequest
+
+    req = journal.run(run_id).request or {}
+    px = req.get("isolation_px")
+    if px is None:
+        px = SegmentRequest.model_fields["isolation_px"].default
+    sizes = [
+        float(d.features["mm_per_px"])
+        for d in journal.detections(run_id)
+        if d.features and d.features.get("mm_per_px")
+    ]
+    mm_per_px = statistics.median(sizes) if sizes else 0.25
+    return float(px) * mm_per_px / 1000.0
+
+
+def truth_scores(
+    journal: Journal, run_id: str, true_scene: Any, truth_path: Path | None, tip_of: Any
+) -> list[TruthScore]:
+    """Judge every pick of the run against the TRUE scene, from the truth rows (module doc)."""
+    from colonypick.sim.rig import read_truth
+    from colonypick.sim.scoring import score_truth, truth_tips
+
+    picks = journal.picks(run_id)
+    rows = read_truth(truth_path) if truth_path is not None else []
+    tips = truth_tips(picks, rows, tip_of)
+    return score_truth(picks, tips, true_scene.footprints(), true_scene.gaps_m())
+
+
+def truth_figures(
+    journal: Journal, run_id: str, true_scene: Any, tscores: list[TruthScore]
+) -> dict[str, Any]:
+    """The truth keys of a run's figures (module docstring): mixed, isolated, target error."""
+    from colonypick.sim.scoring import isolated_missed
+
+    picked = {p.colony_id for p in journal.picks(run_id) if p.outcome == "picked"}
+    ts = [t for t in tscores if t.colony_id in picked]
+    iso = true_scene.isolated(isolation_m(journal, run_id))
+    missed = isolated_missed(ts, iso)
+    terr = [t.target_error_m * 1000 for t in ts if t.target_error_m is not None]
+    return {
+        "tips_from_truth": sum(t.from_truth for t in ts),
+        "mixed_picks": sum(t.outcome == "mixed" for t in ts),
+        "wrong_colony_picks": sum(t.outcome == "wrong" for t in ts),
+        "isolated_in_scene": len(iso),
+        "isolated_missed": len(missed),
+        "isolated_missed_ids": missed,
+        "target_error_mm_mean": round(statistics.fmean(terr), 4) if terr else None,
+        "target_error_mm_max": round(max(terr), 4) if terr else None,
+        "retries": None,
+        "verified_rate": None,
+    }
+
+
+def scored_from_truth(tscores: list[TruthScore]) -> list[ScoredPick]:
+    """The report's `ScoredPick`s of truth scores (a `mixed` pick is never inside)."""
+    return [ScoredPick(t.colony_id, t.aimed, t.error_m, t.outcome == "inside") for t in tscores]
+
+
+def error_vectors(journal: Journal, run_id: str, tscores: list[TruthScore]) -> list[Any]:
+    """(planned x, y; true tip minus planned dx, dy) [m] per picked colony, for the error plot."""
+    tips = {t.colony_id: t for t in tscores}
+    out = []
+    for p in journal.picks(run_id):
+        t = tips.get(p.colony_id)
+        if p.outcome != "picked" or p.target is None or t is None or t.target_error_m is None:
+            continue
+        out.append((p.target[0], p.target[1], t.tip[0] - p.target[0],
+                    t.tip[1] - p.target[1]))  # fmt: skip
     return out
 
 
@@ -250,6 +400,91 @@ def _wait_run(client: Station, run_id: str, timeout_s: float, progress: bool) ->
         raise DemoError(str(exc)) from exc
 
 
+class _Stack:
+    """The supervised stack of one station file, up (every service alive) inside `with`."""
+
+    def __init__(
+        self, cfg_path: Path, port: int, station: str, workdir: Path, log_children: bool,
+        startup_timeout_s: float,
+    ) -> None:  # fmt: skip
+        self.cfg_path, self.port, self.station = cfg_path, port, station
+        self.startup_timeout_s = startup_timeout_s
+        specs = stack_specs(port, station=station, config=str(cfg_path), sim=True)
+        self.out = sys.stderr if log_children else open(workdir / "services.log", "a")  # noqa: SIM115
+        self.sup = Supervisor(specs, out=self.out)
+        self.exits: dict[str, list[int]] = {}
+        self.sup.on_exit = lambda name, code: self.exits.setdefault(name, []).append(code)
+        self.client: Station | None = None
+
+    def __enter__(self) -> Station:
+        from colonypick.station import Station
+
+        try:
+            self.sup.start()
+            self.client = Station(
+                connect=f"tcp/127.0.0.1:{self.port}", station=self.station, timeout_s=10.0
+            )
+            self.client.__enter__()
+            wait_alive(
+                self.client.session, self.station, STACK_SERVICES, self.startup_timeout_s,
+                self.exits,
+            )  # fmt: skip
+        except BaseException:
+            self.__exit__()
+            raise
+        return self.client
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            if self.client is not None:
+                self.client.__exit__(None, None, None)
+                self.client = None
+        finally:
+            self.sup.stop()
+            if self.out is not sys.stderr:
+                self.out.close()
+
+
+def _pick_plate(
+    client: Station, plate: str, select: str | None, left_s: float, progress: bool
+) -> str:
+    """Start a run of the plate on a stack that is up and wait for it to end DONE: its id."""
+    from colonypick.station import CallError
+
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            run_id = client.start_run(plate=plate, select=select).run_id
+            break
+        except CallError as exc:
+            if time.monotonic() > deadline:
+                raise DemoError(f"the orchestrator does not take the run: {exc}") from exc
+            time.sleep(1.0)
+    st = _wait_run(client, run_id, max(10.0, left_s), progress=progress)
+    if st is None or st.state != "DONE":
+        raise DemoError(
+            f"run {run_id} ended in {st.state if st else 'silence'}: "
+            f"{st.reason if st else 'no status'}"
+        )
+    return run_id
+
+
+def _calibrator() -> Any:
+    """`colonypick.stack.calibrate.calibrate_station`, or a DemoError naming what is missing."""
+    try:
+        from colonypick.stack.calibrate import calibrate_station  # type: ignore[import-not-found,unused-ignore]
+    except ImportError as exc:
+        raise DemoError(
+            "--calibrate needs colonypick.stack.calibrate.calibrate_station, which this install "
+            f"lacks ({exc}); run with --no-calibrate"
+        ) from exc
+    return calibrate_station
+
+
+def _write_yaml(path: Path, cfg: dict[str, Any]) -> None:
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+
+
 def run_demo(
     scene_path: str | None = None,
     runs_dir: str = "runs",
@@ -259,66 +494,112 @@ def run_demo(
     station: str = "local",
     startup_timeout_s: float = 240.0,
     select: str | None = None,
+    rig: RigErrors | None = None,
+    calibrate: bool | None = None,
 ) -> dict[str, Any]:
     """Run the demo end to end and return its figures (see the module docstring).
 
+    `rig`: the rig's errors (None: the ideal rig, exactly as before issue 20); it is saved as
+    `rig.yaml` in the demo's work folder and named in the station file when it is not ideal.
+    `calibrate` (None: on for a rig with errors, off for the ideal one): a first pass of the plate
+    with the nominal models (its own journal: the measured uncalibrated figures), then
+    `calibrate_station` on that stack, its result merged into the station file, the stack
+    restarted, and the run that is reported.
+
     Raises:
-        DemoError: a service did not come up, the run ended in FAULT, or `timeout_s` passed.
+        DemoError: a service did not come up, the run ended in FAULT, `timeout_s` passed, or
+            calibration was asked for and is not there.
     """
+    from colonypick.services.orchestrator.report import draw_error_field
+    from colonypick.sim.rig import RigErrors, save_rig, true_scene
     from colonypick.sim.scene import load_scene
-    from colonypick.station import CallError, Station
 
     t0 = time.monotonic()
+    rig = rig or RigErrors()
+    calibrate = (not rig.ideal) if calibrate is None else calibrate
+    calibrate_station = _calibrator() if calibrate else None
     runs_dir = str(Path(runs_dir).resolve())  # absolute: it goes into the services' config
     scene = load_scene(scene_path)
-    port = port or free_port()
+    world: Any = true_scene(scene, rig)
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     workdir = Path(runs_dir) / ".demo" / stamp
-    workdir.mkdir(parents=True, exist_ok=True)
-    cfg_path = workdir / "station.yaml"
-    cfg = station_config(scene, scene_path, workdir, runs_dir)
-    cfg["bus"] = {"station": station}
-    cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
-    specs = stack_specs(port, station=station, config=str(cfg_path), sim=True)
-    out = sys.stderr if log_children else open(workdir / "services.log", "w")  # noqa: SIM115
-    sup = Supervisor(specs, out=out)
-    exits: dict[str, list[int]] = {}
-    sup.on_exit = lambda name, code: exits.setdefault(name, []).append(code)
-    run_id: str | None = None
-    try:
-        sup.start()
-        with Station(connect=f"tcp/127.0.0.1:{port}", station=station, timeout_s=10.0) as client:
-            wait_alive(client.session, station, STACK_SERVICES, startup_timeout_s, exits)
-            logger.info("stack up after %.1f s", time.monotonic() - t0)
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    run_id = client.start_run(plate=scene.name, select=select).run_id
-                    break
-                except CallError as exc:
-                    if time.monotonic() > deadline:
-                        raise DemoError(f"the orchestrator does not take the run: {exc}") from exc
-                    time.sleep(1.0)
-            left = max(10.0, timeout_s - (time.monotonic() - t0))
-            st = _wait_run(client, run_id, left, progress=log_children is False)
-        if st is None or st.state != "DONE":
-            raise DemoError(
-                f"run {run_id} ended in {st.state if st else 'silence'}: "
-                f"{st.reason if st else 'no status'}"
-            )
-    finally:
-        sup.stop()
-        if out is not sys.stderr:
-            out.close()
+    n = 1
+    while workdir.exists():  # --scenes starts several demos within one second
+        n += 1
+        workdir = Path(runs_dir) / ".demo" / f"{stamp}-{n}"
+    workdir.mkdir(parents=True)
+    rig_file = workdir / "rig.yaml"
+    save_rig(rig, rig_file)
+    named = None if rig.ideal else rig_file
+    tip_of = tip_function(rig)
+    progress = log_children is False
+
+    def config(tag: str) -> tuple[Path, dict[str, Any], Path | None]:
+        truth = None if named is None else workdir / f"truth{tag}.jsonl"
+        cfg = station_config(scene, scene_path, workdir, runs_dir, named, truth,
+                             journal_name=f"journal{tag}.sqlite")  # fmt: skip
+        cfg["bus"] = {"station": station}
+        return workdir / f"station{tag}.yaml", cfg, truth
+
+    def left() -> float:
+        return timeout_s - (time.monotonic() - t0)
+
+    uncal: dict[str, Any] | None = None
+    cal_figs: dict[str, Any] | None = None
+    uncal_vectors: list[Any] = []
+    cfg_path, cfg, truth_path = config("-uncalibrated" if calibrate else "")
+    _write_yaml(cfg_path, cfg)
+    port = port or free_port()
+    with _Stack(cfg_path, port, station, workdir, log_children, startup_timeout_s) as client:
+        logger.info("stack up after %.1f s", time.monotonic() - t0)
+        run_id = _pick_plate(client, scene.name, select, left(), progress)
+        if calibrate_station is not None:
+            logger.info("uncalibrated pass %s done; calibrating", run_id)
+            result = dict(calibrate_station(cfg_path, port, station, workdir, rig))
+            cal_figs = result.pop("figures", None)
+    if calibrate_station is not None:
+        with Journal(cfg["orchestrator"]["journal_path"]) as j:
+            ts = truth_scores(j, run_id, world, truth_path, tip_of)
+            uncal = {"run_id": run_id, **truth_figures(j, run_id, world, ts)}
+            uncal_vectors = error_vectors(j, run_id, ts)
+            uncal["inside_rate"] = figures_of(
+                j, run_id, world, scored_from_truth(ts), 0.0, ""
+            )["inside_rate"]
+        cfg_path, cfg, truth_path = config("")
+        cfg = merge_config(cfg, result)
+        _write_yaml(cfg_path, cfg)
+        port2 = free_port()
+        with _Stack(cfg_path, port2, station, workdir, log_children, startup_timeout_s) as client:
+            run_id = _pick_plate(client, scene.name, select, left(), progress)
     journal = Journal(cfg["orchestrator"]["journal_path"])
     try:
-        scores = score_run(journal, run_id, scene)
-        outlines = [Outline(c.id, scene.outline_base(c, 90)) for c in scene.colonies]
+        ts = truth_scores(journal, run_id, world, truth_path, tip_of)
+        scores = scored_from_truth(ts)
+        outlines = [Outline(c.id, world.outline_base(c, 90)) for c in world.colonies]
         report = Path(runs_dir) / run_id / "report.md"
-        figs = figures_of(journal, run_id, scene, scores, time.monotonic() - t0, str(report))
+        figs = figures_of(journal, run_id, world, scores, time.monotonic() - t0, str(report))
+        tf = truth_figures(journal, run_id, world, ts)
+        figs["touching_picked"] = tf["mixed_picks"]
+        figs.update(tf)
+        figs["target_error_mm_mean_uncalibrated"] = (
+            uncal["target_error_mm_mean"] if uncal is not None else tf["target_error_mm_mean"]
+        )
+        figs["calibrated"] = calibrate_station is not None
+        figs["calibration"] = cal_figs
+        figs["uncalibrated"] = uncal
+        figs["rig"] = rig.model_dump(mode="json")
         if select is not None:
-            figs.update(selection_figures(journal, run_id, scene, select))
+            figs.update(selection_figures(journal, run_id, world, select))
         hit = {s.scene_colony for s in scores if s.inside}
+        vectors = error_vectors(journal, run_id, ts)
+        panels = [("calibrated" if calibrate_station else "this run", vectors)]
+        if calibrate_station is not None:
+            panels.insert(0, ("uncalibrated (nominal models)", uncal_vectors))
+        field = draw_error_field(
+            panels, outlines, (*world.plate.center_m, world.plate.dish_radius_m),
+            Path(runs_dir) / run_id / "error_field.png",
+        )  # fmt: skip
+        figs["error_field"] = str(field)
         extra = {
             "scene colonies hit inside (ground truth)": f"{len(hit)} of {len(scene.colonies)}",
             "scene colonies never hit": ", ".join(
@@ -326,9 +607,66 @@ def run_demo(
             )
             or "none",
         }
+        shown = {k: v for k, v in figs.items() if k not in ("rig", "calibration", "uncalibrated")}
         layouts = load_config(OrchestratorConfig, cfg_path, "orchestrator").destinations
-        write_report(journal, run_id, runs_dir, scores, outlines, {**figs, **extra}, layouts)
+        write_report(journal, run_id, runs_dir, scores, outlines, {**shown, **extra}, layouts)
     finally:
         journal.close()
     figs["wall_s"] = round(time.monotonic() - t0, 2)
     return figs
+
+
+#: Figures summed over scenes by `run_scenes`; the rest of `all` are means over every pick.
+SUMMED = (
+    "colonies_in_scene", "pickable", "picked", "failed", "touching_in_scene", "touching_picked",
+    "mixed_picks", "wrong_colony_picks", "isolated_in_scene", "isolated_missed", "tips_from_truth",
+)  # fmt: skip
+#: Figures averaged over scenes weighted by their picked colonies.
+PER_PICK = ("inside_rate", "pick_error_mm_mean", "target_error_mm_mean",
+            "target_error_mm_mean_uncalibrated")  # fmt: skip
+
+
+def all_figures(per_scene: list[dict[str, Any]]) -> dict[str, Any]:
+    """The `all` figures of several scenes: counts summed, per-pick figures weighted by picks.
+
+    Maxima are the maxima; a figure None in every scene stays None.
+    """
+    out: dict[str, Any] = {"scenes": len(per_scene)}
+    for k in SUMMED:
+        out[k] = sum(int(f.get(k) or 0) for f in per_scene)
+    for k in PER_PICK:
+        pairs = [(f[k], f["picked"]) for f in per_scene if f.get(k) is not None and f["picked"]]
+        w = sum(n for _, n in pairs)
+        out[k] = round(sum(v * n for v, n in pairs) / w, 4) if w else None
+    for k in ("pick_error_mm_max", "target_error_mm_max"):
+        vals = [f[k] for f in per_scene if f.get(k) is not None]
+        out[k] = max(vals) if vals else None
+    out["all_pickable_picked"] = all(f["picked"] == f["pickable"] for f in per_scene)
+    return out
+
+
+def run_scenes(
+    k: int, seed: int = 0, runs_dir: str = "runs", **kwargs: Any
+) -> dict[str, Any]:
+    """`colonypick demo --scenes K`: K random scenes (seeds `seed`.. `seed+K-1`), one demo each.
+
+    Each scene is written to the demo folder and run with its own stack start and fresh journal
+    (a destination never runs out of wells); `kwargs` go to `run_demo`. Returns `{"scenes":
+    [...], "all": {...}}` (each scene's figures carry its `scene_seed`).
+    """
+    from colonypick.sim.scene import random_scene, save_scene
+
+    if k < 1:
+        raise ValueError(f"--scenes must be at least 1, not {k}")
+    t0 = time.monotonic()
+    folder = Path(runs_dir).resolve() / ".demo" / "scenes"
+    folder.mkdir(parents=True, exist_ok=True)
+    scenes = []
+    for s in range(seed, seed + k):
+        path = folder / f"random-{s}.yaml"
+        save_scene(random_scene(s), path)
+        figs = run_demo(scene_path=str(path), runs_dir=runs_dir, **kwargs)
+        scenes.append({"scene_seed": s, **figs})
+        logger.info("scene %d of %d (seed %d) done", len(scenes), k, s)
+    return {"scenes": scenes, "all": {**all_figures(scenes),
+                                      "wall_s": round(time.monotonic() - t0, 2)}}

@@ -12,6 +12,7 @@ Millimetres and degrees appear only here, for people; the journal stays in SI un
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import statistics
 from collections.abc import Mapping, Sequence
@@ -146,6 +147,59 @@ def plot_points(
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+    return path
+
+
+#: The error plot's arrows are drawn this many times their true length.
+ERROR_ARROW_GAIN = 10.0
+
+
+def draw_error_field(
+    panels: Sequence[tuple[str, Sequence[Sequence[float]]]],
+    outlines: Sequence[Outline],
+    dish: tuple[float, float, float],
+    path: Path,
+) -> Path:
+    """`error_field.png`: the pick error over the plate, one panel per pass (OpenCV, no pyplot).
+
+    Each panel is titled by its name and mean error; an arrow per pick goes from the planned
+    point to where the tip really went, `ERROR_ARROW_GAIN` times its length, coloured by its
+    length (green below 0.5 mm, orange below 1.5 mm, red above); `dish` is (x, y, radius) [m] in
+    base, `outlines` the true colonies (grey), `panels` (name, [(x, y, dx, dy) [m], ...]).
+    """
+    import cv2
+
+    size, margin, title_h = 460, 20, 44
+    cx, cy, r = dish
+    scale = (size / 2 - margin) / max(r, 1e-3)  # px per m
+
+    def px(x: float, y: float) -> tuple[int, int]:  # base y up on the page
+        return round(size / 2 + (x - cx) * scale), round(title_h + size / 2 - (y - cy) * scale)
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    imgs = []
+    for name, vecs in panels:
+        img = np.full((title_h + size, size, 3), 255, np.uint8)
+        cv2.circle(img, px(cx, cy), round(r * scale), (150, 150, 150), 1, cv2.LINE_AA)
+        for o in outlines:
+            pts = np.array([px(float(x), float(y)) for x, y in o.xy], np.int32)
+            cv2.polylines(img, [pts], True, (200, 200, 200), 1, cv2.LINE_AA)
+        errs = []
+        for x, y, dx, dy in vecs:
+            e_mm = math.hypot(dx, dy) * 1000
+            errs.append(e_mm)
+            colour = (0, 160, 0) if e_mm < 0.5 else (0, 140, 255) if e_mm < 1.5 else (0, 0, 220)
+            a = px(x, y)
+            b = px(x + dx * ERROR_ARROW_GAIN, y + dy * ERROR_ARROW_GAIN)
+            cv2.circle(img, a, 2, (0, 0, 0), -1, cv2.LINE_AA)
+            cv2.arrowedLine(img, a, b, colour, 2, cv2.LINE_AA, tipLength=0.25)
+        mean = f"{sum(errs) / len(errs):.2f} mm" if errs else "no picks"
+        cv2.putText(img, name, (8, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"mean target error {mean}, arrows x{ERROR_ARROW_GAIN:g}", (8, 36),
+                    font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)  # fmt: skip
+        imgs.append(img)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.hstack(imgs) if imgs else np.full((10, 10, 3), 255, np.uint8))
     return path
 
 
