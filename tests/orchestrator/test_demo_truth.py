@@ -225,3 +225,25 @@ def test_the_realistic_rig_is_drawn_and_saved_as_the_demo_names_it(tmp_path: Pat
     save_rig(rig, tmp_path / "rig.yaml")
     assert load_rig(tmp_path / "rig.yaml") == rig and not rig.ideal
     assert yaml.safe_load((tmp_path / "rig.yaml").read_text())["seed"] == 1
+
+
+def test_scenes_runs_one_demo_per_random_scene_seed(tmp_path: Path, monkeypatch) -> None:
+    from colonypick.sim.scene import load_scene, random_scene
+
+    seen: list[Scene] = []
+
+    def one(scene_path: str, runs_dir: str, **kw: Any) -> dict[str, Any]:
+        assert kw == {"rig": None}
+        seen.append(load_scene(scene_path))
+        n = len(seen[-1].colonies)
+        return {"picked": n, "pickable": n, "mixed_picks": len(seen) - 1, "inside_rate": 1.0,
+                "report": f"r{len(seen)}"}  # fmt: skip
+
+    monkeypatch.setattr(demo, "run_demo", one)
+    out = demo.run_scenes(2, seed=3, runs_dir=str(tmp_path), rig=None)
+    assert [s.colonies for s in seen] == [random_scene(3).colonies, random_scene(4).colonies]
+    assert [f["scene_seed"] for f in out["scenes"]] == [3, 4]
+    assert out["all"]["scenes"] == 2 and out["all"]["mixed_picks"] == 1
+    assert out["all"]["picked"] == sum(len(s.colonies) for s in seen)
+    with pytest.raises(ValueError, match="at least 1"):
+        demo.run_scenes(0, runs_dir=str(tmp_path))
