@@ -194,7 +194,8 @@ def draw_error_field(
             cv2.circle(img, a, 2, (0, 0, 0), -1, cv2.LINE_AA)
             cv2.arrowedLine(img, a, b, colour, 2, cv2.LINE_AA, tipLength=0.25)
         mean = f"{sum(errs) / len(errs):.2f} mm" if errs else "no picks"
-        cv2.putText(img, name, (8, 18), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{name} (base x right, y up)", (8, 18), font, 0.5, (0, 0, 0), 1,
+                    cv2.LINE_AA)  # fmt: skip
         cv2.putText(img, f"mean target error {mean}, arrows x{ERROR_ARROW_GAIN:g}", (8, 36),
                     font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)  # fmt: skip
         imgs.append(img)
