@@ -117,9 +117,9 @@ def station_config(
     cfg: dict[str, Any] = {"orchestrator": orch}
     if scene_path is not None:
         cfg["camera"] = {"scene": str(scene_path)}
-    if rig_file is not None:
-        cfg.setdefault("camera", {})["rig_file"] = str(rig_file)
-        cfg["arm"] = {"rig_file": str(rig_file)}
+    if rig_file is not None:  # the rig is the simulated devices': say they are simulated
+        cfg.setdefault("camera", {}).update({"backend": "sim", "rig_file": str(rig_file)})
+        cfg["arm"] = {"backend": "sim", "rig_file": str(rig_file)}
         if truth_path is not None:
             cfg["arm"]["truth_path"] = str(truth_path)
     return cfg
