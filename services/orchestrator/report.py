@@ -150,7 +150,8 @@ def plot_points(
     return path
 
 
-#: The error plot's arrows are drawn this many times their true length.
+#: The error plot's arrows are drawn this many times their true length at most (less when the
+#: longest would reach past a quarter of the dish; one gain for every panel, so they compare).
 ERROR_ARROW_GAIN = 10.0
 
 
@@ -163,7 +164,7 @@ def draw_error_field(
     """`error_field.png`: the pick error over the plate, one panel per pass (OpenCV, no pyplot).
 
     Each panel is titled by its name and mean error; an arrow per pick goes from the planned
-    point to where the tip really went, `ERROR_ARROW_GAIN` times its length, coloured by its
+    point to where the tip really went, magnified (`ERROR_ARROW_GAIN`, the title says), by its
     length (green below 0.5 mm, orange below 1.5 mm, red above); `dish` is (x, y, radius) [m] in
     base, `outlines` the true colonies (grey), `panels` (name, [(x, y, dx, dy) [m], ...]).
     """
@@ -177,6 +178,8 @@ def draw_error_field(
         return round(size / 2 + (x - cx) * scale), round(title_h + size / 2 - (y - cy) * scale)
 
     font = cv2.FONT_HERSHEY_SIMPLEX
+    longest = max((math.hypot(v[2], v[3]) for _, vecs in panels for v in vecs), default=0.0)
+    gain = next((g for g in (ERROR_ARROW_GAIN, 5.0, 2.0) if longest * g <= r / 4), 1.0)
     imgs = []
     for name, vecs in panels:
         img = np.full((title_h + size, size, 3), 255, np.uint8)
@@ -190,13 +193,14 @@ def draw_error_field(
             errs.append(e_mm)
             colour = (0, 160, 0) if e_mm < 0.5 else (0, 140, 255) if e_mm < 1.5 else (0, 0, 220)
             a = px(x, y)
-            b = px(x + dx * ERROR_ARROW_GAIN, y + dy * ERROR_ARROW_GAIN)
+            b = px(x + dx * gain, y + dy * gain)
             cv2.circle(img, a, 2, (0, 0, 0), -1, cv2.LINE_AA)
-            cv2.arrowedLine(img, a, b, colour, 2, cv2.LINE_AA, tipLength=0.25)
+            cv2.arrowedLine(img, a, b, colour, 2, cv2.LINE_AA,
+                            tipLength=min(0.3, 8 / max(1.0, math.dist(a, b))))  # fmt: skip
         mean = f"{sum(errs) / len(errs):.2f} mm" if errs else "no picks"
         cv2.putText(img, f"{name} (base x right, y up)", (8, 18), font, 0.5, (0, 0, 0), 1,
                     cv2.LINE_AA)  # fmt: skip
-        cv2.putText(img, f"mean target error {mean}, arrows x{ERROR_ARROW_GAIN:g}", (8, 36),
+        cv2.putText(img, f"mean target error {mean}, arrows x{gain:g}", (8, 36),
                     font, 0.45, (60, 60, 60), 1, cv2.LINE_AA)  # fmt: skip
         imgs.append(img)
     path.parent.mkdir(parents=True, exist_ok=True)
