@@ -150,8 +150,8 @@ def plot_points(
     return path
 
 
-#: The error plot's arrows are drawn this many times their true length at most (less when the
-#: longest would reach past a quarter of the dish; one gain for every panel, so they compare).
+#: The error plot's arrows are drawn this many times their true length at most (less when a
+#: panel's longest would reach past a quarter of the dish; the panel's title says its gain).
 ERROR_ARROW_GAIN = 10.0
 
 
@@ -178,10 +178,10 @@ def draw_error_field(
         return round(size / 2 + (x - cx) * scale), round(title_h + size / 2 - (y - cy) * scale)
 
     font = cv2.FONT_HERSHEY_SIMPLEX
-    longest = max((math.hypot(v[2], v[3]) for _, vecs in panels for v in vecs), default=0.0)
-    gain = next((g for g in (ERROR_ARROW_GAIN, 5.0, 2.0) if longest * g <= r / 4), 1.0)
     imgs = []
     for name, vecs in panels:
+        longest = max((math.hypot(v[2], v[3]) for v in vecs), default=0.0)
+        gain = next((g for g in (ERROR_ARROW_GAIN, 5.0, 2.0) if longest * g <= r / 4), 1.0)
         img = np.full((title_h + size, size, 3), 255, np.uint8)
         cv2.circle(img, px(cx, cy), round(r * scale), (150, 150, 150), 1, cv2.LINE_AA)
         for o in outlines:
