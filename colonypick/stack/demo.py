@@ -555,7 +555,10 @@ def run_demo(
         run_id = _pick_plate(client, scene.name, select, left(), progress)
         if calibrate_station is not None:
             logger.info("uncalibrated pass %s done; calibrating", run_id)
-            result = dict(calibrate_station(cfg_path, port, station, workdir, rig))
+            try:
+                result = dict(calibrate_station(cfg_path, port, station, workdir, rig))
+            except (OSError, RuntimeError, ValueError) as exc:
+                raise DemoError(f"calibration in the loop failed: {exc}") from exc
             cal_figs = result.pop("figures", None)
     if calibrate_station is not None:
         with Journal(cfg["orchestrator"]["journal_path"]) as j:
