@@ -612,7 +612,11 @@ def run_demo(
         }
         shown = {k: v for k, v in figs.items() if k not in ("rig", "calibration", "uncalibrated")}
         layouts = load_config(OrchestratorConfig, cfg_path, "orchestrator").destinations
-        write_report(journal, run_id, runs_dir, scores, outlines, {**shown, **extra}, layouts)
+        md = write_report(journal, run_id, runs_dir, scores, outlines, {**shown, **extra}, layouts)
+        md.write_text(
+            md.read_text() + "\n## Error field: where the tip really went against the plan\n\n"
+            f"![error field]({field.name})\n"
+        )
     finally:
         journal.close()
     figs["wall_s"] = round(time.monotonic() - t0, 2)
