@@ -6,6 +6,12 @@ jog the servo (``j+2``, ``j-0.5``: servo degrees) and then types the joint angle
 two (servo angle, measured angle) pairs the joint's sign and offset are fitted (the scale too with
 ``fit_scale``) and the map is saved. Everything is read from a text stream, so a script (or a
 test) can drive it: ``s`` skips a joint, ``q`` aborts without saving.
+
+A `measure` callback may answer instead of a person (the simulated world does: it knows the
+true joint angle): it is asked the measured joint value at each preset, no prompt is read. With
+``approach_deg`` each preset is reached twice, once from below and once from above (that many
+servo degrees past it first), and the mean of the two measurements is fitted: a servo's backlash
+puts the horn half its deadband short on the side it came from, and the mean is the middle.
 """
 
 from __future__ import annotations
@@ -13,9 +19,8 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from typing import TextIO
+from typing import Protocol, TextIO
 
-from colonypick.services.arm.driver import ArmDriver
 from colonypick.services.arm.jointmap import JointCalibration, JointMap
 
 log = logging.getLogger(__name__)
@@ -28,6 +33,27 @@ PRESETS_MM = (2.0, 15.0)
 
 class CalibrationAborted(Exception):
     """The user typed ``q``."""
+
+
+class Driver(Protocol):
+    """What calibration needs of an arm: `ArmDriver`, or an adapter over the arm service."""
+
+    @property
+    def reply_status_index(self) -> int:
+        """The index of the newest status report (to wait after)."""
+        ...
+
+    def move(self, targets_cdeg: dict[int, int], /) -> object:
+        """Move channels to servo centidegrees."""
+        ...
+
+    def wait_idle(self, after_index: int, timeout_s: float, /) -> object:
+        """Block until the arm has stopped."""
+        ...
+
+
+Measure = Callable[[str, float, float], float]
+"""``measure(joint, commanded q [rad or m], servo_deg)`` -> the measured q [rad or m]."""
 
 
 def _display(cal: JointCalibration, q: float) -> float:
@@ -68,19 +94,52 @@ def fit(
     return new
 
 
+def _measured(
+    driver: Driver,
+    cal: JointCalibration,
+    name: str,
+    q: float,
+    cdeg: int,
+    measure: Measure,
+    approach_deg: float,
+    timeout_s: float,
+) -> float:
+    """The measured value at preset `q` (servo `cdeg`), from below and above with approach."""
+    sides = (-1, 1) if approach_deg > 0 else (0,)
+    got = []
+    for side in sides:
+        if side:
+            past = min(max(cdeg + side * round(approach_deg * 100), 0), 18000)
+            driver.move({cal.channel: past})
+            driver.wait_idle(driver.reply_status_index, timeout_s)
+            driver.move({cal.channel: cdeg})
+            driver.wait_idle(driver.reply_status_index, timeout_s)
+        got.append(float(measure(name, q, cdeg / 100.0)))
+    return sum(got) / len(got)
+
+
 def calibrate(
-    driver: ArmDriver,
+    driver: Driver,
     joint_map: JointMap,
-    inp: TextIO,
+    inp: TextIO | None,
     out: Callable[[str], None],
     joints: list[str] | None = None,
     fit_scale: bool = False,
     timeout_s: float = 20.0,
+    measure: Measure | None = None,
+    approach_deg: float = 0.0,
 ) -> JointMap:
     """Run the guided calibration; returns the new map (the caller saves it).
 
-    ``out`` prints one prompt or message. Raises `CalibrationAborted` on ``q`` or end of input.
+    ``out`` prints one prompt or message. The measurements come from ``inp`` (a person), or
+    from ``measure`` when it is given (then ``inp`` is not read, and ``approach_deg`` > 0
+    measures each preset from both sides, see the module docstring). Raises
+    `CalibrationAborted` on ``q`` or end of input, ValueError when neither is given.
     """
+    if measure is None and inp is None:
+        raise ValueError("calibrate needs a text stream to read or a measure callback")
+    if approach_deg < 0 or not math.isfinite(approach_deg):
+        raise ValueError(f"approach_deg must be >= 0, got {approach_deg}")
     jm = joint_map.model_copy(deep=True)
     home = jm.home()
     for name in joints or jm.names:
@@ -100,6 +159,13 @@ def calibrate(
             targets[cal.channel] = cdeg
             driver.move(targets)
             driver.wait_idle(driver.reply_status_index, timeout_s)
+            if measure is not None:
+                m = _measured(driver, cal, name, q, cdeg, measure, approach_deg, timeout_s)
+                out(f"{name}: commanded {_display(cal, q):.1f} {unit}, measured "
+                    f"{_display(cal, m):.2f} {unit}")  # fmt: skip
+                points.append((cdeg / 100.0, m))
+                continue
+            assert inp is not None
             while True:
                 out(
                     f"{name}: commanded {_display(cal, q):.1f} {unit} "
