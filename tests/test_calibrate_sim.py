@@ -28,12 +28,14 @@ from colonypick.sim.rig import (
 )
 from colonypick.sim.scene import load_scene
 from colonypick.stack.calibrate import (
+    board_marks,
     board_on_plate,
     fit_joint_map,
     hand_eye_step,
     intrinsics_step,
     joint_map_figures,
     protractor,
+    tip_aware_hand_eye,
 )
 from tests.arm.conftest import built, needs_toolchain  # noqa: F401  (the session fixture)
 
@@ -121,3 +123,28 @@ def test_the_hand_eye_puts_the_camera_where_the_true_mount_has_it(tmp_path):
     assert fig["camera_angle_error_deg_after"] < 0.05
     assert fig["board_error_mm_after"] < 0.1
     assert np.isfinite(fig["board_error_mm_before"])
+
+
+def test_the_tip_aware_hand_eye_makes_the_needle_land_on_what_the_camera_saw():
+    from colonypick.services.common.geometry import HandEyeCorrection, rotvec_to_matrix
+
+    scene = load_scene(None)
+    cam = scene.camera.camera()
+    text = urdf("reference_arm").read_text()
+    believed = Kinematics(text).pose(HOVER, "camera_optical")
+    corr = HandEyeCorrection((0.002, -0.001, 0.0015), (0.01, -0.012, 0.02))
+    true_pose = corr.apply(believed)
+    e = np.array([0.0011, -0.0007, -0.0009])  # the needle lands this far off where it is sent
+    fixed = HandEyeCorrection.from_dict(tip_aware_hand_eye(corr.to_dict(), believed, e))
+    z = scene.plate.agar_z_m
+    board = board_on_plate(scene.plate.center_m, z)
+    colonies = board_marks(board)  # four points on the agar
+    assert np.allclose(colonies[:, 2], z) and np.ptp(colonies[:, 0]) == pytest.approx(0.08)
+    uv = cam.project(colonies, true_pose)
+    seen = cam.backproject_to_plane(uv, fixed.apply(believed), (0, 0, z - e[2]), (0, 0, 1))
+    # sent to `seen`, the needle lands at seen + e: on the colony
+    assert np.abs(seen + e - colonies).max() < 2e-5
+    # the camera's own correction alone leaves the needle e off
+    plain = cam.backproject_to_plane(uv, true_pose, (0, 0, z), (0, 0, 1))
+    assert np.abs(plain + e - colonies).max() > 5e-4
+    assert np.allclose(rotvec_to_matrix(fixed.rotvec_rad), rotvec_to_matrix(corr.rotvec_rad))

@@ -14,7 +14,13 @@ lab runs on real hardware, with the simulated world answering what a person or a
 3. **the hand-eye correction** (`colonypick camera handeye`'s `hand_eye_from_board`): a board
    lying at a known place on the plate's seat, photographed from the hover pose (the arm moved
    there with the joint map of step 1), rendered from the true camera pose (FK of the true URDF
-   at the true joints) through the true intrinsics, corrected with the intrinsics of step 2.
+   at the true joints) through the true intrinsics, corrected with the intrinsics of step 2;
+4. **the tip** (the needle touching marks at known places, as a lab checks its tool offset): the
+   tip is sent (nominal IK, the new joint map) onto the hand-eye board's four outer corners and
+   the world says where the needle really is (`SimTruth.tip`). The link errors put it a
+   millimetre or so off, nearly the same everywhere over the plate: the mean error shifts the
+   corrected camera pose (`tip_aware_hand_eye`), so that every colony is seen where the needle
+   really goes, and the agar height becomes the one at which the needle touches the agar.
 
 Each step writes its file in the work folder; the function returns what to merge into the
 station YAML plus `figures`: the residuals and each step's error against the rig's truth.
@@ -27,6 +33,7 @@ run them on the firmware in simavr and on rendered photos.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
@@ -214,8 +221,6 @@ def hand_eye_step(
     believes), `true_pose` where the camera really is. Writes `workdir/handeye.png` and
     `workdir/handeye.json`; returns that path, the correction (`to_dict`) and the figures.
     """
-    import json
-
     import cv2
 
     from colonypick.services.camera.calibrate import hand_eye_from_board
@@ -251,6 +256,41 @@ def hand_eye_step(
         "camera_angle_error_deg_after": round(angle_deg(fixed, true_pose), 4),
     }
     return path, corr, figures
+
+
+# step 4: the tip ---------------------------------------------------------------------------------
+def board_marks(base_T_board: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The hand-eye board's four outer inner corners in base (4, 3) [m]: the tip's marks."""
+    cols, rows = HANDEYE_PATTERN
+    local = (
+        np.array(
+            [(0, 0, 0), ((cols - 1), 0, 0), (0, (rows - 1), 0), ((cols - 1), (rows - 1), 0)], float
+        )
+        * HANDEYE_SQUARE_M
+    )
+    return np.asarray(local @ base_T_board[:3, :3].T + base_T_board[:3, 3], dtype=np.float64)
+
+
+def tip_aware_hand_eye(
+    correction: dict[str, Any], believed_pose: NDArray[np.float64], tip_error_m: NDArray[np.float64]
+) -> dict[str, Any]:
+    """The hand-eye correction moved by the tip's mean error `tip_error_m` (true - aimed, base).
+
+    The orchestrator sees a colony through the corrected camera and sends the tip there with the
+    nominal kinematics, which put the needle `tip_error_m` off. Seeing the world from a camera
+    moved by ``-tip_error_m`` (with the agar plane moved the same: `calibrate_station` writes
+    `agar_z_m`) shifts every seen point by ``-tip_error_m``, and the needle lands on it.
+    """
+    from colonypick.services.common.geometry import HandEyeCorrection, matrix_to_rotvec
+
+    T = HandEyeCorrection.from_dict(correction).apply(believed_pose)
+    T[:3, 3] -= np.asarray(tip_error_m, dtype=np.float64)
+    C = invert_pose(believed_pose) @ T
+    return HandEyeCorrection(
+        offset_m=tuple(float(v) for v in C[:3, 3]),  # type: ignore[arg-type]
+        rotvec_rad=tuple(float(v) for v in matrix_to_rotvec(C[:3, :3])),  # type: ignore[arg-type]
+        rms_error_m=correction.get("rms_error_m"),
+    ).to_dict()
 
 
 # the bus: the arm service and the world's truth --------------------------------------------------
@@ -357,14 +397,52 @@ def _hover_joints(
     return joints
 
 
+def _touch(
+    st: Any, arm: BusArm, fitted: JointMap, cfg: Any, point: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Send the tip onto `point` as a pick goes there; the true tip at the end.
+
+    A pick comes from above the destination's first slot, to `approach_height_m` above the
+    colony, then down: the servos' backlash is then taken up on the same sides as in a run.
+    """
+    from colonypick.schemas.ik import Approach
+
+    _, dest = cfg.destination(None)
+    sx, sy, sz = dest.points()[0]
+    path = [
+        (sx, sy, sz + cfg.approach_height_m),
+        (float(point[0]), float(point[1]), float(point[2]) + cfg.approach_height_m),
+        (float(point[0]), float(point[1]), float(point[2])),
+    ]
+    for p in path:
+        rep = st.solve(
+            [p], allow_partial=True,
+            approach=Approach(axis_down=True, tolerance_rad=cfg.axis_tolerance_rad),
+        )  # fmt: skip
+        sol = rep.results[0].solution
+        if sol is None:
+            raise SimCalibrationError(f"the tip cannot reach {p} (touching a mark)")
+        arm.move(fitted.to_cdeg({k: v for k, v in sol.joints.items() if k in fitted.names}))
+    tip = arm.truth().tip
+    if tip is None:
+        raise SimCalibrationError("the sim truth has no tip position")
+    return np.asarray(tip, dtype=np.float64)
+
+
 def calibrate_station(
-    cfg_path: Path, port: int, station: str, workdir: Path, rig: RigErrors
+    cfg_path: Path,
+    port: int,
+    station: str,
+    workdir: Path,
+    rig: RigErrors,
+    tip_touch: bool = True,
 ) -> dict[str, Any]:
     """Calibrate the simulated station of `cfg_path` (its stack up on tcp/127.0.0.1:`port`).
 
     Returns ``{"arm": {"calibration": path}, "camera": {"intrinsics_file": path},
-    "orchestrator": {"hand_eye": {...}}, "figures": {...}}``: merge all but `figures` into the
-    station YAML and restart the stack to use them.
+    "orchestrator": {"hand_eye": {...}, "agar_z_m": z}, "figures": {...}}``: merge all but
+    `figures` into the station YAML and restart the stack to use them. Without `tip_touch` the
+    hand-eye is the camera's alone and the agar height stays (steps 1-3 of the module docstring).
 
     Raises:
         SimCalibrationError: the arm did not move, or no sim truth came.
@@ -436,6 +514,32 @@ def calibrate_station(
             )
             figures["hand_eye"]["mount_mm_drawn"] = list(rig.camera.mount_mm)
             figures["hand_eye"]["file"] = str(he_path)
+            orch_out: dict[str, Any] = {"hand_eye": corr}
+
+            # 4. the tip on the board's corners; the agar where the needle touches it
+            if tip_touch:
+                marks = board_marks(board)
+                errs = np.array([_touch(st, arm, fitted, orch, m) - m for m in marks])
+                e = errs.mean(axis=0)
+                agar_true = orch.agar_z_m + rig.agar_mm / 1000.0  # the sim says: it touches here
+                orch_out = {
+                    "hand_eye": tip_aware_hand_eye(
+                        corr, nominal_kin.pose(believed, CAMERA_LINK), e
+                    ),
+                    "agar_z_m": round(agar_true - float(e[2]), 6),
+                }
+                he_path.write_text(json.dumps(orch_out["hand_eye"], indent=2))
+                figures["tip"] = {
+                    "marks": len(marks),
+                    "error_mm_mean": [round(float(v) * 1000, 4) for v in e],
+                    "error_mm_spread": round(
+                        float(np.linalg.norm(errs - e, axis=1).max()) * 1000, 4
+                    ),
+                    "errors_mm": [[round(float(v) * 1000, 3) for v in r] for r in errs],
+                    "agar_z_m_nominal": orch.agar_z_m,
+                    "agar_z_m_calibrated": orch_out["agar_z_m"],
+                    "agar_mm_drawn": rig.agar_mm,
+                }
             arm.move(fitted.to_cdeg(fitted.home()))
         finally:
             arm.close()
@@ -443,6 +547,6 @@ def calibrate_station(
     return {
         "arm": {"calibration": str(cal_path)},
         "camera": {"intrinsics_file": str(intr_path)},
-        "orchestrator": {"hand_eye": corr},
+        "orchestrator": orch_out,
         "figures": figures,
     }
