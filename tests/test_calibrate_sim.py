@@ -148,3 +148,57 @@ def test_the_tip_aware_hand_eye_makes_the_needle_land_on_what_the_camera_saw():
     plain = cam.backproject_to_plane(uv, true_pose, (0, 0, z), (0, 0, 1))
     assert np.abs(plain + e - colonies).max() > 5e-4
     assert np.allclose(rotvec_to_matrix(fixed.rotvec_rad), rotvec_to_matrix(corr.rotvec_rad))
+
+
+@pytest.mark.slow
+@needs_toolchain
+def test_calibrate_station_on_the_simulated_stack(built, tmp_path):  # noqa: F811
+    """The whole loop on the running stack (arm in simavr with the rig, ik): about a minute."""
+    import yaml
+
+    from colonypick.services.arm.config import ArmConfig
+    from colonypick.services.camera.config import CameraConfig
+    from colonypick.services.common.config import load_config
+    from colonypick.services.orchestrator.config import OrchestratorConfig
+    from colonypick.sim.rig import save_rig
+    from colonypick.stack.calibrate import calibrate_station
+    from colonypick.stack.demo import station_config, wait_alive
+    from colonypick.stack.supervisor import Supervisor, free_port, stack_specs
+    from colonypick.station import Station
+
+    save_rig(RIG, tmp_path / "rig.yaml")
+    cfg = station_config(load_scene(None), None, tmp_path, str(tmp_path / "runs"))
+    cfg["bus"] = {"station": "local"}
+    cfg["arm"] = {"backend": "sim", "rig_file": str(tmp_path / "rig.yaml"),
+                  "truth_path": str(tmp_path / "truth.jsonl")}  # fmt: skip
+    cfg_path = tmp_path / "station.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    port = free_port()
+    specs = stack_specs(port, station="local", config=str(cfg_path), sim=True,
+                        services=("arm", "ik"))  # fmt: skip
+    with open(tmp_path / "services.log", "w") as log:
+        sup = Supervisor(specs, out=log)
+        try:
+            sup.start()
+            with Station(connect=f"tcp/127.0.0.1:{port}", station="local", timeout_s=10.0) as c:
+                wait_alive(c.session, "local", ("arm", "ik"), 120)
+            res = calibrate_station(cfg_path, port, "local", tmp_path / "cal", RIG)
+        finally:
+            sup.stop()
+    fig = res.pop("figures")
+    assert fig["joint_map"]["zero_error_deg_max"] < 0.2
+    assert fig["joint_map"]["gain_error_max"] < 0.005
+    assert fig["intrinsics"]["focal_error_rel"] < 0.005
+    assert fig["intrinsics"]["principal_error_px"] < 2.0
+    assert fig["hand_eye"]["camera_position_error_mm_before"] > 1.0
+    assert fig["hand_eye"]["camera_position_error_mm_after"] < 0.3
+    assert fig["tip"]["error_mm_spread"] < 0.6
+    # what it returns is a station file the services take
+    merged = {**cfg, **{k: {**cfg.get(k, {}), **v} for k, v in res.items()}}
+    cfg_path.write_text(yaml.safe_dump(merged))
+    arm = load_config(ArmConfig, cfg_path, "arm")
+    assert arm.calibration is not None and JointMap.load(arm.calibration) != JointMap.load()
+    assert load_config(CameraConfig, cfg_path, "camera").intrinsics_file
+    orch = load_config(OrchestratorConfig, cfg_path, "orchestrator")
+    assert orch.hand_eye == res["orchestrator"]["hand_eye"]
+    assert orch.agar_z_m == pytest.approx(res["orchestrator"]["agar_z_m"])
