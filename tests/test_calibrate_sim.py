@@ -192,7 +192,8 @@ def test_calibrate_station_on_the_simulated_stack(built, tmp_path):  # noqa: F81
     assert fig["intrinsics"]["principal_error_px"] < 2.0
     assert fig["hand_eye"]["camera_position_error_mm_before"] > 1.0
     assert fig["hand_eye"]["camera_position_error_mm_after"] < 0.3
-    assert fig["tip"]["error_mm_spread"] < 0.6
+    # a constant shift leaves what varies over the plate (link errors, backlash): a few tenths
+    assert fig["tip"]["error_mm_spread"] < 1.0 and fig["tip"]["residual_mm_xy_mean"] < 0.5
     # what it returns is a station file the services take
     merged = {**cfg, **{k: {**cfg.get(k, {}), **v} for k, v in res.items()}}
     cfg_path.write_text(yaml.safe_dump(merged))

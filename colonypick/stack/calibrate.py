@@ -535,6 +535,9 @@ def calibrate_station(
                     "error_mm_spread": round(
                         float(np.linalg.norm(errs - e, axis=1).max()) * 1000, 4
                     ),
+                    "residual_mm_xy_mean": round(
+                        float(np.linalg.norm((errs - e)[:, :2], axis=1).mean()) * 1000, 4
+                    ),
                     "errors_mm": [[round(float(v) * 1000, 3) for v in r] for r in errs],
                     "agar_z_m_nominal": orch.agar_z_m,
                     "agar_z_m_calibrated": orch_out["agar_z_m"],
