@@ -31,6 +31,7 @@ from colonypick.stack.calibrate import (
     board_marks,
     board_on_plate,
     fit_joint_map,
+    fit_tip_field,
     hand_eye_step,
     intrinsics_step,
     joint_map_figures,
@@ -126,7 +127,7 @@ def test_the_hand_eye_puts_the_camera_where_the_true_mount_has_it(tmp_path):
 
 
 def test_the_tip_aware_hand_eye_makes_the_needle_land_on_what_the_camera_saw():
-    from colonypick.services.common.geometry import HandEyeCorrection, rotvec_to_matrix
+    from colonypick.services.common.geometry import HandEyeCorrection, make_pose, rot_z
 
     scene = load_scene(None)
     cam = scene.camera.camera()
@@ -134,20 +135,26 @@ def test_the_tip_aware_hand_eye_makes_the_needle_land_on_what_the_camera_saw():
     believed = Kinematics(text).pose(HOVER, "camera_optical")
     corr = HandEyeCorrection((0.002, -0.001, 0.0015), (0.01, -0.012, 0.02))
     true_pose = corr.apply(believed)
-    e = np.array([0.0011, -0.0007, -0.0009])  # the needle lands this far off where it is sent
-    fixed = HandEyeCorrection.from_dict(tip_aware_hand_eye(corr.to_dict(), believed, e))
     z = scene.plate.agar_z_m
-    board = board_on_plate(scene.plate.center_m, z)
-    colonies = board_marks(board)  # four points on the agar
-    assert np.allclose(colonies[:, 2], z) and np.ptp(colonies[:, 0]) == pytest.approx(0.08)
+    marks = board_marks(board_on_plate(scene.plate.center_m, z))
+    assert marks.shape == (6, 3) and np.allclose(marks[:, 2], z)
+    assert np.ptp(marks[:, 0]) == pytest.approx(0.08) and np.ptp(marks[:, 1]) == pytest.approx(0.05)
+    # the needle lands turned 0.4 deg about the base axis and shifted (base backlash, links)
+    F = make_pose(rot_z(math.radians(0.4)), (0.0011, -0.0007, -0.0009))
+    landed = marks @ F[:3, :3].T + F[:3, 3]
+    got = fit_tip_field(marks, landed)
+    assert np.allclose(got, F, atol=1e-9)
+    fixed = HandEyeCorrection.from_dict(tip_aware_hand_eye(corr.to_dict(), believed, got))
+    colonies = marks + np.array([0.01, -0.02, 0.0])  # not only the marks: anywhere on the plate
     uv = cam.project(colonies, true_pose)
-    seen = cam.backproject_to_plane(uv, fixed.apply(believed), (0, 0, z - e[2]), (0, 0, 1))
-    # sent to `seen`, the needle lands at seen + e: on the colony
-    assert np.abs(seen + e - colonies).max() < 2e-5
-    # the camera's own correction alone leaves the needle e off
+    seen = cam.backproject_to_plane(uv, fixed.apply(believed), (0, 0, z - got[2, 3]), (0, 0, 1))
+    sent_lands = seen @ F[:3, :3].T + F[:3, 3]
+    assert np.abs(sent_lands - colonies).max() < 2e-5
+    # the camera's own correction alone leaves the needle off by the field
     plain = cam.backproject_to_plane(uv, true_pose, (0, 0, z), (0, 0, 1))
-    assert np.abs(plain + e - colonies).max() > 5e-4
-    assert np.allclose(rotvec_to_matrix(fixed.rotvec_rad), rotvec_to_matrix(corr.rotvec_rad))
+    assert np.abs(plain @ F[:3, :3].T + F[:3, 3] - colonies).max() > 5e-4
+    with pytest.raises(ValueError, match="two or more"):
+        fit_tip_field(marks[:1], landed[:1])
 
 
 @pytest.mark.slow
@@ -192,8 +199,9 @@ def test_calibrate_station_on_the_simulated_stack(built, tmp_path):  # noqa: F81
     assert fig["intrinsics"]["principal_error_px"] < 2.0
     assert fig["hand_eye"]["camera_position_error_mm_before"] > 1.0
     assert fig["hand_eye"]["camera_position_error_mm_after"] < 0.3
-    # a constant shift leaves what varies over the plate (link errors, backlash): a few tenths
-    assert fig["tip"]["error_mm_spread"] < 1.0 and fig["tip"]["residual_mm_xy_mean"] < 0.5
+    # the turn and shift leave what varies otherwise over the plate: a few tenths
+    assert fig["tip"]["residual_mm_xy_mean"] < 0.5
+    assert fig["tip"]["residual_mm_xy_mean"] <= fig["tip"]["residual_mm_xy_mean_shift_only"]
     # what it returns is a station file the services take
     merged = {**cfg, **{k: {**cfg.get(k, {}), **v} for k, v in res.items()}}
     cfg_path.write_text(yaml.safe_dump(merged))

@@ -16,11 +16,12 @@ lab runs on real hardware, with the simulated world answering what a person or a
    there with the joint map of step 1), rendered from the true camera pose (FK of the true URDF
    at the true joints) through the true intrinsics, corrected with the intrinsics of step 2;
 4. **the tip** (the needle touching marks at known places, as a lab checks its tool offset): the
-   tip is sent (nominal IK, the new joint map) onto the hand-eye board's four outer corners and
-   the world says where the needle really is (`SimTruth.tip`). The link errors put it a
-   millimetre or so off, nearly the same everywhere over the plate: the mean error shifts the
-   corrected camera pose (`tip_aware_hand_eye`), so that every colony is seen where the needle
-   really goes, and the agar height becomes the one at which the needle touches the agar.
+   tip is sent (nominal IK, the new joint map) onto six corners of the hand-eye board, as a pick
+   goes down, and the world says where the needle really lands (`SimTruth.tip`). The link
+   errors shift it a millimetre or so, the base servo's backlash turns it about the base axis:
+   that map (`fit_tip_field`) moves the corrected camera pose (`tip_aware_hand_eye`), so that
+   every colony is seen where the needle must be sent, and the agar height becomes the one at
+   which the needle touches the agar.
 
 Each step writes its file in the work folder; the function returns what to merge into the
 station YAML plus `figures`: the residuals and each step's error against the rig's truth.
@@ -260,31 +261,51 @@ def hand_eye_step(
 
 # step 4: the tip ---------------------------------------------------------------------------------
 def board_marks(base_T_board: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The hand-eye board's four outer inner corners in base (4, 3) [m]: the tip's marks."""
+    """Six inner corners of the hand-eye board in base (6, 3) [m]: the tip's marks.
+
+    Its first, middle and last column on its first and last row: 80 x 50 mm over the plate.
+    """
     cols, rows = HANDEYE_PATTERN
-    local = (
-        np.array(
-            [(0, 0, 0), ((cols - 1), 0, 0), (0, (rows - 1), 0), ((cols - 1), (rows - 1), 0)], float
-        )
-        * HANDEYE_SQUARE_M
-    )
+    ij = [(i, j) for j in (0, rows - 1) for i in (0, (cols - 1) // 2, cols - 1)]
+    local = np.array([(i, j, 0.0) for i, j in ij]) * HANDEYE_SQUARE_M
     return np.asarray(local @ base_T_board[:3, :3].T + base_T_board[:3, 3], dtype=np.float64)
 
 
-def tip_aware_hand_eye(
-    correction: dict[str, Any], believed_pose: NDArray[np.float64], tip_error_m: NDArray[np.float64]
-) -> dict[str, Any]:
-    """The hand-eye correction moved by the tip's mean error `tip_error_m` (true - aimed, base).
+def fit_tip_field(aimed: NDArray[np.float64], true: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Where the needle lands, ``true ~ F @ aimed``: F (4, 4) a turn about base z and a shift.
 
-    The orchestrator sees a colony through the corrected camera and sends the tip there with the
-    nominal kinematics, which put the needle `tip_error_m` off. Seeing the world from a camera
-    moved by ``-tip_error_m`` (with the agar plane moved the same: `calibrate_station` writes
-    `agar_z_m`) shifts every seen point by ``-tip_error_m``, and the needle lands on it.
+    At least two points. The base servo's residual zero and backlash turn every landing point
+    about the base axis; the link errors shift it nearly the same everywhere over the plate. The
+    turn and the xy shift are the least-squares 2-D fit (Procrustes), the z shift the mean.
+    """
+    a = np.asarray(aimed, dtype=np.float64)
+    b = np.asarray(true, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or len(a) < 2:
+        raise ValueError(f"need two or more (x, y, z) pairs, got {a.shape} and {b.shape}")
+    ca, cb = a[:, :2].mean(axis=0), b[:, :2].mean(axis=0)
+    H = (a[:, :2] - ca).T @ (b[:, :2] - cb)
+    yaw = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    t = np.zeros(3)
+    t[:2] = cb - R[:2, :2] @ ca
+    t[2] = float((b[:, 2] - a[:, 2]).mean())
+    return make_pose(R, t)
+
+
+def tip_aware_hand_eye(
+    correction: dict[str, Any], believed_pose: NDArray[np.float64], tip_field: NDArray[np.float64]
+) -> dict[str, Any]:
+    """The hand-eye correction that makes the needle land on what the camera sees.
+
+    The orchestrator sees a colony at P through the corrected camera and sends the tip there with
+    the nominal kinematics, which put the needle at ``tip_field @ P`` (`fit_tip_field`). Seeing
+    the world from the camera moved by the inverse map (and the agar plane moved the same:
+    `calibrate_station` writes `agar_z_m`) shows the colony where the needle must be sent.
     """
     from colonypick.services.common.geometry import HandEyeCorrection, matrix_to_rotvec
 
-    T = HandEyeCorrection.from_dict(correction).apply(believed_pose)
-    T[:3, 3] -= np.asarray(tip_error_m, dtype=np.float64)
+    T = invert_pose(tip_field) @ HandEyeCorrection.from_dict(correction).apply(believed_pose)
     C = invert_pose(believed_pose) @ T
     return HandEyeCorrection(
         offset_m=tuple(float(v) for v in C[:3, 3]),  # type: ignore[arg-type]
@@ -519,24 +540,33 @@ def calibrate_station(
             # 4. the tip on the board's corners; the agar where the needle touches it
             if tip_touch:
                 marks = board_marks(board)
-                errs = np.array([_touch(st, arm, fitted, orch, m) - m for m in marks])
-                e = errs.mean(axis=0)
+                landed = np.array([_touch(st, arm, fitted, orch, m) for m in marks])
+                F = fit_tip_field(marks, landed)
                 agar_true = orch.agar_z_m + rig.agar_mm / 1000.0  # the sim says: it touches here
                 orch_out = {
                     "hand_eye": tip_aware_hand_eye(
-                        corr, nominal_kin.pose(believed, CAMERA_LINK), e
+                        corr, nominal_kin.pose(believed, CAMERA_LINK), F
                     ),
-                    "agar_z_m": round(agar_true - float(e[2]), 6),
+                    "agar_z_m": round(agar_true - float(F[2, 3]), 6),
                 }
                 he_path.write_text(json.dumps(orch_out["hand_eye"], indent=2))
+                errs = landed - marks
+                shift = errs - errs.mean(axis=0)
+                fitted_res = landed - (marks @ F[:3, :3].T + F[:3, 3])
+
+                def mm_xy(v: NDArray[np.float64]) -> float:
+                    return round(float(np.linalg.norm(v[:, :2], axis=1).mean()) * 1000, 4)
+
                 figures["tip"] = {
                     "marks": len(marks),
-                    "error_mm_mean": [round(float(v) * 1000, 4) for v in e],
-                    "error_mm_spread": round(
-                        float(np.linalg.norm(errs - e, axis=1).max()) * 1000, 4
-                    ),
-                    "residual_mm_xy_mean": round(
-                        float(np.linalg.norm((errs - e)[:, :2], axis=1).mean()) * 1000, 4
+                    "error_mm_mean": [round(float(v) * 1000, 4) for v in errs.mean(axis=0)],
+                    "error_mm_xy_mean": mm_xy(errs),
+                    "field_yaw_deg": round(math.degrees(math.atan2(F[1, 0], F[0, 0])), 4),
+                    "field_shift_mm": [round(float(v) * 1000, 4) for v in F[:3, 3]],
+                    "residual_mm_xy_mean_shift_only": mm_xy(shift),
+                    "residual_mm_xy_mean": mm_xy(fitted_res),
+                    "residual_mm_xy_max": round(
+                        float(np.linalg.norm(fitted_res[:, :2], axis=1).max()) * 1000, 4
                     ),
                     "errors_mm": [[round(float(v) * 1000, 3) for v in r] for r in errs],
                     "agar_z_m_nominal": orch.agar_z_m,
