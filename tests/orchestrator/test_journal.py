@@ -316,7 +316,7 @@ def test_a_read_only_reader_sees_a_live_writers_picks_and_cannot_change_or_migra
     # a journal of an older schema is left for the orchestrator to migrate, not misread
     j._db.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
     j.close()
-    with pytest.raises(JournalError, match="schema 1.*migrates it"):
+    with pytest.raises(JournalError, match=r"schema 1.*migrates it"):
         Journal(path, readonly=True)
     raw = sqlite3.connect(path)
     assert raw.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "1"
