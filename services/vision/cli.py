@@ -1,4 +1,4 @@
-"""`colonypick vision synth|train|eval|segment|labelme`: the vision commands.
+"""`colonypick vision synth|train|eval|segment|count|labelme`: the vision commands.
 
 Heavy packages (torch, cv2) are imported inside the command functions so `colonypick --help`
 stays fast.
@@ -105,8 +105,17 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
+def _label_names(args: argparse.Namespace) -> dict[str, Any]:
+    """The Labelme label names of --colony-label / --ignore-label (defaults where not given)."""
+    from colonypick.services.vision.data import COLONY_LABELS, IGNORE_LABELS
+
+    return {"colony_labels": tuple(getattr(args, "colony_label", None) or COLONY_LABELS),
+            "ignore_labels": tuple(getattr(args, "ignore_label", None) or IGNORE_LABELS)}
+
+
 def _pairs_from_args(folders: list[str] | None, yolo: list[str] | None,
-                     labelme: list[str] | None, tmp: Path) -> list[Any]:
+                     labelme: list[str] | None, tmp: Path,
+                     names: dict[str, Any] | None = None) -> list[Any]:
     from colonypick.services.vision.data import import_labelme, mask_folder_pairs, yolo_pairs
 
     pairs = []
@@ -116,7 +125,7 @@ def _pairs_from_args(folders: list[str] | None, yolo: list[str] | None,
         pairs += yolo_pairs(Path(d) / "images", Path(d) / "labels")
     for i, d in enumerate(labelme or []):
         out = tmp / f"labelme{i}"
-        import_labelme(Path(d), out)
+        import_labelme(Path(d), out, **(names or {}))
         pairs += mask_folder_pairs(out / "images", out / "masks")
     return pairs
 
@@ -135,7 +144,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
             generate(tmp_p / "synth", args.synth, args.synth_seed, workers=args.workers)
             args.data = [*(args.data or []), str(tmp_p / "synth")]
-        pairs = _pairs_from_args(args.data, args.yolo, args.labelme, tmp_p)
+        from colonypick.services.vision.data import LabelmeError
+
+        try:
+            pairs = _pairs_from_args(args.data, args.yolo, args.labelme, tmp_p,
+                                     _label_names(args))
+        except LabelmeError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return USAGE
         val = None
         if args.val_data or args.val_yolo:
             val = _pairs_from_args(args.val_data, args.val_yolo, None, tmp_p)
@@ -174,11 +190,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate on a folder of images; prints figures (JSON last with --json)."""
     from colonypick.services.vision.evaluate import evaluate
 
+    from colonypick.services.vision.evaluate import FIGURES
+
+    if args.counts == "labels" and not (args.masks or args.labels):
+        print("error: --counts without a CSV counts the label instances: give --masks or "
+              "--labels (or --counts FILE.csv)", file=sys.stderr)
+        return USAGE
     seg = _segmenter(args)
     res = evaluate(seg, Path(args.images), _post_config(args),
                    masks=Path(args.masks) if args.masks else None,
                    instances=Path(args.instances) if args.instances else None,
-                   counts=Path(args.counts) if args.counts else None,
+                   counts=args.counts,
+                   ignore=Path(args.ignore) if args.ignore else None,
+                   csv_out=Path(args.csv) if args.csv else None,
                    labels=Path(args.labels) if args.labels else None,
                    dish_mode=args.dish, overlays=Path(args.overlays) if args.overlays else None,
                    min_gt_area_px=args.min_gt_area, box_tol_px=args.box_tol,
@@ -188,6 +212,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         for k, v in res.items():
             print(f"{k:>22}: {v:.4f}" if isinstance(v, float) else f"{k:>22}: {v}")
+        print("which figures are which:")
+        for k, v in FIGURES.items():
+            print(f"  {k}: {v}")
     return ExitCode.OK
 
 
@@ -199,6 +226,12 @@ def cmd_segment(args: argparse.Namespace) -> int:
     from colonypick.services.vision.postprocess import overlay
 
     seg = _segmenter(args)
+    if args.labelme:
+        return _segment_labelme(args, seg)
+    if Path(args.image).is_dir():
+        print(f"error: {args.image} is a folder: a folder is segmented only with --labelme "
+              "OUTDIR (or use vision count)", file=sys.stderr)
+        return USAGE
     try:
         img = read_rgb(Path(args.image))
     except (OSError, ValueError) as exc:
@@ -238,6 +271,113 @@ def cmd_segment(args: argparse.Namespace) -> int:
             print(f"  #{c.id:<4} pick ({c.pick[0]:.1f}, {c.pick[1]:.1f}) area {c.area_px:.0f} px "
                   f"circ {c.circularity:.2f} {'ok' if c.pickable else c.reject_reason}")
     return ExitCode.OK
+
+
+def _segment_labelme(args: argparse.Namespace, seg: Any) -> int:
+    """`vision segment IMAGE|DIR --labelme OUT`: the prediction as Labelme polygons to correct."""
+    from colonypick.services.vision.count import read_plate as read_rgb
+    from colonypick.services.vision.data import list_images, write_labelme
+    from colonypick.services.vision.inference import NoDishError
+
+    src, dst = Path(args.image), Path(args.labelme)
+    if src.is_dir():
+        files = list_images(src)
+        if not files:
+            print(f"error: no images in {src}", file=sys.stderr)
+            return USAGE
+        if dst.suffix.lower() == ".json":
+            print("error: a folder of images needs --labelme OUTDIR, not a .json file",
+                  file=sys.stderr)
+            return USAGE
+        jobs = [(f, dst / f"{f.stem}.json") for f in files]
+    else:
+        if dst.suffix.lower() != ".json":
+            dst = dst / f"{src.stem}.json"  # a folder given for one image
+        jobs = [(src, dst)]
+    cfg, total = _post_config(args), 0
+    for f, out in jobs:
+        try:
+            img = read_rgb(f)
+            labels = seg.segment(img, cfg, args.dish).result.labels
+        except (OSError, ValueError) as exc:  # NoDishError is a ValueError
+            kind = "no dish" if isinstance(exc, NoDishError) else "unreadable"
+            print(f"error: {f}: {kind}: {exc}", file=sys.stderr)
+            return ExitCode.ERROR
+        n = write_labelme(labels, f, out)
+        total += n
+        print(f"{out}: {n} colonies (image {out.parent / f.name})")
+    if len(jobs) > 1:
+        print(f"{len(jobs)} images, {total} colonies; open {dst} in Labelme, correct, then "
+              f"`colonypick vision train --labelme {dst}`")
+    return ExitCode.OK
+
+
+def cmd_count(args: argparse.Namespace) -> int:
+    """Count the colonies of image files (or folders of them): per image and in total."""
+    import csv
+
+    import cv2
+
+    from colonypick.services.vision.count import count_colonies, count_overlay
+    from colonypick.services.vision.count import read_plate as read_rgb
+    from colonypick.services.vision.data import list_images
+    from colonypick.services.vision.inference import NoDishError
+    from colonypick.services.vision.postprocess import overlay
+
+    files: list[Path] = []
+    for name in args.images:
+        p = Path(name)
+        if p.is_dir():
+            files += list_images(p)
+        elif p.is_file():
+            files.append(p)
+        else:
+            print(f"error: {name}: no such file or folder", file=sys.stderr)
+            return USAGE
+    if not files:
+        print("error: no images to count", file=sys.stderr)
+        return USAGE
+    seg = _segmenter(args)
+    cfg = _post_config(args)
+    ov_dir = Path(args.overlay) if args.overlay else None
+    if ov_dir:
+        ov_dir.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    failed = 0
+    for f in files:
+        try:
+            img = read_rgb(f)
+            out = seg.segment(img, cfg, args.dish)
+        except (OSError, ValueError) as exc:  # NoDishError is a ValueError
+            kind = "no dish" if isinstance(exc, NoDishError) else "unreadable"
+            print(f"error: {f}: {kind}: {exc}", file=sys.stderr)
+            rows.append({"file": str(f), "count": None, "error": f"{kind}: {exc}"})
+            failed += 1
+            continue
+        c = count_colonies(out.result.colonies, args.min_circularity, args.cluster_factor)
+        rows.append({"file": str(f), **c.as_dict(), "ms": out.model_ms + out.post_ms})
+        if ov_dir:
+            ov = count_overlay(overlay(img, out.result, out.dish), out.result.colonies, c)
+            cv2.imwrite(str(ov_dir / f"{f.stem}.png"), cv2.cvtColor(ov, cv2.COLOR_RGB2BGR))
+        if not args.json:
+            extra = (f" ({c.n_found} found, {c.n_clusters} clusters counted by area)"
+                     if c.n_clusters else "")
+            print(f"{f}: {c.total} colonies{extra}")
+    total = sum(r["count"] or 0 for r in rows)
+    if args.csv:
+        with open(args.csv, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["file", "count", "found", "clusters",
+                                               "cluster_colonies", "median_area_px", "ms",
+                                               "error"], extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+    if args.json:
+        print_json({"images": rows, "total": total, "n_images": len(files), "n_failed": failed,
+                    "model": seg.name, "backend": seg.backend})
+    else:
+        print(f"total: {total} colonies on {len(files) - failed} image(s)"
+              + (f"; {failed} failed" if failed else ""))
+    return ExitCode.ERROR if failed else ExitCode.OK
 
 
 DISH_MM = 87.0
@@ -316,9 +456,13 @@ def cmd_average(args: argparse.Namespace) -> int:
 
 def cmd_labelme(args: argparse.Namespace) -> int:
     """Convert a folder of Labelme JSON files to images/ + masks/ PNGs."""
-    from colonypick.services.vision.data import import_labelme
+    from colonypick.services.vision.data import LabelmeError, import_labelme
 
-    n = import_labelme(Path(args.src), Path(args.out))
+    try:
+        n = import_labelme(Path(args.src), Path(args.out), **_label_names(args))
+    except LabelmeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return USAGE
     print(f"converted {n} Labelme files to {args.out}")
     return ExitCode.OK
 
@@ -343,6 +487,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--yolo", action="append", help="folder with images/ and labels/ (YOLO boxes, "
                    "drawn as ellipses)")
     p.add_argument("--labelme", action="append", help="folder of Labelme JSON files")
+    _label_flags(p)
     p.add_argument("--synth", type=int, default=0, help="also render N synthetic plates")
     p.add_argument("--synth-seed", type=int, default=0)
     p.add_argument("--val-data", action="append", help="validation folders (else a seeded 80/20 "
@@ -405,7 +550,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--masks", default=None, help="PNG masks with the images' stems (255 = colony)")
     p.add_argument("--instances", default=None, help="uint16 instance label PNGs (else the "
                    "masks' connected components)")
-    p.add_argument("--counts", default=None, help="CSV of file,count")
+    p.add_argument("--counts", nargs="?", const="labels", default=None, metavar="CSV",
+                   help="count error: against a CSV of file,count, or without CSV against the "
+                   "number of label instances (--masks/--instances) or boxes (--labels)")
+    p.add_argument("--ignore", default=None, help="folder of <stem>_ignore.png masks (255 = "
+                   "left out of the pixel figures and the strict matching)")
+    p.add_argument("--csv", default=None, help="write one row per image here")
     p.add_argument("--labels", default=None, help="YOLO box labels (class cx cy w h) per image")
     p.add_argument("--overlays", default=None, help="write overlay PNGs here")
     p.add_argument("--min-gt-area", type=float, default=12.0,
@@ -419,6 +569,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = sub.add_parser("segment", help="segment one image file")
     p.add_argument("image")
     p.add_argument("--json", action="store_true", help="print the SegmentReply JSON")
+    p.add_argument("--labelme", default=None, metavar="OUT",
+                   help="write the prediction as Labelme polygons (label colony) to OUT.json, "
+                   "the image copied beside it; with a folder of images, OUT is a folder")
     p.add_argument("--overlay", default=None, help="write the overlay PNG here")
     p.add_argument("--select", type=selection_arg, default=None, metavar="EXPR",
                    help=SELECT_HELP + "; a colony that fails it is not pickable, its reason "
@@ -432,6 +585,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "millimetres [mm]")
     _post_flags(p)
     p.set_defaults(func=cmd_segment)
+
+    p = sub.add_parser("count", help="count the colonies of plate photos (clusters by area)")
+    p.add_argument("images", nargs="+", help="image files or folders of them")
+    p.add_argument("--csv", default=None, help="write one row per image here")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--overlay", default=None, metavar="DIR",
+                   help="write an overlay PNG per image here (clusters boxed with their count)")
+    p.add_argument("--cluster-factor", type=float, default=1.5,
+                   help="a non-round colony larger than this multiple of the plate's median "
+                   "single-colony area is a cluster, counted as area / median")
+    _post_flags(p)
+    p.set_defaults(func=cmd_count)
 
     p = sub.add_parser("quantize", help="write the int8 copy of a checkpoint (fastest on CPU)")
     p.add_argument("--weights", default=None, help="checkpoint .pt (default: shipped weights)")
@@ -452,4 +617,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = sub.add_parser("labelme", help="convert Labelme JSON to images/ + masks/")
     p.add_argument("src", help="folder of Labelme JSON files")
     p.add_argument("--out", required=True)
+    _label_flags(p)
     p.set_defaults(func=cmd_labelme)
+
+
+def _label_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--colony-label", action="append", default=None, metavar="NAME",
+                   help="Labelme label of a colony (repeatable; NAME* matches a prefix; "
+                   "default: colony and colony*)")
+    p.add_argument("--ignore-label", action="append", default=None, metavar="NAME",
+                   help="Labelme label of an ignore region (repeatable; default: ignore, "
+                   "dontcare, dont_care, \"don't care\")")

@@ -134,57 +134,187 @@ def load_pair(pair: Pair, gap: bool = False) -> tuple[np.ndarray, np.ndarray]:
     return img, (m > 127).astype(np.uint8)
 
 
-def labelme_to_mask(json_path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A Labelme annotation -> (RGB uint8 image (H, W, 3), mask uint8 {0,1} (H, W)).
+COLONY_LABELS = ("colony", "colony*")
+"""Labelme labels that are colonies by default: "colony" and any label starting with "colony"."""
 
-    Every shape is drawn as colony: polygon, rectangle, circle (centre + rim point), ellipse is
-    not a Labelme type. The image comes from `imageData` (embedded) or else `imagePath`
-    (relative to the JSON file).
+IGNORE_LABELS = ("ignore", "dontcare", "dont_care", "don't care")
+"""Labelme labels whose shapes become the ignore region (left out of the loss and the metrics)."""
+
+
+class LabelmeError(ValueError):
+    """A Labelme file that cannot be imported: unreadable, or a shape with an unknown label."""
+
+
+def _label_matches(label: str, names: Sequence[str]) -> bool:
+    """Whether `label` is one of `names` (case-insensitive; a trailing `*` matches a prefix)."""
+    lab = label.strip().lower()
+    for n in names:
+        n = n.strip().lower()
+        if (n.endswith("*") and lab.startswith(n[:-1])) or lab == n:
+            return True
+    return False
+
+
+def _draw_shape(target: np.ndarray, shape: dict, json_path: Path) -> None:
+    """Fill one Labelme shape (polygon, rectangle, circle) into `target` (H, W) uint8 with 1."""
+    pts = np.asarray(shape.get("points", []), np.float64)
+    kind = shape.get("shape_type") or "polygon"
+    if pts.size == 0:
+        return
+    if kind == "polygon" and len(pts) >= 3:
+        cv2.fillPoly(target, [np.round(pts).astype(np.int32)], 1)
+    elif kind == "rectangle" and len(pts) == 2:
+        (x0, y0), (x1, y1) = np.round(pts).astype(int)
+        cv2.rectangle(target, (x0, y0), (x1, y1), 1, -1)
+    elif kind == "circle" and len(pts) == 2:
+        (cx, cy), (px, py) = pts
+        cv2.circle(target, (round(cx), round(cy)), max(1, round(math.hypot(px - cx, py - cy))),
+                   1, -1)
+    else:
+        logger.warning("%s: shape type %s with %d points skipped", json_path, kind, len(pts))
+
+
+def labelme_read(json_path: Path, colony_labels: Sequence[str] = COLONY_LABELS,
+                 ignore_labels: Sequence[str] = IGNORE_LABELS
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A Labelme annotation -> (RGB uint8 (H, W, 3), colony mask, ignore mask), masks {0, 1}.
+
+    Shapes whose label matches `colony_labels` are colonies, those matching `ignore_labels` the
+    ignore region (a trailing `*` in a name matches any label starting so; case-insensitive).
+    Any other label is refused: a lab's "bubble" or "dust" drawn as colony, or silently dropped
+    as background, would both make wrong training data, so the lab says which it is. Shapes:
+    polygon, rectangle, circle (centre + rim point). The image comes from `imageData`
+    (embedded) or else `imagePath` (relative to the JSON file).
+
+    Raises:
+        LabelmeError: the JSON or its image cannot be read, or a shape has another label.
     """
-    doc = json.loads(Path(json_path).read_text())
+    json_path = Path(json_path)
+    try:
+        doc = json.loads(json_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise LabelmeError(f"{json_path}: not a readable Labelme JSON file ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise LabelmeError(f"{json_path}: not a Labelme JSON file (no object at the top)")
+    bgr = None
     if doc.get("imageData"):
         buf = np.frombuffer(base64.b64decode(doc["imageData"]), np.uint8)
         bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-    else:
-        bgr = cv2.imread(str(Path(json_path).parent / doc["imagePath"]), cv2.IMREAD_COLOR)
+    elif doc.get("imagePath"):
+        bgr = cv2.imread(str(json_path.parent / doc["imagePath"]), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise ValueError(f"{json_path}: the image could not be read")
+        raise LabelmeError(f"{json_path}: the image could not be read "
+                           f"(imagePath {doc.get('imagePath')!r}, no imageData)")
     img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     h, w = img.shape[:2]
     mask = np.zeros((h, w), np.uint8)
+    ignore = np.zeros((h, w), np.uint8)
     for shape in doc.get("shapes", []):
-        pts = np.asarray(shape.get("points", []), np.float64)
-        kind = shape.get("shape_type") or "polygon"
-        if pts.size == 0:
-            continue
-        if kind == "polygon" and len(pts) >= 3:
-            cv2.fillPoly(mask, [np.round(pts).astype(np.int32)], 1)
-        elif kind == "rectangle" and len(pts) == 2:
-            (x0, y0), (x1, y1) = np.round(pts).astype(int)
-            cv2.rectangle(mask, (x0, y0), (x1, y1), 1, -1)
-        elif kind == "circle" and len(pts) == 2:
-            (cx, cy), (px, py) = pts
-            cv2.circle(mask, (round(cx), round(cy)), max(1, round(math.hypot(px - cx, py - cy))),
-                       1, -1)
+        label = str(shape.get("label", ""))
+        if _label_matches(label, colony_labels):
+            _draw_shape(mask, shape, json_path)
+        elif _label_matches(label, ignore_labels):
+            _draw_shape(ignore, shape, json_path)
         else:
-            logger.warning("%s: shape type %s with %d points skipped", json_path, kind, len(pts))
+            raise LabelmeError(
+                f"{json_path}: shape label {label!r} is neither a colony label "
+                f"({', '.join(colony_labels)}) nor an ignore label ({', '.join(ignore_labels)}); "
+                "rename it in Labelme or pass --colony-label / --ignore-label")
+    return img, mask, ignore
+
+
+def labelme_to_mask(json_path: Path, colony_labels: Sequence[str] = COLONY_LABELS,
+                    ignore_labels: Sequence[str] = IGNORE_LABELS) -> tuple[np.ndarray, np.ndarray]:
+    """A Labelme annotation -> (RGB uint8 image (H, W, 3), colony mask uint8 {0,1} (H, W)).
+
+    See :func:`labelme_read` (this drops the ignore mask).
+    """
+    img, mask, _ = labelme_read(json_path, colony_labels, ignore_labels)
     return img, mask
 
 
-def import_labelme(src: Path, out: Path) -> int:
+def import_labelme(src: Path, out: Path, colony_labels: Sequence[str] = COLONY_LABELS,
+                   ignore_labels: Sequence[str] = IGNORE_LABELS) -> int:
     """Convert every `*.json` in `src` to `out/images/<stem>.png` + `out/masks/<stem>.png`.
 
-    Returns the number of files converted.
+    A file with an ignore region also gets `out/ignore/<stem>_ignore.png` (255 = leave out, the
+    convention of the AutoCellSeg set). Every file is read before anything is written, so a bad
+    label stops the import without a half-written folder. Returns the number of files converted.
+
+    Raises:
+        LabelmeError: see :func:`labelme_read`.
     """
+    files = sorted(Path(src).glob("*.json"))
+    read = [(jp, *labelme_read(jp, colony_labels, ignore_labels)) for jp in files]
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "masks").mkdir(parents=True, exist_ok=True)
-    n = 0
-    for jp in sorted(Path(src).glob("*.json")):
-        img, mask = labelme_to_mask(jp)
+    for jp, img, mask, ignore in read:
         cv2.imwrite(str(out / "images" / f"{jp.stem}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(out / "masks" / f"{jp.stem}.png"), mask * 255)
-        n += 1
-    return n
+        if ignore.any():
+            (out / "ignore").mkdir(exist_ok=True)
+            cv2.imwrite(str(out / "ignore" / f"{jp.stem}_ignore.png"), ignore * 255)
+    return len(read)
+
+
+def instance_polygons(labels: np.ndarray) -> list[np.ndarray]:
+    """One outline polygon (K, 2) int [px] per instance of `labels` (H, W) int, in label order.
+
+    The outer contour through the boundary pixels' centres, straight runs compressed: filled
+    again (`cv2.fillPoly`) it gives back the instance's pixels, holes filled. An instance too thin
+    for a 3-point polygon keeps its full contour; a single pixel becomes a 1-px square.
+    """
+    out: list[np.ndarray] = []
+    n = int(labels.max()) if labels.size else 0
+    for i in range(1, n + 1):
+        m = (labels == i).astype(np.uint8)
+        if not m.any():
+            continue
+        x, y, w, h = cv2.boundingRect(m)
+        sub = np.ascontiguousarray(m[y:y + h, x:x + w])
+        cs, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        c = max(cs, key=lambda a: len(a)).reshape(-1, 2)
+        if len(c) < 3:
+            cs, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            c = max(cs, key=lambda a: len(a)).reshape(-1, 2)
+        if len(c) < 3:
+            u, v = (int(c[0][0]), int(c[0][1]))
+            c = np.array([[u, v], [u, v], [u, v]])
+        out.append(c + np.array([x, y]))
+    return out
+
+
+LABELME_VERSION = "5.4.1"
+"""The Labelme file version written (the JSON layout Labelme 5 reads and writes)."""
+
+
+def write_labelme(labels: np.ndarray, image_path: Path, json_path: Path,
+                  label: str = "colony", copy_image: bool = True) -> int:
+    """Write the instances of `labels` (H, W) int as a Labelme JSON file of polygons.
+
+    Each instance becomes one polygon labelled `label`; `imagePath` is the image's name, and the
+    image file is copied beside the JSON (when it is not there already) so Labelme opens the pair.
+    No `imageData`: the file stays small and the lab's edits stay readable. Returns the number of
+    polygons written.
+    """
+    import shutil
+
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    image_path = Path(image_path)
+    dest = json_path.parent / image_path.name
+    if copy_image and dest.resolve() != image_path.resolve():
+        shutil.copyfile(image_path, dest)
+    h, w = labels.shape[:2]
+    shapes = [{"label": label, "points": [[float(u), float(v)] for u, v in poly],
+               "group_id": None, "description": "", "shape_type": "polygon", "flags": {},
+               "mask": None}
+              for poly in instance_polygons(labels)]
+    doc = {"version": LABELME_VERSION, "flags": {}, "shapes": shapes,
+           "imagePath": image_path.name, "imageData": None, "imageHeight": int(h),
+           "imageWidth": int(w)}
+    json_path.write_text(json.dumps(doc, indent=2))
+    return len(shapes)
 
 
 def split(n: int, val_fraction: float = 0.2, seed: int = 0) -> tuple[list[int], list[int]]:
