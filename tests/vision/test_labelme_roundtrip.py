@@ -1,0 +1,112 @@
+"""Label by correcting: the prediction written as Labelme polygons reads back as the same masks,
+and Labelme's label names are honoured on import (colonies, ignore regions, others refused)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from colonypick.services.vision.data import LabelmeError, import_labelme, labelme_read
+from colonypick.services.vision.inference import Segmenter
+from colonypick.services.vision.postprocess import PostConfig
+from tests.conftest import run_cli
+
+ROOT = Path(__file__).resolve().parents[2]
+BENCH = next((d / "shared" / "data" / "autocellseg" / "benchmark" for d in
+              (ROOT, ROOT.parent, ROOT.parent.parent)
+              if (d / "shared" / "data" / "autocellseg").is_dir()),
+             ROOT / "shared" / "data" / "autocellseg" / "benchmark")
+
+needs_data = pytest.mark.skipif(not (BENCH / "images").is_dir(),
+                                reason="shared/data/autocellseg not beside the checkout")
+
+
+@pytest.fixture(scope="module")
+def plate(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real plate (S. aureus 3) at 1/4 size as a colour PNG, in a folder of its own."""
+    d = tmp_path_factory.mktemp("plates")
+    img = cv2.imread(str(BENCH / "images" / "saureus_3.jpg"), cv2.IMREAD_COLOR)
+    h, w = img.shape[0] // 4, img.shape[1] // 4
+    cv2.imwrite(str(d / "plate.png"), cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA))
+    return d
+
+
+@needs_data
+def test_segment_to_labelme_and_back_gives_the_same_masks(plate: Path, tmp_path: Path) -> None:
+    out = tmp_path / "lab" / "plate.json"
+    r = run_cli("vision", "segment", str(plate / "plate.png"), "--labelme", str(out),
+                "--threads", "1", timeout=120)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["imagePath"] == "plate.png" and (out.parent / "plate.png").is_file()
+    assert doc["shapes"] and {s["label"] for s in doc["shapes"]} == {"colony"}
+    assert all(s["shape_type"] == "polygon" and len(s["points"]) >= 3 for s in doc["shapes"])
+    # the same prediction in this process (same weights, same settings as the CLI's defaults)
+    seg = Segmenter(None, threads=2)
+    img = cv2.cvtColor(cv2.imread(str(plate / "plate.png")), cv2.COLOR_BGR2RGB)
+    labels = seg.segment(img, PostConfig(min_circularity=0.55), "auto").result.labels
+    assert len(doc["shapes"]) == len(np.unique(labels[labels > 0]))
+    want = np.zeros(labels.shape, bool)  # each instance with its holes filled (no holes in
+    for i in np.unique(labels[labels > 0]):  # a Labelme polygon)
+        want |= ndimage.binary_fill_holes(labels == i)
+    # import: what `vision train --labelme` reads
+    n = import_labelme(out.parent, tmp_path / "imported")
+    assert n == 1
+    got = cv2.imread(str(tmp_path / "imported" / "masks" / "plate.png"), cv2.IMREAD_GRAYSCALE)
+    assert np.array_equal(got > 127, want)
+    back = cv2.imread(str(tmp_path / "imported" / "images" / "plate.png"))
+    assert np.array_equal(back, cv2.imread(str(plate / "plate.png")))
+    assert not (tmp_path / "imported" / "ignore").exists()  # no ignore shape, no ignore mask
+
+
+@needs_data
+def test_segment_a_folder_writes_one_labelme_file_per_image(plate: Path, tmp_path: Path) -> None:
+    r = run_cli("vision", "segment", str(plate), "--labelme", str(tmp_path / "out"),
+                "--threads", "1", timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["plate.json", "plate.png"]
+    r = run_cli("vision", "segment", str(plate), "--labelme", str(tmp_path / "x.json"),
+                timeout=60)
+    assert r.returncode == 64 and "OUTDIR" in r.stderr
+
+
+def _doc(shapes: list[tuple[str, list[list[float]], str]]) -> dict:
+    return {"version": "5.4.1", "flags": {}, "imagePath": "p.png", "imageData": None,
+            "imageHeight": 40, "imageWidth": 60,
+            "shapes": [{"label": lab, "points": pts, "shape_type": kind, "flags": {},
+                        "group_id": None} for lab, pts, kind in shapes]}
+
+
+def test_labelme_label_names_decide_colony_ignore_or_refusal(tmp_path: Path) -> None:
+    cv2.imwrite(str(tmp_path / "p.png"), np.full((40, 60, 3), 128, np.uint8))
+    doc = _doc([("colony", [[2, 2], [10, 2], [10, 10], [2, 10]], "polygon"),
+                ("Colony_big", [[20, 20], [30, 30]], "rectangle"),
+                ("ignore", [[40, 5], [50, 15]], "rectangle"),
+                ("dontcare", [[50, 30], [52, 30]], "circle")])
+    (tmp_path / "p.json").write_text(json.dumps(doc))
+    _img, mask, ign = labelme_read(tmp_path / "p.json")
+    assert mask[5, 5] and mask[25, 25] and not mask[10, 45]
+    assert ign[10, 45] and ign[30, 50] and not ign[5, 5]
+    out = tmp_path / "out"
+    assert import_labelme(tmp_path, out) == 1
+    saved = cv2.imread(str(out / "ignore" / "p_ignore.png"), cv2.IMREAD_GRAYSCALE)
+    assert np.array_equal(saved > 127, ign > 0)
+    # a label that is neither: refused, naming the label and the file, nothing written
+    doc["shapes"].append({"label": "bubble", "points": [[0, 0], [3, 3]],
+                          "shape_type": "rectangle"})
+    (tmp_path / "p.json").write_text(json.dumps(doc))
+    with pytest.raises(LabelmeError, match=r"'bubble'.*") as exc:
+        import_labelme(tmp_path, tmp_path / "out2")
+    assert "p.json" in str(exc.value)
+    assert not (tmp_path / "out2").exists()
+    r = run_cli("vision", "labelme", str(tmp_path), "--out", str(tmp_path / "out3"), timeout=60)
+    assert r.returncode == 64 and "bubble" in r.stderr
+    # the lab's own names: bubble as an ignore region, cells as colonies
+    _img, mask, ign = labelme_read(tmp_path / "p.json", colony_labels=("colony*",),
+                                   ignore_labels=("ignore", "dontcare", "bubble"))
+    assert ign[1, 1]
