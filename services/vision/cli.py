@@ -188,9 +188,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Evaluate on a folder of images; prints figures (JSON last with --json)."""
-    from colonypick.services.vision.evaluate import evaluate
-
-    from colonypick.services.vision.evaluate import FIGURES
+    from colonypick.services.vision.evaluate import FIGURES, evaluate
 
     if args.counts == "labels" and not (args.masks or args.labels):
         print("error: --counts without a CSV counts the label instances: give --masks or "

@@ -104,7 +104,7 @@ def count_overlay(overlay_rgb: np.ndarray, colonies: Sequence[ColonyProps], coun
     """
     out = overlay_rgb.copy()
     scale = max(1, round(max(out.shape[:2]) / 640))
-    for c, n in zip(colonies, count.per_colony):
+    for c, n in zip(colonies, count.per_colony, strict=True):
         if n > 1:
             x, y, w, h = c.bbox
             cv2.rectangle(out, (x, y), (x + w, y + h), (255, 200, 0), scale)

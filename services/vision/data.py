@@ -14,7 +14,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -306,11 +306,11 @@ def write_labelme(labels: np.ndarray, image_path: Path, json_path: Path,
     if copy_image and dest.resolve() != image_path.resolve():
         shutil.copyfile(image_path, dest)
     h, w = labels.shape[:2]
-    shapes = [{"label": label, "points": [[float(u), float(v)] for u, v in poly],
-               "group_id": None, "description": "", "shape_type": "polygon", "flags": {},
-               "mask": None}
-              for poly in instance_polygons(labels)]
-    doc = {"version": LABELME_VERSION, "flags": {}, "shapes": shapes,
+    shapes: list[dict[str, Any]] = [
+        {"label": label, "points": [[float(u), float(v)] for u, v in poly], "group_id": None,
+         "description": "", "shape_type": "polygon", "flags": {}, "mask": None}
+        for poly in instance_polygons(labels)]
+    doc: dict[str, Any] = {"version": LABELME_VERSION, "flags": {}, "shapes": shapes,
            "imagePath": image_path.name, "imageData": None, "imageHeight": int(h),
            "imageWidth": int(w)}
     json_path.write_text(json.dumps(doc, indent=2))

@@ -117,7 +117,8 @@ def test_vision_count_counts_real_plates_with_csv_json_and_overlays(real_set: Pa
     true = [len(np.unique(i[i > 0])) for i in
             (cv2.imread(str(real_set / "instances" / f"{s}.png"), cv2.IMREAD_UNCHANGED)
              for s in PLATES)]
-    for got, want in zip(counts, true):  # the shipped model counts these plates roughly right
+    # the shipped model counts these plates roughly right
+    for got, want in zip(counts, true, strict=True):
         assert abs(got - want) <= max(3, 0.5 * want), (counts, true)
     with open(tmp_path / "c.csv") as fh:
         rows = list(csv.DictReader(fh))
