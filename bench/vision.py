@@ -12,6 +12,14 @@
    weights have an int8 copy).
 3. Real tiles (colony_v1i_yolov8 valid and test, 100x100, YOLO boxes): detection recall and
    precision (pick point inside the box grown by 1 px, one-to-one), dish search off.
+5. Real plates (shared/data/autocellseg: `benchmark` hand-made masks with the ignore band left
+   out, 12 plates; `control_auto` counts only, the authors' automatic pseudo-labels, 6 plates):
+   count error (`vision count`'s rule, clusters by area) against the labels, pixel IoU, lenient
+   and strict colony figures (see evaluate.FIGURES), time per plate; and side by side on the same
+   plates OpenCFU 4.0 (`opencfu -i IMAGE -m auto`, run from /usr/share/opencfu): its count (valid
+   objects) error and time per plate. The shipped weights were not trained on these plates
+   (none of them was in the project before issue 21); a model trained on them must name its
+   held-out split. `--skip-opencfu`, or opencfu not installed: that row is skipped with a reason.
 4. Frames larger than the model input: `--n-large` plates of seed 2 drawn at 1280x960 (the
    scenes of the first `--n-large` plates of 2, at twice the resolution): pixel IoU, colony F1
    and latency median (decode, network, post-processing; 1 thread) for each of `--headrooms`.
@@ -34,7 +42,90 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-TILES = ROOT.parent / "shared" / "data" / "colony_v1i_yolov8"  # shared/ beside the checkout
+DATA = next((d / "shared" / "data" for d in (ROOT, ROOT.parent, ROOT.parent.parent)
+             if (d / "shared" / "data").is_dir()), ROOT.parent / "shared" / "data")
+TILES = DATA / "colony_v1i_yolov8"  # shared/ in or beside the checkout
+REAL = DATA / "autocellseg"
+OPENCFU_DIR = Path("/usr/share/opencfu")
+
+
+def opencfu_count(image: Path, timeout: float = 300) -> tuple[int, float]:
+    """OpenCFU 4.0's count of one plate photo (its valid objects) and its wall time [s].
+
+    Runs `opencfu -i IMAGE -m auto` from /usr/share/opencfu (where its classifier files are).
+    Raises RuntimeError when it fails or prints no table.
+    """
+    import subprocess
+
+    t0 = time.perf_counter()
+    r = subprocess.run(["opencfu", "-i", str(image), "-m", "auto"], cwd=OPENCFU_DIR,
+                       capture_output=True, text=True, timeout=timeout)
+    dt = time.perf_counter() - t0
+    lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
+    if r.returncode != 0 or not lines or not lines[0].startswith("IsValid"):
+        raise RuntimeError(f"opencfu failed on {image} (rc {r.returncode}): {r.stderr[-300:]}")
+    return sum(ln.split(",")[0] == "1" for ln in lines[1:]), dt
+
+
+def opencfu_missing() -> str | None:
+    """Why OpenCFU cannot run here, or None when it can."""
+    import shutil
+
+    if shutil.which("opencfu") is None:
+        return "opencfu not installed (Debian package opencfu; make deps installs it)"
+    if not (OPENCFU_DIR / "data").is_dir():
+        return f"{OPENCFU_DIR}/data (its classifier files) not found"
+    return None
+
+
+def real_plates(seg: Any, cfg: Any, with_opencfu: bool, limit: int | None) -> dict[str, Any]:
+    """Section 5: our figures and OpenCFU's on every real plate set, side by side."""
+    from colonypick.services.vision.data import list_images
+    from colonypick.services.vision.evaluate import evaluate, read_counts
+
+    out: dict[str, Any] = {}
+    why = None if with_opencfu else "--skip-opencfu"
+    why = why or opencfu_missing()
+    for name, has_masks in (("benchmark", True), ("control_auto", False)):
+        d = REAL / name
+        if not (d / "images").is_dir():
+            print(f"real plates {name}: skipped ({d} not found)", flush=True)
+            continue
+        kw: dict[str, Any] = {"counts": d / "counts.csv"}
+        if has_masks:
+            kw.update(masks=d / "masks", instances=d / "instances", ignore=d / "ignore")
+        r = evaluate(seg, d / "images", cfg, dish_mode="auto", limit=limit, **kw)
+        row = {k: r[k] for k in ("count_mape", "count_mae", "iou", "precision", "recall",
+                                 "strict_precision", "strict_recall", "strict_f1", "recall_all",
+                                 "latency_ms_median", "n_images")}
+        row["split"] = "all plates (none trained on by the shipped weights)"
+        out[f"real_{name}"] = row
+        fig = (f"IoU {r['iou']:.4f}, lenient P {r['precision']:.4f} R {r['recall']:.4f}, strict "
+               f"P {r['strict_precision']:.4f} R {r['strict_recall']:.4f}, "
+               if has_masks else "")
+        print(f"real plates {name} ({r['n_images']}, ours {seg.backend}): count error "
+              f"{r['count_mape']:.1f} % (mean abs {r['count_mae']:.1f}), {fig}"
+              f"{r['latency_ms_median']:.0f} ms/plate median", flush=True)
+        if why:
+            print(f"real plates {name}, OpenCFU: skipped ({why})", flush=True)
+            continue
+        want = read_counts(d / "counts.csv")
+        files = list_images(d / "images")[:limit] if limit else list_images(d / "images")
+        apes, aes, secs = [], [], []
+        for f in files:
+            n, dt = opencfu_count(f)
+            true = want[f.stem]
+            apes.append(abs(n - true) / max(true, 1) * 100)
+            aes.append(abs(n - true))
+            secs.append(dt)
+        out[f"opencfu_{name}"] = {"count_mape": statistics.mean(apes),
+                                  "count_mae": statistics.mean(aes),
+                                  "s_per_plate_median": statistics.median(secs),
+                                  "n_images": len(files)}
+        print(f"real plates {name} ({len(files)}), OpenCFU 4.0 -m auto: count error "
+              f"{statistics.mean(apes):.1f} % (mean abs {statistics.mean(aes):.1f}), "
+              f"{1000 * statistics.median(secs):.0f} ms/plate median", flush=True)
+    return out
 
 
 def latency(weights: Path | None, backend: str, threads: int, frames: list[bytes], n: int
@@ -94,6 +185,10 @@ def main() -> int:
     ap.add_argument("--n-large", type=int, default=40, help="1280x960 plates (0: none)")
     ap.add_argument("--headrooms", type=float, nargs="+", default=[1.0, 4 / 3, 2.0])
     ap.add_argument("--skip-accuracy", action="store_true")
+    ap.add_argument("--skip-opencfu", action="store_true", help="no OpenCFU row (slow: ~10 s "
+                    "per 12 MP plate)")
+    ap.add_argument("--real-limit", type=int, default=None, help="first N plates of each real set")
+    ap.add_argument("--only-real", action="store_true", help="section 5 only")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
@@ -105,6 +200,12 @@ def main() -> int:
 
     torch.set_num_threads(1)
     weights = Path(args.weights) if args.weights else None
+    if args.only_real:
+        seg = Segmenter(weights, threads=1)
+        res = real_plates(seg, PostConfig(), not args.skip_opencfu, args.real_limit)
+        if args.json:
+            print(json.dumps(res))
+        return 0
     tmp = tempfile.TemporaryDirectory(prefix="colonypick-bench-")
     synth = Path(args.synth) if args.synth else Path(tmp.name) / "synth"
     if not args.synth:
@@ -163,6 +264,7 @@ def main() -> int:
                 print(f"1280x960 frames ({b['n_images']}), headroom {hr:.2f}: IoU {b['iou']:.4f} "
                       f"F1 {b['f1']:.4f} (P {b['precision']:.4f} R {b['recall']:.4f}), latency "
                       f"median {b['latency_ms_median']:.1f} ms", flush=True)
+        out.update(real_plates(seg, cfg, not args.skip_opencfu, args.real_limit))
     tmp.cleanup()
     if args.json:
         print(json.dumps(out))
