@@ -232,9 +232,15 @@ def main() -> int:
         s = evaluate(seg, synth / "images", cfg, masks=synth / "masks",
                      instances=synth / "instances", dish_mode="auto")
         out["synthetic"] = {k: s[k] for k in ("iou", "dice", "pixel_accuracy", "precision",
-                                              "recall", "f1", "n_images", "n_no_dish")}
-        print(f"synthetic held-out ({s['n_images']} plates, {seg.backend}): IoU {s['iou']:.4f} "
-              f"Dice {s['dice']:.4f} P {s['precision']:.4f} R {s['recall']:.4f} F1 {s['f1']:.4f}",
+                                              "recall", "f1", "strict_precision",
+                                              "strict_recall", "strict_f1", "recall_all",
+                                              "n_empty", "empty_false_colonies", "n_images",
+                                              "n_no_dish")}
+        print(f"synthetic held-out ({s['n_images']} plates, {seg.backend}; a reported row, not "
+              f"a gate): IoU {s['iou']:.4f} Dice {s['dice']:.4f}; lenient P "
+              f"{s['precision']:.4f} R {s['recall']:.4f} F1 {s['f1']:.4f}; strict P "
+              f"{s['strict_precision']:.4f} R {s['strict_recall']:.4f} F1 "
+              f"{s['strict_f1']:.4f}; recall over all colonies {s['recall_all']:.4f}",
               flush=True)
         for split in ("valid", "test"):
             d = TILES / split
@@ -242,11 +248,13 @@ def main() -> int:
                 continue
             t = evaluate(seg, d / "images", cfg, labels=d / "labels", dish_mode="off")
             out[f"tiles_{split}"] = {k: t[k] for k in ("precision", "recall", "f1", "tp", "fp",
-                                                       "fn", "n_images",
-                                                       "pick_error_px_median")}
-            print(f"real tiles {split} ({t['n_images']}): recall {t['recall']:.4f} precision "
-                  f"{t['precision']:.4f} F1 {t['f1']:.4f} (tp {t['tp']} fp {t['fp']} fn "
-                  f"{t['fn']})", flush=True)
+                                                       "fn", "strict_precision",
+                                                       "strict_recall", "strict_f1",
+                                                       "n_images", "pick_error_px_median")}
+            print(f"real tiles {split} ({t['n_images']}): lenient recall {t['recall']:.4f} "
+                  f"precision {t['precision']:.4f} F1 {t['f1']:.4f} (tp {t['tp']} fp {t['fp']} "
+                  f"fn {t['fn']}); strict (box IoU >= 0.5) P {t['strict_precision']:.4f} R "
+                  f"{t['strict_recall']:.4f} F1 {t['strict_f1']:.4f}", flush=True)
         if args.n_large:
             from colonypick.services.vision.synth import generate
 
