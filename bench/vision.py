@@ -12,17 +12,18 @@
    weights have an int8 copy).
 3. Real tiles (colony_v1i_yolov8 valid and test, 100x100, YOLO boxes): detection recall and
    precision (pick point inside the box grown by 1 px, one-to-one), dish search off.
+4. Frames larger than the model input: `--n-large` plates of seed 2 drawn at 1280x960 (the
+   scenes of the first `--n-large` plates of 2, at twice the resolution): pixel IoU, colony F1
+   and latency median (decode, network, post-processing; 1 thread) for each of `--headrooms`.
 5. Real plates (shared/data/autocellseg: `benchmark` hand-made masks with the ignore band left
    out, 12 plates; `control_auto` counts only, the authors' automatic pseudo-labels, 6 plates):
    count error (`vision count`'s rule, clusters by area) against the labels, pixel IoU, lenient
    and strict colony figures (see evaluate.FIGURES), time per plate; and side by side on the same
-   plates OpenCFU 4.0 (`opencfu -i IMAGE -m auto`, run from /usr/share/opencfu): its count (valid
-   objects) error and time per plate. The shipped weights were not trained on these plates
-   (none of them was in the project before issue 21); a model trained on them must name its
-   held-out split. `--skip-opencfu`, or opencfu not installed: that row is skipped with a reason.
-4. Frames larger than the model input: `--n-large` plates of seed 2 drawn at 1280x960 (the
-   scenes of the first `--n-large` plates of 2, at twice the resolution): pixel IoU, colony F1
-   and latency median (decode, network, post-processing; 1 thread) for each of `--headrooms`.
+   plates OpenCFU 4.0 (`opencfu -i IMAGE -m auto -d reg|inv|bil`, run from /usr/share/opencfu;
+   a row per threshold type): its count (valid objects) error and time per plate. The shipped
+   weights were not trained on these plates (none of them was in the project before issue 21);
+   a model trained on them must name its held-out split. `--skip-opencfu`, or opencfu not
+   installed: that row is skipped with a reason.
 
     .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--encoding jpeg|png]
                                      [--n-large 40] [--skip-accuracy] [--json]
@@ -49,16 +50,17 @@ REAL = DATA / "autocellseg"
 OPENCFU_DIR = Path("/usr/share/opencfu")
 
 
-def opencfu_count(image: Path, timeout: float = 300) -> tuple[int, float]:
+def opencfu_count(image: Path, mode: str = "reg", timeout: float = 300) -> tuple[int, float]:
     """OpenCFU 4.0's count of one plate photo (its valid objects) and its wall time [s].
 
-    Runs `opencfu -i IMAGE -m auto` from /usr/share/opencfu (where its classifier files are).
-    Raises RuntimeError when it fails or prints no table.
+    Runs `opencfu -i IMAGE -m auto -d MODE` from /usr/share/opencfu (where its classifier files
+    are); MODE is its threshold type: reg (its default: dark colonies on light), inv (light
+    colonies on dark) or bil. Raises RuntimeError when it fails or prints no table.
     """
     import subprocess
 
     t0 = time.perf_counter()
-    r = subprocess.run(["opencfu", "-i", str(image), "-m", "auto"], cwd=OPENCFU_DIR,
+    r = subprocess.run(["opencfu", "-i", str(image), "-m", "auto", "-d", mode], cwd=OPENCFU_DIR,
                        capture_output=True, text=True, timeout=timeout)
     dt = time.perf_counter() - t0
     lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
@@ -78,8 +80,13 @@ def opencfu_missing() -> str | None:
     return None
 
 
-def real_plates(seg: Any, cfg: Any, with_opencfu: bool, limit: int | None) -> dict[str, Any]:
-    """Section 5: our figures and OpenCFU's on every real plate set, side by side."""
+def real_plates(seg: Any, cfg: Any, with_opencfu: bool, limit: int | None,
+                modes: tuple[str, ...] = ("reg", "inv", "bil")) -> dict[str, Any]:
+    """Section 5: our figures and OpenCFU's on every real plate set, side by side.
+
+    OpenCFU runs once per threshold type in `modes` (a lab sets it per plate type in its GUI;
+    its default `reg` is for dark colonies on a light plate), each its own row.
+    """
     from colonypick.services.vision.data import list_images
     from colonypick.services.vision.evaluate import evaluate, read_counts
 
@@ -111,20 +118,21 @@ def real_plates(seg: Any, cfg: Any, with_opencfu: bool, limit: int | None) -> di
             continue
         want = read_counts(d / "counts.csv")
         files = list_images(d / "images")[:limit] if limit else list_images(d / "images")
-        apes, aes, secs = [], [], []
-        for f in files:
-            n, dt = opencfu_count(f)
-            true = want[f.stem]
-            apes.append(abs(n - true) / max(true, 1) * 100)
-            aes.append(abs(n - true))
-            secs.append(dt)
-        out[f"opencfu_{name}"] = {"count_mape": statistics.mean(apes),
-                                  "count_mae": statistics.mean(aes),
-                                  "s_per_plate_median": statistics.median(secs),
-                                  "n_images": len(files)}
-        print(f"real plates {name} ({len(files)}), OpenCFU 4.0 -m auto: count error "
-              f"{statistics.mean(apes):.1f} % (mean abs {statistics.mean(aes):.1f}), "
-              f"{1000 * statistics.median(secs):.0f} ms/plate median", flush=True)
+        for mode in modes:
+            apes, aes, secs = [], [], []
+            for f in files:
+                n, dt = opencfu_count(f, mode)
+                true = want[f.stem]
+                apes.append(abs(n - true) / max(true, 1) * 100)
+                aes.append(abs(n - true))
+                secs.append(dt)
+            out[f"opencfu_{name}_{mode}"] = {"count_mape": statistics.mean(apes),
+                                             "count_mae": statistics.mean(aes),
+                                             "s_per_plate_median": statistics.median(secs),
+                                             "n_images": len(files)}
+            print(f"real plates {name} ({len(files)}), OpenCFU 4.0 -m auto -d {mode}: count "
+                  f"error {statistics.mean(apes):.1f} % (mean abs {statistics.mean(aes):.1f}), "
+                  f"{1000 * statistics.median(secs):.0f} ms/plate median", flush=True)
     return out
 
 
@@ -187,6 +195,8 @@ def main() -> int:
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--skip-opencfu", action="store_true", help="no OpenCFU row (slow: ~10 s "
                     "per 12 MP plate)")
+    ap.add_argument("--opencfu-modes", nargs="+", default=["reg", "inv", "bil"],
+                    choices=["reg", "inv", "bil"], help="OpenCFU threshold types, a row each")
     ap.add_argument("--real-limit", type=int, default=None, help="first N plates of each real set")
     ap.add_argument("--only-real", action="store_true", help="section 5 only")
     ap.add_argument("--json", action="store_true")
@@ -202,7 +212,8 @@ def main() -> int:
     weights = Path(args.weights) if args.weights else None
     if args.only_real:
         seg = Segmenter(weights, threads=1)
-        res = real_plates(seg, PostConfig(), not args.skip_opencfu, args.real_limit)
+        res = real_plates(seg, PostConfig(), not args.skip_opencfu, args.real_limit,
+                          tuple(args.opencfu_modes))
         if args.json:
             print(json.dumps(res))
         return 0
@@ -272,7 +283,8 @@ def main() -> int:
                 print(f"1280x960 frames ({b['n_images']}), headroom {hr:.2f}: IoU {b['iou']:.4f} "
                       f"F1 {b['f1']:.4f} (P {b['precision']:.4f} R {b['recall']:.4f}), latency "
                       f"median {b['latency_ms_median']:.1f} ms", flush=True)
-        out.update(real_plates(seg, cfg, not args.skip_opencfu, args.real_limit))
+        out.update(real_plates(seg, cfg, not args.skip_opencfu, args.real_limit,
+                               tuple(args.opencfu_modes)))
     tmp.cleanup()
     if args.json:
         print(json.dumps(out))
