@@ -27,6 +27,8 @@
 
     .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--encoding jpeg|png]
                                      [--n-large 40] [--skip-accuracy] [--json]
+                                     [--only-real] [--skip-opencfu] [--opencfu-modes reg inv bil]
+                                     [--real-limit N]
 """
 
 from __future__ import annotations
