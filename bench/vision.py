@@ -28,6 +28,7 @@
     .venv/bin/python bench/vision.py [--weights W] [--synth DIR] [--n 50] [--encoding jpeg|png]
                                      [--n-large 40] [--skip-accuracy] [--json]
                                      [--only-real] [--skip-opencfu] [--opencfu-modes reg inv bil]
+                                     [--opencfu-scale 1]
                                      [--real-limit N]
 """
 
@@ -83,11 +84,13 @@ def opencfu_missing() -> str | None:
 
 
 def real_plates(seg: Any, cfg: Any, with_opencfu: bool, limit: int | None,
-                modes: tuple[str, ...] = ("reg", "inv", "bil")) -> dict[str, Any]:
+                modes: tuple[str, ...] = ("reg", "inv", "bil"), scale: float = 1.0
+                ) -> dict[str, Any]:
     """Section 5: our figures and OpenCFU's on every real plate set, side by side.
 
     OpenCFU runs once per threshold type in `modes` (a lab sets it per plate type in its GUI;
-    its default `reg` is for dark colonies on a light plate), each its own row.
+    its default `reg` is for dark colonies on a light plate), each its own row; `scale` < 1 runs
+    it on shrunk copies of the photos (its time then excludes the shrinking).
     """
     from colonypick.services.vision.data import list_images
     from colonypick.services.vision.evaluate import evaluate, read_counts
@@ -120,21 +123,41 @@ def real_plates(seg: Any, cfg: Any, with_opencfu: bool, limit: int | None,
             continue
         want = read_counts(d / "counts.csv")
         files = list_images(d / "images")[:limit] if limit else list_images(d / "images")
+        inputs = files
+        if scale != 1:  # OpenCFU on a shrunk copy (its default radii suit smaller photos)
+            import cv2
+
+            small = Path(tempfile.mkdtemp(prefix="colonypick-opencfu-"))
+            inputs = []
+            for f in files:
+                im = cv2.imread(str(f), cv2.IMREAD_COLOR)
+                if im is None:
+                    raise RuntimeError(f"cannot read {f}")
+                size = (round(im.shape[1] * scale), round(im.shape[0] * scale))
+                cv2.imwrite(str(small / f"{f.stem}.png"),
+                            cv2.resize(im, size, interpolation=cv2.INTER_AREA))
+                inputs.append(small / f"{f.stem}.png")
         for mode in modes:
             apes, aes, secs = [], [], []
-            for f in files:
+            for f in inputs:
                 n, dt = opencfu_count(f, mode)
                 true = want[f.stem]
                 apes.append(abs(n - true) / max(true, 1) * 100)
                 aes.append(abs(n - true))
                 secs.append(dt)
-            out[f"opencfu_{name}_{mode}"] = {"count_mape": statistics.mean(apes),
+            key = f"opencfu_{name}_{mode}" + ("" if scale == 1 else f"_x{scale:g}")
+            out[key] = {"count_mape": statistics.mean(apes),
                                              "count_mae": statistics.mean(aes),
                                              "s_per_plate_median": statistics.median(secs),
-                                             "n_images": len(files)}
-            print(f"real plates {name} ({len(files)}), OpenCFU 4.0 -m auto -d {mode}: count "
+                                             "n_images": len(files), "scale": scale}
+            at = "" if scale == 1 else f" on x{scale:g} copies"
+            print(f"real plates {name} ({len(files)}), OpenCFU 4.0 -m auto -d {mode}{at}: count "
                   f"error {statistics.mean(apes):.1f} % (mean abs {statistics.mean(aes):.1f}), "
                   f"{1000 * statistics.median(secs):.0f} ms/plate median", flush=True)
+        if scale != 1:
+            import shutil
+
+            shutil.rmtree(small, ignore_errors=True)
     return out
 
 
@@ -199,6 +222,8 @@ def main() -> int:
                     "per 12 MP plate)")
     ap.add_argument("--opencfu-modes", nargs="+", default=["reg", "inv", "bil"],
                     choices=["reg", "inv", "bil"], help="OpenCFU threshold types, a row each")
+    ap.add_argument("--opencfu-scale", type=float, default=1.0,
+                    help="run OpenCFU on copies shrunk by this factor (0.25: 12 MP -> 0.75 MP)")
     ap.add_argument("--real-limit", type=int, default=None, help="first N plates of each real set")
     ap.add_argument("--only-real", action="store_true", help="section 5 only")
     ap.add_argument("--json", action="store_true")
@@ -215,7 +240,7 @@ def main() -> int:
     if args.only_real:
         seg = Segmenter(weights, threads=1)
         res = real_plates(seg, PostConfig(), not args.skip_opencfu, args.real_limit,
-                          tuple(args.opencfu_modes))
+                          tuple(args.opencfu_modes), args.opencfu_scale)
         if args.json:
             print(json.dumps(res))
         return 0
@@ -286,7 +311,7 @@ def main() -> int:
                       f"F1 {b['f1']:.4f} (P {b['precision']:.4f} R {b['recall']:.4f}), latency "
                       f"median {b['latency_ms_median']:.1f} ms", flush=True)
         out.update(real_plates(seg, cfg, not args.skip_opencfu, args.real_limit,
-                               tuple(args.opencfu_modes)))
+                               tuple(args.opencfu_modes), args.opencfu_scale))
     tmp.cleanup()
     if args.json:
         print(json.dumps(out))
