@@ -7,11 +7,13 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev pkg-config make gcc libc6-dev openssl iproute2 tmux chromium opencfu
+APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev pkg-config make gcc libc6-dev openssl iproute2 tmux chromium
+# the peer counter bench/vision.py measures ours against (`make bench-vision` only, not the tests)
+APT_BENCH := opencfu
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 STAMP := $(VENV)/.installed
 
-.PHONY: setup apt demo test test-slow lint bench mutants clean
+.PHONY: setup apt demo test test-slow lint bench bench-vision mutants clean
 
 setup: $(STAMP)
 
@@ -47,6 +49,12 @@ lint: setup
 
 bench: setup
 	$(BIN)/python bench/bus.py
+
+# the vision figures on the real plates, OpenCFU 4.0 beside ours (docs/benchmarks.md, Vision)
+bench-vision: setup
+	@dpkg -s $(APT_BENCH) >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $(APT_BENCH); }
+	$(BIN)/python bench/vision.py --only-real --opencfu-modes inv --opencfu-scale 0.25
 
 # mutation testing of the safety code (cosmic-ray, the `mutants` extra) and the firmware's checks,
 # in temporary copies of the checkout; the last stdout line is the JSON summary (tools/mutants/)
