@@ -276,17 +276,26 @@ class RigServos:
                 del self._pending[ch]
                 self._commit(ch, self.map.by_channel(ch), us)
 
-    def settle(self) -> None:
-        """Wait a frame and a bit (`HOLD_S`), then feed every width seen before the call.
+    def settle(self, timeout_s: float = 1.0) -> None:
+        """Wait until every width seen has been held a frame and a bit of SIMULATED time.
 
         For a look at the truth right after a motion ended (a syringe stroke): the last width
-        of the motion is then a position, not a glitch that could still come back. Costs about
-        30 ms.
+        of the motion is then a position, not a glitch that could still come back. The harness's
+        clock lines (every 100 ms of simulated time) commit them, so this costs up to about
+        that; only if simulated time stalls for `timeout_s` of wall time are the widths taken
+        as they are. Wall time never commits a width otherwise: on a loaded host simavr runs up
+        to 200 ms behind it, and a one-frame glitch whose return was not read yet would reach
+        the plant for good.
         """
-        start = time.monotonic()
-        time.sleep(HOLD_S + 0.005)
+        time.sleep(HOLD_S + 0.005)  # the motion's last width is out on the pin and read
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if not self._pending:
+                    return
+            time.sleep(0.01)
         with self._lock:
-            self._tick(wall=start + HOLD_S)
+            self._tick(wall=time.monotonic())
 
     def _commit(self, channel: int, name: str, us: float) -> None:
         from colonypick.sim.rig import pulse_to_deg
@@ -308,8 +317,6 @@ class RigServos:
 
     def true_joints(self) -> dict[str, float]:
         """The true joint values [rad, m] of every joint that has had a pulse."""
-        with self._lock:
-            self._tick(wall=time.monotonic())  # armsim keeps simulated time to wall time
         out: dict[str, float] = {}
         for name, cal in self.map.joints.items():
             deg = self.servo_deg(name)

@@ -64,7 +64,7 @@ class Rigged:
         """Move, wait until idle and until the servos have settled; the believed joints."""
         self.driver.move(self.map.to_cdeg(joints), 0)
         st = self.driver.wait_idle(self.driver.reply_status_index, 20.0)
-        time.sleep(0.25)  # > the harness's 100 ms clock lines: the last width reaches the plant
+        self.sim.servos.settle()  # the harness's clock lines: the last width reaches the plant
         return self.map.from_cdeg(st.current_cdeg)
 
     def close(self) -> None:
@@ -321,7 +321,7 @@ def test_approaching_from_below_takes_up_the_backlash(router, session, built, tm
     def arrive(start: float) -> tuple[float, MoveReply]:
         call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": start}), MoveReply, 20)
         rep = call(session, K.arm_move, MoveRequest(joints={"shoulder_pitch": q}), MoveReply, 20)
-        time.sleep(0.25)
+        ctl.sim.servos.settle()
         return ctl.true_joints()["shoulder_pitch"], rep
 
     try:
@@ -361,7 +361,7 @@ def test_the_truth_uses_the_shipped_joint_map_whatever_calibration_the_service_u
     try:
         assert wait_for(lambda: arm.driver is not None and arm.driver.connected, timeout=20)
         rep = arm.move(MoveRequest(joints={"base_yaw": 0.2}))
-        time.sleep(0.25)
+        arm.sim.servos.settle()
         true = arm.true_joints()
     finally:
         arm.close()
@@ -385,3 +385,23 @@ def test_a_reboot_of_the_firmware_starts_the_servos_afresh(rigged):
     rigged.sim.reboot_servos()  # what the arm service does when the firmware's banner says reset
     fresh = rigged.sim.true_joints()["shoulder_pitch"]
     assert math.degrees(fresh - believed["shoulder_pitch"]) == pytest.approx(0.0, abs=0.01)
+
+
+def test_a_glitch_not_yet_come_back_never_reaches_the_plant_however_late_the_truth_is_read():
+    """Only simulated time commits a width: a one-frame glitch pending when the truth is read
+    (simavr behind wall time on a loaded host) is dropped when its return comes."""
+    rig = R.RigErrors(joints={"shoulder_pitch": R.JointError(backlash_deg=1.0)})
+    servos = RigServos(rig)
+    ch = servos.map.joints["shoulder_pitch"].channel
+    servos.feed(ch, 1400.0, t=0.0)
+    servos.tick(0.1)
+    servos.feed(ch, 1500.0, t=0.1)  # up to 90 deg: the horn lags at the bottom of its play
+    servos.tick(0.2)
+    before = servos.servo_deg("shoulder_pitch")
+    assert before == pytest.approx(89.5)
+    servos.feed(ch, 1501.0, t=0.22)  # one frame 1 us wider (0.09 deg): would push it up for good
+    time.sleep(0.05)  # wall time passes, simulated time does not
+    servos.true_joints()
+    servos.feed(ch, 1500.0, t=0.24)  # back: it was jitter
+    servos.tick(0.4)
+    assert servos.servo_deg("shoulder_pitch") == before
