@@ -100,8 +100,8 @@ def station_config(
     plate, `dish-1` for a dish (the names of the simulated station), with the scene's slots. The
     plate centre and agar height are the scene's, the NOMINAL ones, whatever the rig. With
     `rig_file` the simulated devices are told the rig (`arm: {rig_file, truth_path}`, `camera:
-    {rig_file}`; docs/architecture.md, The imperfect rig), and the arm approaches every target
-    from below (`approach_from: below`), as a lab with geared servos would set it.
+    {rig_file}`; docs/architecture.md, The imperfect rig). The arm approaches straight:
+    `approach_from: below` would drag the needle through the agar on a descent.
     """
     kind = "plate96" if scene.destination.kind == "well_plate_96" else "dish"
     dest = "plate-1" if kind == "plate96" else "dish-1"
@@ -120,9 +120,7 @@ def station_config(
         cfg["camera"] = {"scene": str(scene_path)}
     if rig_file is not None:  # the rig is the simulated devices': say they are simulated
         cfg.setdefault("camera", {}).update({"backend": "sim", "rig_file": str(rig_file)})
-        # geared hobby servos: every joint arrives from the same side of its play (the joint
-        # map's calibration then holds for every approach; backlash is ~1 deg otherwise)
-        cfg["arm"] = {"backend": "sim", "rig_file": str(rig_file), "approach_from": "below"}
+        cfg["arm"] = {"backend": "sim", "rig_file": str(rig_file)}
         if truth_path is not None:
             cfg["arm"]["truth_path"] = str(truth_path)
     return cfg

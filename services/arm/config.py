@@ -59,9 +59,13 @@ class ArmConfig(ServiceConfig):
     )
     approach_from: Approach = Field(
         default="none",
-        description="`below`: a move on which a servo would arrive turning down (its angle "
-        "falling) goes first to `backlash_margin_deg` below its target, then up to it, so every "
-        "servo arrives from the same side of its gear play (anti-backlash); `none`: straight.",
+        description="`below` (sim only, an experiment): a move on which a servo would arrive "
+        "turning down (its angle falling) goes first to `backlash_margin_deg` below its target, "
+        "then up to it, so every servo arrives from the same side of its gear play "
+        "(anti-backlash); `none`: straight. The first leg is an overshoot in joint space, not "
+        "over the target: on a pick's descent it would drag the needle sideways through the agar "
+        "(7 mm off, 2.5 mm above it, then across), so real hardware refuses it until the "
+        "orchestrator keeps it to moves in the air.",
     )
     backlash_margin_deg: float = Field(
         default=2.0, gt=0.0, le=10.0,
@@ -119,6 +123,11 @@ class ArmConfig(ServiceConfig):
                     f"{' and '.join(named)} describe the simulated arm: they need `backend: sim`, "
                     f"not `backend: {self.backend}`"
                 )
+        if self.backend != "sim" and self.approach_from != "none":
+            raise ValueError(
+                "approach_from is for the simulated arm only: its first leg overshoots in joint "
+                "space and would drag the needle through the agar on a descent"
+            )
         if self.truth_path is not None and self.rig_file is None:
             raise ValueError("truth_path needs rig_file (the rig whose truth it records)")
         return self

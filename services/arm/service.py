@@ -88,6 +88,7 @@ class ArmHandlers:
         self._supervisor: threading.Thread | None = None
         self.last_fault: str | None = "not connected"
         self._lost: str | None = None  # why the link went down, until it is back
+        self._stops = 0  # arm/stop calls so far (a stop between two legs holds the last one)
         # the imperfect rig (sim only): the true arm's kinematics and the true tip at aspirates
         self.rig: rigmod.RigErrors | None = None
         self._world: rigmod.Kinematics | None = None
@@ -345,9 +346,11 @@ class ArmHandlers:
                     code = exc.code
                     msg = f"{exc}{why}"
                     raise ServiceError(code, msg, exc.details) from exc  # type: ignore[arg-type]
+            stops = self._stops
             targets, reached, _ = self._move(pre, req.duration_s, True, req.timeout_s)
             st = self.driver.last_status if self.driver is not None else None
-            stopped = st is not None and st.stopped
+            # a stop during the first leg, or after it ended and before the last is sent
+            stopped = (st is not None and st.stopped) or self._stops != stops
             if not stopped:  # held by arm/stop on the way: the last leg is not sent
                 # the last leg is the margin's: as fast as the firmware goes
                 targets, reached, _ = self._move(req.joints, None, req.wait, req.timeout_s)
@@ -430,6 +433,7 @@ class ArmHandlers:
     def stop(self, _req: StopRequest) -> JointsReply:
         """arm/stop: hold every joint where it is, at once."""
         d = self._driver()
+        self._stops += 1  # before S: a two-leg move that has not sent its last leg yet sees it
         try:
             st = d.stop()
         except LinkError as exc:

@@ -294,6 +294,12 @@ def test_a_rig_is_refused_on_real_hardware_and_resolved_against_the_station_file
     station.write_text("arm:\n  approach_from: above\n")
     with pytest.raises(ConfigError, match="approach_from"):
         load_config(ArmConfig, station, "arm")
+    # its first leg overshoots in joint space: a real arm's descent would drag through the agar
+    station.write_text("arm:\n  backend: serial\n  approach_from: below\n")
+    with pytest.raises(ConfigError, match="approach_from is for the simulated arm only"):
+        load_config(ArmConfig, station, "arm")
+    station.write_text("arm:\n  backend: sim\n  approach_from: below\n")
+    assert load_config(ArmConfig, station, "arm").approach_from == "below"
 
 
 def test_the_plant_reads_the_firmwares_channel_table(tmp_path: Path):

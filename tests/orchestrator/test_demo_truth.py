@@ -159,8 +159,7 @@ def test_the_station_file_names_the_rig_and_keeps_the_nominal_plate(tmp_path: Pa
     cfg = demo.station_config(scene, "s.yaml", tmp_path, "runs", tmp_path / "rig.yaml",
                               tmp_path / "truth.jsonl")  # fmt: skip
     assert cfg["arm"] == {"backend": "sim", "rig_file": str(tmp_path / "rig.yaml"),
-                          "truth_path": str(tmp_path / "truth.jsonl"),
-                          "approach_from": "below"}  # fmt: skip
+                          "truth_path": str(tmp_path / "truth.jsonl")}  # fmt: skip
     assert cfg["camera"] == {"scene": "s.yaml", "backend": "sim",
                              "rig_file": str(tmp_path / "rig.yaml")}  # fmt: skip
     assert cfg["orchestrator"]["plate_center_m"] == list(scene.plate.center_m)
