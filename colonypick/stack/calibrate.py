@@ -17,7 +17,8 @@ lab runs on real hardware, with the simulated world answering what a person or a
    at the true joints) through the true intrinsics, corrected with the intrinsics of step 2;
 4. **the tip** (the needle touching marks at known places, as a lab checks its tool offset): the
    tip is sent (nominal IK, the new joint map) onto six corners of the hand-eye board, as a pick
-   goes down, and the world says where the needle really lands (`SimTruth.tip`). The link
+   goes down, and the world says where the needle really lands (`SimTruth.tip`, read to 0.1
+   mm as a person reads the prick; the agar's height likewise, as a depth gauge). The link
    errors shift it a millimetre or so, the base servo's backlash turns it about the base axis:
    that map (`fit_tip_field`) moves the corrected camera pose (`tip_aware_hand_eye`), so that
    every colony is seen where the needle must be sent, and the agar height becomes the one at
@@ -73,6 +74,17 @@ CAMERA_LINK = "camera_optical"
 
 class SimCalibrationError(RuntimeError):
     """A calibration step in the simulated loop failed (no truth on the bus, a move refused)."""
+
+
+#: What a person reads where the needle pricked the board, and the agar's height on a depth
+#: gauge [m]: the tip step's measurements are the world's truth to this resolution, as the
+#: protractor's are to `PROTRACTOR_DEG`.
+GAUGE_M = 1e-4
+
+
+def gauge(v: float) -> float:
+    """A length [m] as a person measures it: rounded to `GAUGE_M`."""
+    return round(v / GAUGE_M) * GAUGE_M
 
 
 def protractor(q_rad: float) -> float:
@@ -447,7 +459,7 @@ def _touch(
     tip = arm.truth().tip
     if tip is None:
         raise SimCalibrationError("the sim truth has no tip position")
-    return np.asarray(tip, dtype=np.float64)
+    return np.array([gauge(v) for v in tip], dtype=np.float64)  # the prick, read to 0.1 mm
 
 
 def calibrate_station(
@@ -542,7 +554,8 @@ def calibrate_station(
                 marks = board_marks(board)
                 landed = np.array([_touch(st, arm, fitted, orch, m) for m in marks])
                 F = fit_tip_field(marks, landed)
-                agar_true = orch.agar_z_m + rig.agar_mm / 1000.0  # the sim says: it touches here
+                # the agar's height as a depth gauge reads it (the sim answers, to 0.1 mm)
+                agar_true = gauge(orch.agar_z_m + rig.agar_mm / 1000.0)
                 orch_out = {
                     "hand_eye": tip_aware_hand_eye(
                         corr, nominal_kin.pose(believed, CAMERA_LINK), F
