@@ -327,7 +327,7 @@ class Kinematics:
 
 # truth rows -------------------------------------------------------------------------------------
 class TruthRow(_Model):
-    """What the world did at one syringe stroke (or move end): the true and the believed joints."""
+    """What the world did at one syringe stroke: the true and the believed joints."""
 
     wall: float = Field(description="Unix time [s].")
     event: Literal["aspirate", "dispense", "move"] = Field(description="What happened.")

@@ -518,6 +518,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.scenes is not None and args.scene is not None:
         print("error: --scenes draws its own scenes; give --scene or --scenes", file=sys.stderr)
         return USAGE
+    if args.calibrate and args.rig == "ideal":
+        print("error: --calibrate needs --rig realistic (the ideal rig has nothing to calibrate "
+              "and its simulated arm publishes no truth to measure)", file=sys.stderr)  # fmt: skip
+        return USAGE
     logging.basicConfig(level=logging.INFO, format="%(asctime)s [demo] %(levelname)s %(message)s")
     kwargs: dict[str, Any] = {
         "runs_dir": args.runs_dir, "select": args.select, "port": args.port,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from colonypick.schemas.common import MAX_IMAGE_SIDE_PX
 from colonypick.services.common.config import ServiceConfig
@@ -74,3 +74,15 @@ class CameraConfig(ServiceConfig):
     )
     preview_width: int = Field(default=320, gt=0, description="Width of preview frames [px].")
     preview_quality: int = Field(default=70, ge=10, le=100, description="JPEG quality of previews.")
+
+    @model_validator(mode="after")
+    def _rig_is_sim_only(self) -> CameraConfig:
+        """A rig describes the simulated world: refuse it on a real camera or a replay."""
+        if self.backend != "sim" and (self.rig_file is not None or self.urdf is not None):
+            named = [f for f in ("rig_file", "urdf") if getattr(self, f) is not None]
+            raise ValueError(
+                f"{' and '.join(named)} describe the simulated camera: they need `backend: sim`, "
+                f"not `backend: {self.backend}`"
+            )
+        return self
+

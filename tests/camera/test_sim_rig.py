@@ -21,7 +21,7 @@ from colonypick.schemas.ik import FKReply, FKRequest
 from colonypick.services.camera.config import CameraConfig
 from colonypick.services.camera.service import setup
 from colonypick.services.common import bus
-from colonypick.services.common.config import ConfigError
+from colonypick.services.common.config import ConfigError, load_config
 from colonypick.services.common.geometry import PinholeCamera, look_at
 from colonypick.services.common.service import Service
 from colonypick.sim import rig as rigs
@@ -285,6 +285,14 @@ def test_the_station_file_names_the_rig_relative_to_itself(tmp_path, monkeypatch
     cfg = load_config(CameraConfig, station, "camera")
     assert Path(cfg.rig_file) == tmp_path / "lab" / "rig.yaml"
     assert Path(cfg.urdf) == tmp_path / "lab" / "arms" / "mine.urdf"
+
+
+def test_a_rig_on_a_real_camera_or_a_replay_is_refused(tmp_path):
+    station = tmp_path / "station.yaml"
+    for backend in ("device", "replay"):
+        station.write_text(f"camera: {{backend: {backend}, rig_file: rig.yaml}}\n")
+        with pytest.raises(ConfigError, match="rig_file describe the simulated camera"):
+            load_config(CameraConfig, station, "camera")
 
 
 def test_a_bad_rig_file_is_a_config_error(bus_config, tmp_path):
