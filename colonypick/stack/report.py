@@ -38,7 +38,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Rebuild the record of one run; print the folder (or the runs with --list)."""
     from colonypick.services.common.config import ConfigError, load_config
     from colonypick.services.orchestrator.config import OrchestratorConfig
-    from colonypick.services.orchestrator.journal import Journal, JournalError
+    from colonypick.services.orchestrator.journal import (
+        Journal,
+        JournalError,
+        JournalInUse,
+        JournalLock,
+    )
     from colonypick.services.orchestrator.report import write_report
 
     try:
@@ -50,10 +55,19 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not path.is_file():
         print(f"error: no journal at {path} (give --journal FILE or --config)", file=sys.stderr)
         return ExitCode.USAGE
+    # read-only beside a live orchestrator; with none, this reader may open it as one would
+    # (an archived journal of an older schema is migrated, as before)
+    lock: JournalLock | None
     try:
-        journal = Journal(path, readonly=True)
+        lock = JournalLock(path)
+    except (JournalInUse, OSError):
+        lock = None
+    try:
+        journal = Journal(path, readonly=lock is None)
     except JournalError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        if lock is not None:
+            lock.close()
         return ExitCode.ERROR
     try:
         runs = journal.runs()
@@ -83,6 +97,8 @@ def cmd_report(args: argparse.Namespace) -> int:
             return ExitCode.ERROR
     finally:
         journal.close()
+        if lock is not None:
+            lock.close()
     folder = report.parent.resolve()
     if args.json:
         print_json({"run_id": run_id, "folder": str(folder),

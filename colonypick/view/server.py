@@ -28,12 +28,15 @@ import hmac
 import json
 import logging
 import secrets
+import sqlite3
 import threading
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import wraps
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from fastapi import Request  # at module level: FastAPI resolves the handlers' annotations here
 
@@ -50,6 +53,25 @@ from colonypick.schemas.orchestrator import (
 from colonypick.services.common import bus
 
 logger = logging.getLogger(__name__)
+
+_T = TypeVar("_T")
+
+
+def _reading(default: Any) -> Callable[[Callable[..., _T]], Callable[..., _T]]:
+    """A journal reader that answers `default` when SQLite fails mid-read (locked, gone)."""
+
+    def wrap(fn: Callable[..., _T]) -> Callable[..., _T]:
+        @wraps(fn)
+        def read(*args: Any, **kw: Any) -> _T:
+            try:
+                return fn(*args, **kw)
+            except sqlite3.Error as exc:
+                logger.warning("reading the journal failed: %s", exc)
+                return default
+
+        return read
+
+    return wrap
 
 STATIC = Path(__file__).resolve().parent / "static"
 STATUS_HZ = 4.0
@@ -252,6 +274,7 @@ class Hub:
             logger.warning("the journal of %s cannot be read: %s", station, exc)
             return None
 
+    @_reading([])
     def runs(self, station: str) -> list[dict[str, Any]]:
         """Past runs of `station` from its journal, newest first (empty when unreadable)."""
         journal = self.journal(station)
@@ -271,6 +294,7 @@ class Hub:
                 })  # fmt: skip
             return out
 
+    @_reading(None)
     def plan(self, station: str, run_id: str) -> dict[str, Any] | None:
         """The run's colonies and picks for the overlay (pixels), or None without a journal."""
         from colonypick.services.orchestrator.journal import JournalError
@@ -297,6 +321,7 @@ class Hub:
             has = _photo(run) is not None
             return {"run_id": run_id, "has_image": has, "colonies": colonies}
 
+    @_reading(None)
     def image(self, station: str, run_id: str) -> Path | None:
         """The run's captured photo on this machine, or None."""
         from colonypick.services.orchestrator.journal import JournalError

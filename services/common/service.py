@@ -324,6 +324,13 @@ def configure_logging(level: str = "INFO", name: str | None = None) -> None:
     )
 
 
+class StartRefused(RuntimeError):
+    """`setup` declines to start, for a reason its one log line says in full (no traceback).
+
+    Another process holds what this one needs (the orchestrator's journal). Exit code 1.
+    """
+
+
 def run_service(
     name: str,
     config: Cfg,
@@ -379,6 +386,9 @@ def run_service(
                     ready(svc, handlers)
                 while not stop.is_set() and not svc.stop_event.is_set():
                     stop.wait(0.2)
+            except StartRefused as exc:
+                log.error("%s refused to start: %s", name, exc)
+                return ExitCode.ERROR
             except Exception:
                 log.exception("%s failed", name)
                 return ExitCode.ERROR

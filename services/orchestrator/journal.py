@@ -356,7 +356,9 @@ class Journal:
             row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         except sqlite3.DatabaseError as exc:
             self._db.close()
-            raise JournalError(f"{self.path} is not a colonypick journal: {exc}") from exc
+            old = "no such table" in str(exc)
+            what = "is not a colonypick journal" if old else "cannot be read"
+            raise JournalError(f"{self.path} {what}: {exc}") from exc
         version = int(row[0]) if row is not None else 0
         if version != SCHEMA_VERSION:
             self._db.close()

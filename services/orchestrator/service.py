@@ -23,9 +23,9 @@ from colonypick.schemas.orchestrator import (
 from colonypick.services.common import bus
 from colonypick.services.common.args import bus_overrides
 from colonypick.services.common.config import load_config
-from colonypick.services.common.service import Service, run_service
+from colonypick.services.common.service import Service, StartRefused, run_service
 from colonypick.services.orchestrator.config import OrchestratorConfig
-from colonypick.services.orchestrator.journal import Journal, JournalLock
+from colonypick.services.orchestrator.journal import Journal, JournalInUse, JournalLock
 from colonypick.services.orchestrator.runner import Orchestrator
 
 logger = logging.getLogger(__name__)
@@ -74,7 +74,10 @@ class OrchestratorHandlers:
 
 def setup(svc: Service, cfg: OrchestratorConfig) -> OrchestratorHandlers:
     """Open the journal, declare the orchestrator's endpoints and resume an unfinished run."""
-    lock = JournalLock(cfg.journal_file())  # before anything: a second orchestrator stops here
+    try:  # before anything: a second orchestrator on this journal stops here
+        lock = JournalLock(cfg.journal_file())
+    except JournalInUse as exc:
+        raise StartRefused(str(exc)) from exc
     svc.on_close(lock.close)  # closers run in reverse: the lock goes last, after the journal
     journal = Journal(cfg.journal_file())
     events = svc.publisher(svc.keys.orchestrator_events)

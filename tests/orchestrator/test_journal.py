@@ -321,3 +321,28 @@ def test_a_read_only_reader_sees_a_live_writers_picks_and_cannot_change_or_migra
     raw = sqlite3.connect(path)
     assert raw.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "1"
     raw.close()
+
+
+def test_report_migrates_an_archived_older_journal_but_only_reads_a_live_orchestrators(
+    tmp_path: Path,
+) -> None:
+    from colonypick.services.orchestrator.journal import JournalLock
+
+    path = tmp_path / "journal.sqlite"
+    j = _planned(tmp_path, 2)
+    j._db.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
+    j.close()
+
+    def report() -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "colonypick.cli", "report", "--list", "--journal", str(path)],
+            capture_output=True, text=True, timeout=60, cwd=REPO,
+        )  # fmt: skip
+
+    live = JournalLock(path)  # an orchestrator holds it: the report only reads, and says why not
+    res = report()
+    assert res.returncode == 1 and "migrates it" in res.stderr, res.stderr
+    live.close()
+    res = report()  # nobody holds it: the report opens it as an orchestrator would
+    assert res.returncode == 0 and "r1" in res.stdout, res.stdout + res.stderr
+    assert Journal(path, readonly=True).schema_version() > 1

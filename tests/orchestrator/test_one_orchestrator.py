@@ -47,14 +47,18 @@ def test_a_second_orchestrator_on_the_journal_is_refused_and_a_killed_ones_lock_
         out, _ = second.communicate(timeout=60)
         assert second.returncode == 1, out
         assert f"another orchestrator (pid {first.pid}) has the journal" in out, out
+        assert "Traceback" not in out  # a refusal, said in one line
         assert first.poll() is None  # the first one serves on
         # SIGKILL: no closer runs, the kernel drops the lock with the process
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=10)
         third = _serve(cfg, router)
-        assert wait_for(lambda: third.poll() is not None or _alive(router), timeout=60)
+        lock = tmp_path / "journal.sqlite.lock"
+        # the killed one's token may linger a moment: wait for the third's own lock
+        assert wait_for(lambda: third.poll() is not None or lock.read_text().strip()
+                        == str(third.pid), timeout=60)  # fmt: skip
         assert third.poll() is None, third.communicate(timeout=5)[0]
-        assert (tmp_path / "journal.sqlite.lock").read_text().strip() == str(third.pid)
+        assert wait_for(lambda: _alive(router), timeout=60)
     finally:
         for p in (first, second, third):
             if p is not None and p.poll() is None:
