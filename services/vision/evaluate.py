@@ -16,7 +16,9 @@ point rule over all true colonies, the small ones included). Plates without a tr
 reported apart (`empty_*`: false colonies and false pixels per empty plate) and left out of the
 IoU means. Counts: the plate's count (:mod:`.count`, clusters counted by area) against the labels
 (`--counts` CSV, else the number of label instances or boxes): `count_mae` [colonies] and
-`count_mape` [%].
+`count_mape` [%] over the plates with a true colony (`n_counted`); a plate whose true count is 0
+has no percentage and is left out of both: what was counted there is summed apart
+(`empty_count_false`, over `n_empty_counted` plates).
 """
 
 from __future__ import annotations
@@ -55,7 +57,10 @@ FIGURES = {
     "iou/dice/pixel_accuracy": "means over plates with a true colony, --ignore pixels left out",
     "empty_*": "per plate without a true colony: false colonies and false colony pixels",
     "count_mae/count_mape": "|counted - labelled| per plate [colonies] / [% of labelled]; "
-                            "counted = instances, unsplit clusters by area (vision count)",
+                            "counted = instances, unsplit clusters by area (vision count); "
+                            "plates with a true count of 0 left out (n_counted)",
+    "empty_count_false": "colonies counted on plates whose true count is 0, summed "
+                         "(n_empty_counted plates)",
 }
 """What each figure of :func:`evaluate` is: printed with them, so none is mistaken for another."""
 
@@ -275,6 +280,7 @@ def evaluate(segmenter: Segmenter, images: Path, cfg: PostConfig, *, masks: Path
     tally, strict, every = Tally(), Tally(), Tally()
     empty_fp: list[int] = []
     empty_px: list[int] = []
+    empty_count_false = n_empty_counted = 0
     rows: list[dict[str, Any]] = []
     n_no_dish = 0
     if overlays:
@@ -363,12 +369,17 @@ def evaluate(segmenter: Segmenter, images: Path, cfg: PostConfig, *, masks: Path
         row["count"] = count.total
         true = want_counts.get(f.stem) if want_counts is not None else (
             n_true if from_labels else None)
-        if true is not None:
+        if true is not None and true == 0:  # an empty plate: no percentage, counted apart
+            row["n_true"] = 0
+            row["count_error"] = count.total
+            empty_count_false += count.total
+            n_empty_counted += 1
+        elif true is not None:
             row["n_true"] = true
             row["count_error"] = count.total - true
             aes.append(abs(count.total - true))
-            apes.append(abs(count.total - true) / max(true, 1) * 100.0)
-            apes_found.append(abs(len(cols) - true) / max(true, 1) * 100.0)
+            apes.append(abs(count.total - true) / true * 100.0)
+            apes_found.append(abs(len(cols) - true) / true * 100.0)
         elif n_true is not None:
             row["n_true"] = n_true
         rows.append(row)
@@ -395,6 +406,8 @@ def evaluate(segmenter: Segmenter, images: Path, cfg: PostConfig, *, masks: Path
         "count_mape": float(np.mean(apes)) if apes else None,
         "count_mape_instances": float(np.mean(apes_found)) if apes_found else None,
         "n_counted": len(aes),
+        "n_empty_counted": n_empty_counted,
+        "empty_count_false": empty_count_false,
         "latency_ms_median": float(np.median(lat)) if lat else None,
         "latency_ms_p95": float(np.percentile(lat, 95)) if lat else None,
         "n_images": len(files),
