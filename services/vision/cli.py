@@ -81,6 +81,25 @@ def _post_config(args: argparse.Namespace) -> Any:
                       min_pick_score=args.min_pick_score)
 
 
+def _usage_problem(args: argparse.Namespace) -> str | None:
+    """What is wrong with the counting flags and the input paths, checked before the model loads
+    (so a typo is a usage error at once, not a traceback after segmenting); None when nothing."""
+    circ = getattr(args, "min_circularity", None)
+    if circ is not None and not 0 <= circ <= 1:
+        return f"--min-circularity must be in [0, 1], got {circ:g}"
+    factor = getattr(args, "cluster_factor", None)
+    if factor is not None and not factor >= 1:
+        return f"--cluster-factor must be >= 1, got {factor:g}"
+    counts = getattr(args, "counts", None)
+    if counts not in (None, "labels") and not Path(counts).is_file():
+        return f"--counts {counts}: no such file"
+    for flag in ("images", "masks", "instances", "ignore", "labels"):
+        value = getattr(args, flag, None) if args.func is cmd_eval else None
+        if value is not None and not Path(value).is_dir():
+            return f"--{flag} {value}: no such folder"
+    return None
+
+
 def _segmenter(args: argparse.Namespace) -> Any:
     from colonypick.services.vision.inference import Segmenter
 
@@ -193,6 +212,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.counts == "labels" and not (args.masks or args.labels):
         print("error: --counts without a CSV counts the label instances: give --masks or "
               "--labels (or --counts FILE.csv)", file=sys.stderr)
+        return USAGE
+    problem = _usage_problem(args)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
         return USAGE
     seg = _segmenter(args)
     res = evaluate(seg, Path(args.images), _post_config(args),
@@ -322,6 +345,10 @@ def cmd_count(args: argparse.Namespace) -> int:
     from colonypick.services.vision.inference import NoDishError
     from colonypick.services.vision.postprocess import overlay
 
+    problem = _usage_problem(args)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return USAGE
     files: list[Path] = []
     for name in args.images:
         p = Path(name)

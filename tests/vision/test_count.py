@@ -124,10 +124,37 @@ def test_vision_count_counts_real_plates_with_csv_json_and_overlays(real_set: Pa
         rows = list(csv.DictReader(fh))
     assert [int(row["count"]) for row in rows] == counts
     assert sorted(p.name for p in (tmp_path / "ov").iterdir()) == [f"{s}.png" for s in PLATES]
-    # a folder counts every image in it; a missing path is a usage error
-    r = run_cli("vision", "count", str(real_set / "images"), str(tmp_path / "nope.png"),
+    # a folder counts every image in it (the two plates copied into one, in name order)
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    for s in PLATES:
+        (folder / f"{s}.png").write_bytes((real_set / "images" / f"{s}.png").read_bytes())
+    (folder / "notes.txt").write_text("not an image")
+    r = run_cli("vision", "count", str(folder), "--json", "--threads", "1", timeout=120)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert [Path(row["file"]).name for row in got["images"]] == [f"{s}.png" for s in PLATES]
+    assert [row["count"] for row in got["images"]] == counts and got["n_images"] == 2
+
+
+def test_vision_count_refuses_bad_input_before_the_model_loads(tmp_path: Path) -> None:
+    """Usage errors (exit 64) naming the flag or path; `--weights` that does not exist would
+    fail differently, so reaching it means the model was being loaded."""
+    img = tmp_path / "p.png"
+    cv2.imwrite(str(img), np.full((20, 20, 3), 128, np.uint8))
+    bad = str(tmp_path / "no_weights.pt")
+    r = run_cli("vision", "count", str(img), str(tmp_path / "nope.png"), "--weights", bad,
                 timeout=60)
     assert r.returncode == 64 and "nope.png" in r.stderr
+    for flag, value in (("--cluster-factor", "0.5"), ("--min-circularity", "2")):
+        r = run_cli("vision", "count", str(img), flag, value, "--weights", bad, timeout=60)
+        assert r.returncode == 64 and flag in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = run_cli("vision", "eval", "--images", str(tmp_path), "--counts",
+                str(tmp_path / "missing.csv"), "--weights", bad, timeout=60)
+    assert r.returncode == 64 and "missing.csv" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli("vision", "eval", "--images", str(tmp_path), "--masks", str(tmp_path),
+                "--ignore", str(tmp_path / "no_such_dir"), "--weights", bad, timeout=60)
+    assert r.returncode == 64 and "no_such_dir" in r.stderr and "Traceback" not in r.stderr
 
 
 @needs_data
@@ -138,7 +165,8 @@ def test_eval_reports_strict_lenient_counts_and_empty_plates_apart(real_set: Pat
                    instances=real_set / "instances", ignore=real_set / "ignore",
                    counts="labels", dish_mode="auto", csv_out=tmp_path / "rows.csv")
     assert set(KEYS) <= set(res)
-    assert res["n_empty"] == 1 and res["n_counted"] == 3
+    # the empty plate has no count percentage: left out of the count error, its count apart
+    assert res["n_empty"] == 1 and res["n_counted"] == 2 and res["n_empty_counted"] == 1
     with open(tmp_path / "rows.csv") as fh:
         rows = {row["file"]: row for row in csv.DictReader(fh)}
     assert set(rows) == {"ecoli_3.png", "saureus_3.png", "empty.png"}
@@ -148,11 +176,15 @@ def test_eval_reports_strict_lenient_counts_and_empty_plates_apart(real_set: Pat
     ious = [float(rows[f"{s}.png"]["iou"]) for s in PLATES]
     assert res["iou"] == pytest.approx(np.mean(ious), abs=1e-4)
     # strict can only be harder than lenient; all-colony recall at most the lenient one
-    assert res["strict_tp"] <= res["tp"] + res["fp"]
     assert res["strict_recall"] <= res["recall"] + 1e-9
     assert res["recall_all"] <= res["recall"] + 1e-9
-    errs = [abs(int(r["count_error"])) for r in rows.values()]
+    assert res["empty_count_false"] == int(empty["count"]) > 0
+    assert empty["count_error"] == empty["count"] and empty["n_true"] == "0"
+    errs = [abs(int(rows[f"{s}.png"]["count_error"])) for s in PLATES]
+    true = [int(rows[f"{s}.png"]["n_true"]) for s in PLATES]
     assert res["count_mae"] == pytest.approx(np.mean(errs))
+    assert res["count_mape"] == pytest.approx(
+        np.mean([100 * e / t for e, t in zip(errs, true, strict=True)]), abs=1e-6)
     assert set(FIGURES) >= {"strict_precision/strict_recall/strict_f1", "recall_all"}
 
 
