@@ -138,40 +138,80 @@ COLONY_LABELS = ("colony", "colony*")
 """Labelme labels that are colonies by default: "colony" and any label starting with "colony"."""
 
 IGNORE_LABELS = ("ignore", "dontcare", "dont_care", "don't care")
-"""Labelme labels whose shapes become the ignore region (left out of the loss and the metrics)."""
+"""Labelme labels whose shapes become the ignore region: the import writes them to
+`ignore/<stem>_ignore.png`, which `vision eval --ignore` leaves out of the pixel figures and the
+strict matching. `vision train` does not read them yet: an ignore region is background there."""
 
 
 class LabelmeError(ValueError):
     """A Labelme file that cannot be imported: unreadable, or a shape with an unknown label."""
 
 
-def _label_matches(label: str, names: Sequence[str]) -> bool:
-    """Whether `label` is one of `names` (case-insensitive; a trailing `*` matches a prefix)."""
+def _label_matches(label: str, names: Sequence[str], exact: bool | None = None) -> bool:
+    """Whether `label` is one of `names` (case-insensitive; a trailing `*` matches a prefix).
+
+    exact: True, only the names without `*`; False, only the prefixes; None, both.
+    """
     lab = label.strip().lower()
     for n in names:
         n = n.strip().lower()
-        if (n.endswith("*") and lab.startswith(n[:-1])) or lab == n:
+        if n.endswith("*"):
+            if exact is not True and lab.startswith(n[:-1]):
+                return True
+        elif exact is not False and lab == n:
             return True
     return False
 
 
+def _label_kind(label: str, colony_labels: Sequence[str], ignore_labels: Sequence[str]
+                ) -> str | None:
+    """"colony", "ignore" or None for a Labelme label: an exact name wins over a prefix, so
+    `--ignore-label colony_dust` makes colony_dust an ignore region despite the `colony*` default;
+    a label named exactly in both lists is a colony."""
+    for exact in (True, False):
+        if _label_matches(label, colony_labels, exact):
+            return "colony"
+        if _label_matches(label, ignore_labels, exact):
+            return "ignore"
+    return None
+
+
+REGION_SHAPES = ("polygon", "rectangle", "circle")
+"""The Labelme shape types that are regions and are drawn into the masks."""
+
+
 def _draw_shape(target: np.ndarray, shape: dict, json_path: Path) -> None:
-    """Fill one Labelme shape (polygon, rectangle, circle) into `target` (H, W) uint8 with 1."""
-    pts = np.asarray(shape.get("points", []), np.float64)
+    """Fill one Labelme shape (polygon, rectangle, circle) into `target` (H, W) uint8 with 1.
+
+    Raises:
+        LabelmeError: a type that is not a region (point, line, linestrip, points), one that is
+            not supported (mask), or points that do not fit the type; naming label, type, file.
+    """
+    label = shape.get("label")
     kind = shape.get("shape_type") or "polygon"
-    if pts.size == 0:
-        return
-    if kind == "polygon" and len(pts) >= 3:
+    where = f"{json_path}: shape {label!r} of type {kind!r}"
+    if kind not in REGION_SHAPES:
+        why = ("is not supported (draw it as a polygon)" if kind == "mask" else
+               "is not a region (a colony or ignore shape must be a polygon, rectangle or circle)")
+        raise LabelmeError(f"{where} {why}")
+    try:
+        pts = np.asarray(shape.get("points", []), np.float64)
+    except (TypeError, ValueError) as exc:
+        raise LabelmeError(f"{where}: points are not a list of [x, y] numbers") from exc
+    need = 3 if kind == "polygon" else 2
+    if pts.ndim != 2 or pts.shape[1] != 2 or not np.isfinite(pts).all() or (
+            len(pts) < need if kind == "polygon" else len(pts) != need):
+        raise LabelmeError(f"{where}: needs {'at least ' if kind == 'polygon' else ''}{need} "
+                           f"[x, y] points, got {shape.get('points')!r:.80}")
+    if kind == "polygon":
         cv2.fillPoly(target, [np.round(pts).astype(np.int32)], 1)
-    elif kind == "rectangle" and len(pts) == 2:
+    elif kind == "rectangle":
         (x0, y0), (x1, y1) = np.round(pts).astype(int)
         cv2.rectangle(target, (x0, y0), (x1, y1), 1, -1)
-    elif kind == "circle" and len(pts) == 2:
+    else:
         (cx, cy), (px, py) = pts
         cv2.circle(target, (round(cx), round(cy)), max(1, round(math.hypot(px - cx, py - cy))),
                    1, -1)
-    else:
-        logger.warning("%s: shape type %s with %d points skipped", json_path, kind, len(pts))
 
 
 def labelme_read(json_path: Path, colony_labels: Sequence[str] = COLONY_LABELS,
@@ -180,14 +220,18 @@ def labelme_read(json_path: Path, colony_labels: Sequence[str] = COLONY_LABELS,
     """A Labelme annotation -> (RGB uint8 (H, W, 3), colony mask, ignore mask), masks {0, 1}.
 
     Shapes whose label matches `colony_labels` are colonies, those matching `ignore_labels` the
-    ignore region (a trailing `*` in a name matches any label starting so; case-insensitive).
+    ignore region (a trailing `*` in a name matches any label starting so; case-insensitive; a
+    name given exactly wins over a prefix, in either list).
     Any other label is refused: a lab's "bubble" or "dust" drawn as colony, or silently dropped
     as background, would both make wrong training data, so the lab says which it is. Shapes:
-    polygon, rectangle, circle (centre + rim point). The image comes from `imageData`
+    polygon, rectangle, circle (centre + rim point); a colony or ignore shape of another type
+    (point, line, linestrip, mask) is refused. The image comes from `imageData`
     (embedded) or else `imagePath` (relative to the JSON file).
 
     Raises:
-        LabelmeError: the JSON or its image cannot be read, or a shape has another label.
+        LabelmeError: the JSON or its image (bad base64 `imageData` included) cannot be read,
+            `shapes` or a shape's `points` is malformed, a shape is not a region, or a shape has
+            another label; the message names the file.
     """
     json_path = Path(json_path)
     try:
@@ -198,10 +242,15 @@ def labelme_read(json_path: Path, colony_labels: Sequence[str] = COLONY_LABELS,
         raise LabelmeError(f"{json_path}: not a Labelme JSON file (no object at the top)")
     bgr = None
     if doc.get("imageData"):
-        buf = np.frombuffer(base64.b64decode(doc["imageData"]), np.uint8)
-        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        try:
+            blob = base64.b64decode(str(doc["imageData"]), validate=True)
+        except ValueError as exc:  # binascii.Error
+            raise LabelmeError(f"{json_path}: imageData is not valid base64 ({exc})") from exc
+        bgr = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise LabelmeError(f"{json_path}: imageData is not an image OpenCV can decode")
     elif doc.get("imagePath"):
-        bgr = cv2.imread(str(json_path.parent / doc["imagePath"]), cv2.IMREAD_COLOR)
+        bgr = cv2.imread(str(json_path.parent / str(doc["imagePath"])), cv2.IMREAD_COLOR)
     if bgr is None:
         raise LabelmeError(f"{json_path}: the image could not be read "
                            f"(imagePath {doc.get('imagePath')!r}, no imageData)")
@@ -209,11 +258,15 @@ def labelme_read(json_path: Path, colony_labels: Sequence[str] = COLONY_LABELS,
     h, w = img.shape[:2]
     mask = np.zeros((h, w), np.uint8)
     ignore = np.zeros((h, w), np.uint8)
-    for shape in doc.get("shapes", []):
+    shapes = doc.get("shapes") or []
+    if not isinstance(shapes, list) or not all(isinstance(sh, dict) for sh in shapes):
+        raise LabelmeError(f"{json_path}: `shapes` is not a list of shape objects")
+    for shape in shapes:
         label = str(shape.get("label", ""))
-        if _label_matches(label, colony_labels):
+        kind = _label_kind(label, colony_labels, ignore_labels)
+        if kind == "colony":
             _draw_shape(mask, shape, json_path)
-        elif _label_matches(label, ignore_labels):
+        elif kind == "ignore":
             _draw_shape(ignore, shape, json_path)
         else:
             raise LabelmeError(

@@ -110,3 +110,54 @@ def test_labelme_label_names_decide_colony_ignore_or_refusal(tmp_path: Path) -> 
     _img, mask, ign = labelme_read(tmp_path / "p.json", colony_labels=("colony*",),
                                    ignore_labels=("ignore", "dontcare", "bubble"))
     assert ign[1, 1]
+
+
+def test_an_exact_label_name_wins_over_the_colony_prefix(tmp_path: Path) -> None:
+    cv2.imwrite(str(tmp_path / "p.png"), np.full((40, 60, 3), 128, np.uint8))
+    doc = _doc([("colony", [[2, 2], [10, 10]], "rectangle"),
+                ("colony_dust", [[20, 20], [30, 30]], "rectangle")])
+    (tmp_path / "p.json").write_text(json.dumps(doc))
+    _img, mask, ign = labelme_read(tmp_path / "p.json")  # defaults: colony* takes both
+    assert mask[5, 5] and mask[25, 25] and not ign.any()
+    _img, mask, ign = labelme_read(tmp_path / "p.json",
+                                   ignore_labels=("ignore", "colony_dust"))
+    assert mask[5, 5] and not mask[25, 25] and ign[25, 25] and not ign[5, 5]
+    r = run_cli("vision", "labelme", str(tmp_path), "--out", str(tmp_path / "o"),
+                "--ignore-label", "colony_dust", timeout=60)
+    assert r.returncode == 0, r.stderr
+    saved = cv2.imread(str(tmp_path / "o" / "ignore" / "p_ignore.png"), cv2.IMREAD_GRAYSCALE)
+    assert saved[25, 25] == 255 and saved[5, 5] == 0
+
+
+@pytest.mark.parametrize(("shape", "why"), [
+    (("colony", [[5, 5]], "point"), r"'colony' of type 'point' is not a region"),
+    (("colony", [[5, 5], [9, 9]], "line"), r"'colony' of type 'line' is not a region"),
+    (("ignore", [[5, 5], [9, 9], [5, 9]], "linestrip"), r"'ignore' of type 'linestrip'"),
+    (("colony", [[5, 5], [9, 9]], "mask"), r"'colony' of type 'mask' is not supported"),
+    (("colony", [[5, 5], [9, 9]], "polygon"), r"needs at least 3"),
+    (("colony", [[5, 5], [9]], "rectangle"), r"points are not a list|needs 2"),
+    (("colony", "nonsense", "polygon"), r"points are not a list|needs at least 3"),
+    (("colony", [[5, "x"], [9, 9]], "circle"), r"points are not a list"),
+])
+def test_a_shape_that_is_no_region_or_is_malformed_is_refused(
+        tmp_path: Path, shape: tuple[str, object, str], why: str) -> None:
+    cv2.imwrite(str(tmp_path / "p.png"), np.full((40, 60, 3), 128, np.uint8))
+    (tmp_path / "p.json").write_text(json.dumps(_doc([shape])))  # type: ignore[list-item]
+    with pytest.raises(LabelmeError, match=why) as exc:
+        labelme_read(tmp_path / "p.json")
+    assert "p.json" in str(exc.value)
+
+
+@pytest.mark.parametrize(("change", "why"), [
+    ({"imageData": "not base64 !!"}, "imageData is not valid base64"),
+    ({"imageData": "aGVsbG8="}, "imageData is not an image"),  # base64 of "hello"
+    ({"shapes": {"label": "colony"}}, "`shapes` is not a list"),
+    ({"shapes": ["colony"]}, "`shapes` is not a list"),
+])
+def test_a_malformed_labelme_file_is_a_labelme_error(tmp_path: Path, change: dict,
+                                                     why: str) -> None:
+    cv2.imwrite(str(tmp_path / "p.png"), np.full((40, 60, 3), 128, np.uint8))
+    (tmp_path / "p.json").write_text(json.dumps({**_doc([]), **change}))
+    with pytest.raises(LabelmeError, match=why) as exc:
+        labelme_read(tmp_path / "p.json")
+    assert "p.json" in str(exc.value)
