@@ -3,13 +3,16 @@
 The splitter (:mod:`.split`) separates most touching colonies; a clump it cannot cut stays one
 instance. A counter that counted instances would undercount crowded plates, so an instance that
 is not round (circularity below `min_circularity`) and larger than `cluster_factor` times the
-median area of the plate's single colonies counts as round(area / median), at least 1. The single
-colonies are the round instances (all instances when none is round); a plate of clumps only
+median area of the plate's single colonies counts as area / median rounded half up, at least 1.
+The single colonies are the round instances when there are at least `MIN_REFERENCE` of them and
+they are at least `MIN_REFERENCE_SHARE` of the instances; else all instances (one or two round
+specks, or one round colony among many clumps, are no reference): a plate of clumps only
 therefore counts each clump from the median clump, the best there is without a reference.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +49,14 @@ def read_plate(path: Path) -> np.ndarray:
         return np.ascontiguousarray(np.repeat(gray[..., None], 3, axis=2))
 
 
+MIN_REFERENCE = 3
+"""Round colonies needed before their median area is the single-colony reference."""
+
+MIN_REFERENCE_SHARE = 0.2
+"""... and the share of the plate's instances they must be at least (one round colony in 20
+clumps is no reference); with fewer, the median of all instances is."""
+
+
 @dataclass
 class PlateCount:
     """The count of one plate: total, how many instances, clusters and what they counted as."""
@@ -70,7 +81,7 @@ def count_colonies(colonies: Sequence[ColonyProps], min_circularity: float = 0.5
 
     colonies: the instances of a segmentation (`PostResult.colonies`). An instance counts as a
     cluster when its circularity is below `min_circularity` and its area is over `cluster_factor`
-    times the median single-colony area; it then counts max(1, round(area / median)).
+    times the median single-colony area; it then counts max(1, floor(area / median + 0.5)).
 
     Raises:
         ValueError: `cluster_factor` below 1 or `min_circularity` outside [0, 1].
@@ -83,13 +94,14 @@ def count_colonies(colonies: Sequence[ColonyProps], min_circularity: float = 0.5
         return PlateCount(total=0, n_found=0, n_clusters=0, median_area_px=None)
     areas = np.array([c.area_px for c in colonies], np.float64)
     round_ = np.array([c.circularity >= min_circularity for c in colonies])
-    median = float(np.median(areas[round_] if round_.any() else areas))
+    enough = round_.sum() >= max(MIN_REFERENCE, math.ceil(MIN_REFERENCE_SHARE * len(colonies)))
+    median = float(np.median(areas[round_] if enough else areas))
     per: list[int] = []
     n_clusters = 0
     for c in colonies:
         n = 1
         if c.circularity < min_circularity and median > 0 and c.area_px > cluster_factor * median:
-            n = max(1, round(c.area_px / median))
+            n = max(1, math.floor(c.area_px / median + 0.5))  # halves up, not to even
             n_clusters += n > 1
         per.append(n)
     return PlateCount(total=sum(per), n_found=len(colonies), n_clusters=n_clusters,

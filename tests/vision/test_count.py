@@ -53,6 +53,26 @@ def test_an_unsplit_cluster_counts_its_area_over_the_median_single_colony() -> N
         count_colonies(cols, cluster_factor=0.5)
 
 
+def test_a_cluster_count_rounds_half_up_and_needs_enough_round_colonies_as_reference() -> None:
+    # median 100: a clump of 250 is 2.5 colonies -> 3 (Python's round would give 2, to even)
+    cols = [_colony(i, 100, 0.9) for i in range(3)] + [_colony(3, 250, 0.3)]
+    assert count_colonies(cols).per_colony == [1, 1, 1, 3]
+    # one round speck is no reference: the median of all instances (100) is, not the speck's 10
+    few = [_colony(0, 10, 0.9), _colony(1, 100, 0.3), _colony(2, 100, 0.3),
+           _colony(3, 300, 0.3)]
+    c = count_colonies(few)
+    assert c.median_area_px == 100 and c.per_colony == [1, 1, 1, 3]
+    # three round colonies among twenty clumps are too small a share to be the reference
+    crowd = [_colony(i, 10, 0.9) for i in range(3)]
+    crowd += [_colony(3 + i, 100, 0.3) for i in range(19)] + [_colony(22, 400, 0.3)]
+    c = count_colonies(crowd)
+    assert c.median_area_px == 100 and c.per_colony[-1] == 4 and c.total == 26
+    # with enough round colonies (3 of 5) their median is the reference
+    ok = [_colony(i, 50, 0.9) for i in range(3)] + [_colony(3, 100, 0.3), _colony(4, 160, 0.3)]
+    c = count_colonies(ok)
+    assert c.median_area_px == 50 and c.per_colony == [1, 1, 1, 2, 3]
+
+
 def test_strict_matching_needs_half_the_mask_and_counts_small_colonies() -> None:
     gt = np.zeros((40, 60), np.int32)
     gt[5:15, 5:15] = 1  # 100 px
@@ -137,24 +157,32 @@ def test_vision_count_counts_real_plates_with_csv_json_and_overlays(real_set: Pa
     assert [row["count"] for row in got["images"]] == counts and got["n_images"] == 2
 
 
-def test_vision_count_refuses_bad_input_before_the_model_loads(tmp_path: Path) -> None:
-    """Usage errors (exit 64) naming the flag or path; `--weights` that does not exist would
-    fail differently, so reaching it means the model was being loaded."""
+def test_vision_count_refuses_bad_input_before_the_model_loads(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Usage errors (exit 64) naming the flag or path, in process (fast). The `--weights` given
+    does not exist: had the model been loaded first, that would have failed differently."""
+    from colonypick.cli import main
+
     img = tmp_path / "p.png"
     cv2.imwrite(str(img), np.full((20, 20, 3), 128, np.uint8))
-    bad = str(tmp_path / "no_weights.pt")
-    r = run_cli("vision", "count", str(img), str(tmp_path / "nope.png"), "--weights", bad,
-                timeout=60)
-    assert r.returncode == 64 and "nope.png" in r.stderr
-    for flag, value in (("--cluster-factor", "0.5"), ("--min-circularity", "2")):
-        r = run_cli("vision", "count", str(img), flag, value, "--weights", bad, timeout=60)
-        assert r.returncode == 64 and flag in r.stderr and "Traceback" not in r.stderr, r.stderr
-    r = run_cli("vision", "eval", "--images", str(tmp_path), "--counts",
-                str(tmp_path / "missing.csv"), "--weights", bad, timeout=60)
-    assert r.returncode == 64 and "missing.csv" in r.stderr and "Traceback" not in r.stderr
-    r = run_cli("vision", "eval", "--images", str(tmp_path), "--masks", str(tmp_path),
-                "--ignore", str(tmp_path / "no_such_dir"), "--weights", bad, timeout=60)
-    assert r.returncode == 64 and "no_such_dir" in r.stderr and "Traceback" not in r.stderr
+    w = ["--weights", str(tmp_path / "no_weights.pt")]
+    cases = [
+        (["count", str(img), str(tmp_path / "nope.png")], "nope.png"),
+        (["count", str(img), "--cluster-factor", "0.5"], "--cluster-factor"),
+        (["count", str(img), "--min-circularity", "2"], "--min-circularity"),
+        (["eval", "--images", str(tmp_path), "--masks", str(tmp_path), "--min-circularity",
+          "-0.1"], "--min-circularity"),
+        (["eval", "--images", str(tmp_path), "--counts", str(tmp_path / "missing.csv")],
+         "missing.csv"),
+        (["eval", "--images", str(tmp_path), "--masks", str(tmp_path), "--ignore",
+          str(tmp_path / "no_such_dir")], "no_such_dir"),
+        (["eval", "--images", str(tmp_path / "no_images")], "no_images"),
+        (["eval", "--images", str(tmp_path), "--counts"], "--masks"),  # count what? no labels
+    ]
+    for argv, named in cases:
+        assert main(["vision", *argv, *w]) == 64, argv
+        err = capsys.readouterr().err
+        assert named in err and err.startswith("error:"), (argv, err)
 
 
 @needs_data
@@ -186,12 +214,6 @@ def test_eval_reports_strict_lenient_counts_and_empty_plates_apart(real_set: Pat
     assert res["count_mape"] == pytest.approx(
         np.mean([100 * e / t for e, t in zip(errs, true, strict=True)]), abs=1e-6)
     assert set(FIGURES) >= {"strict_precision/strict_recall/strict_f1", "recall_all"}
-
-
-@needs_data
-def test_cli_eval_counts_without_a_csv_needs_labels(real_set: Path) -> None:
-    r = run_cli("vision", "eval", "--images", str(real_set / "images"), "--counts", timeout=60)
-    assert r.returncode == 64 and "--masks" in r.stderr
 
 
 @needs_data
