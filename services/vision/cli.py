@@ -651,5 +651,7 @@ def _label_flags(p: argparse.ArgumentParser) -> None:
                    help="Labelme label of a colony (repeatable; NAME* matches a prefix; "
                    "default: colony and colony*)")
     p.add_argument("--ignore-label", action="append", default=None, metavar="NAME",
-                   help="Labelme label of an ignore region (repeatable; default: ignore, "
-                   "dontcare, dont_care, \"don't care\")")
+                   help="Labelme label of an ignore region, written to ignore/<stem>_ignore.png "
+                   "for vision eval --ignore; vision train does not use them yet (repeatable; "
+                   "an exact name wins over the colony* prefix; default: ignore, dontcare, "
+                   "dont_care, \"don't care\")")

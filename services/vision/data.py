@@ -291,8 +291,10 @@ def import_labelme(src: Path, out: Path, colony_labels: Sequence[str] = COLONY_L
     """Convert every `*.json` in `src` to `out/images/<stem>.png` + `out/masks/<stem>.png`.
 
     A file with an ignore region also gets `out/ignore/<stem>_ignore.png` (255 = leave out, the
-    convention of the AutoCellSeg set). Every file is read before anything is written, so a bad
-    label stops the import without a half-written folder. Returns the number of files converted.
+    convention of the AutoCellSeg set), for `vision eval --ignore`; training (`vision train
+    --labelme`, :class:`Pair`) does not read it yet. Every file is read before anything is
+    written, so a bad label stops the import without a half-written folder. Returns the number
+    of files converted.
 
     Raises:
         LabelmeError: see :func:`labelme_read`.
