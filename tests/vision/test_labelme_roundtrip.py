@@ -11,9 +11,12 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from colonypick.services.vision.data import LabelmeError, import_labelme, labelme_read
-from colonypick.services.vision.inference import Segmenter
-from colonypick.services.vision.postprocess import PostConfig
+from colonypick.services.vision.data import (
+    LabelmeError,
+    import_labelme,
+    labelme_read,
+    write_labelme,
+)
 from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,40 +39,53 @@ def plate(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return d
 
 
+def _instances(stem: str, shape: tuple[int, int]) -> np.ndarray:
+    """The benchmark's true instances of a plate at `shape` (H, W), each connected piece its own
+    label (a colony cut in two by the resize would otherwise be two polygons of one label)."""
+    inst = cv2.imread(str(BENCH / "instances" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+    inst = cv2.resize(inst, shape[::-1], interpolation=cv2.INTER_NEAREST).astype(np.int32)
+    out = np.zeros(shape, np.int32)
+    for i in np.unique(inst[inst > 0]):
+        pieces, _ = ndimage.label(inst == i, structure=np.ones((3, 3)))
+        out[pieces > 0] = pieces[pieces > 0] + out.max()
+    return out
+
+
 @needs_data
-def test_segment_to_labelme_and_back_gives_the_same_masks(plate: Path, tmp_path: Path) -> None:
+def test_labelme_written_and_imported_gives_back_the_same_masks(plate: Path,
+                                                                tmp_path: Path) -> None:
+    """write_labelme -> import_labelme on the same labels, in process: exact."""
+    png = plate / "plate.png"
+    labels = _instances("saureus_3", cv2.imread(str(png)).shape[:2])
+    n_inst = len(np.unique(labels[labels > 0]))
     out = tmp_path / "lab" / "plate.json"
-    r = run_cli("vision", "segment", str(plate / "plate.png"), "--labelme", str(out),
-                "--threads", "1", timeout=120)
-    assert r.returncode == 0, r.stderr
+    assert write_labelme(labels, png, out) == n_inst > 0
     doc = json.loads(out.read_text())
     assert doc["imagePath"] == "plate.png" and (out.parent / "plate.png").is_file()
-    assert doc["shapes"] and {s["label"] for s in doc["shapes"]} == {"colony"}
+    assert len(doc["shapes"]) == n_inst and {s["label"] for s in doc["shapes"]} == {"colony"}
     assert all(s["shape_type"] == "polygon" and len(s["points"]) >= 3 for s in doc["shapes"])
-    # the same prediction in this process (same weights, same settings as the CLI's defaults)
-    seg = Segmenter(None, threads=2)
-    img = cv2.cvtColor(cv2.imread(str(plate / "plate.png")), cv2.COLOR_BGR2RGB)
-    labels = seg.segment(img, PostConfig(min_circularity=0.55), "auto").result.labels
-    assert len(doc["shapes"]) == len(np.unique(labels[labels > 0]))
     want = np.zeros(labels.shape, bool)  # each instance with its holes filled (no holes in
     for i in np.unique(labels[labels > 0]):  # a Labelme polygon)
         want |= ndimage.binary_fill_holes(labels == i)
     # import: what `vision train --labelme` reads
-    n = import_labelme(out.parent, tmp_path / "imported")
-    assert n == 1
+    assert import_labelme(out.parent, tmp_path / "imported") == 1
     got = cv2.imread(str(tmp_path / "imported" / "masks" / "plate.png"), cv2.IMREAD_GRAYSCALE)
     assert np.array_equal(got > 127, want)
     back = cv2.imread(str(tmp_path / "imported" / "images" / "plate.png"))
-    assert np.array_equal(back, cv2.imread(str(plate / "plate.png")))
+    assert np.array_equal(back, cv2.imread(str(png)))
     assert not (tmp_path / "imported" / "ignore").exists()  # no ignore shape, no ignore mask
 
 
 @needs_data
 def test_segment_a_folder_writes_one_labelme_file_per_image(plate: Path, tmp_path: Path) -> None:
+    """The CLI smoke check: the prediction as Labelme polygons, one file per image, importable."""
     r = run_cli("vision", "segment", str(plate), "--labelme", str(tmp_path / "out"),
                 "--threads", "1", timeout=120)
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["plate.json", "plate.png"]
+    doc = json.loads((tmp_path / "out" / "plate.json").read_text())
+    assert doc["shapes"] and {s["label"] for s in doc["shapes"]} == {"colony"}
+    assert import_labelme(tmp_path / "out", tmp_path / "imported") == 1
     r = run_cli("vision", "segment", str(plate), "--labelme", str(tmp_path / "x.json"),
                 timeout=60)
     assert r.returncode == 64 and "OUTDIR" in r.stderr
