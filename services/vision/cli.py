@@ -82,8 +82,11 @@ def _post_config(args: argparse.Namespace) -> Any:
 
 
 def _usage_problem(args: argparse.Namespace) -> str | None:
-    """What is wrong with the counting flags and the input paths, checked before the model loads
-    (so a typo is a usage error at once, not a traceback after segmenting); None when nothing."""
+    """What is wrong with the counting flags and input paths; None when nothing.
+
+    Checked before the model loads, so a typo is a usage error at once, not a traceback after
+    segmenting.
+    """
     circ = getattr(args, "min_circularity", None)
     if circ is not None and not 0 <= circ <= 1:
         return f"--min-circularity must be in [0, 1], got {circ:g}"

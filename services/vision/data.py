@@ -165,9 +165,11 @@ def _label_matches(label: str, names: Sequence[str], exact: bool | None = None) 
 
 def _label_kind(label: str, colony_labels: Sequence[str], ignore_labels: Sequence[str]
                 ) -> str | None:
-    """"colony", "ignore" or None for a Labelme label: an exact name wins over a prefix, so
-    `--ignore-label colony_dust` makes colony_dust an ignore region despite the `colony*` default;
-    a label named exactly in both lists is a colony."""
+    """"colony", "ignore" or None for a Labelme label.
+
+    An exact name wins over a prefix, so `--ignore-label colony_dust` makes colony_dust an ignore
+    region despite the `colony*` default; a label named exactly in both lists is a colony.
+    """
     for exact in (True, False):
         if _label_matches(label, colony_labels, exact):
             return "colony"
