@@ -348,10 +348,9 @@ class BusArm:
         self._moved_at = time.monotonic()
         self.cdeg: dict[int, int] = {}
 
-    @property
-    def reply_status_index(self) -> int:
-        """Unused: `move` waits for the end of the motion."""
-        return 0
+    #: Unused: `move` waits for the end of the motion (the driver's status index, for
+    #: `calibrate()`'s `wait_idle` call).
+    reply_status_index: int = 0
 
     def move(self, targets_cdeg: dict[int, int], /) -> object:
         """Move channels to servo centidegrees through `arm/move` (waits for the end)."""

@@ -17,6 +17,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -24,7 +25,7 @@ import yaml
 from colonypick.schemas.common import Empty
 from colonypick.schemas.keys import Keys
 from colonypick.schemas.orchestrator import ControlRequest, RunReply, RunRequest, StatusReply
-from colonypick.services.common.bus import BusConfig, CallError, call, open_session
+from colonypick.services.common.bus import BusConfig, BusError, CallError, call, open_session
 from colonypick.services.orchestrator.journal import Journal
 from colonypick.stack.demo import station_config
 from colonypick.stack.supervisor import colonypick_argv, free_port
@@ -106,6 +107,18 @@ def _pids(port: int) -> dict[str, int]:
     return {s["service"]: s["pid"] for s in data["services"] if "pid" in s}
 
 
+def _session(port: int, up: subprocess.Popen[bytes], tmp_path: Path) -> Any:
+    """A client session on `up`'s router, once it listens (a loaded machine starts it late)."""
+    deadline = time.monotonic() + 120
+    while True:
+        try:
+            return open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"]))
+        except BusError:
+            assert up.poll() is None, (tmp_path / "up.log").read_text()[-3000:]
+            assert time.monotonic() < deadline, "the router never came up"
+            time.sleep(0.5)
+
+
 ORDER = ["HOVER", "CAPTURE", "SEGMENT", "PLAN", "APPROACH", "SAMPLE", "RETRACT", "DISPENSE"]
 
 
@@ -127,7 +140,7 @@ def test_sigkill_each_service_mid_run_under_colonypick_up(tmp_path: Path) -> Non
     keys = Keys("local")
     killed: list[str] = []
     try:
-        with open_session(BusConfig(connect=[f"tcp/127.0.0.1:{port}"])) as session:
+        with _session(port, up, tmp_path) as session:
             deadline = time.monotonic() + 240
             while set(_pids(port)) < {"camera", "vision", "ik", "arm", "orchestrator"}:
                 assert time.monotonic() < deadline, (tmp_path / "up.log").read_text()[-3000:]
