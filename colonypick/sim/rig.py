@@ -325,6 +325,19 @@ class Kinematics:
         return self.pose(joints, link)[:3, 3].copy()
 
 
+
+def true_kinematics(rig: RigErrors, urdf_text: str | None = None) -> Kinematics:
+    """The world's FK for `rig`: `Kinematics` of `true_urdf` of `urdf_text`.
+
+    `urdf_text` is the nominal arm (None: the shipped reference arm). The sim arm, the sim
+    camera, the demo's scoring and the calibration all build the world this way.
+    """
+    if urdf_text is None:
+        from colonypick.robots import urdf
+
+        urdf_text = urdf("reference_arm").read_text(encoding="utf-8")
+    return Kinematics(true_urdf(urdf_text, rig))
+
 # truth rows -------------------------------------------------------------------------------------
 class TruthRow(_Model):
     """What the world did at one syringe stroke: the true and the believed joints."""

@@ -55,7 +55,7 @@ from colonypick.sim.rig import (
     RigErrors,
     SimTruth,
     true_camera,
-    true_urdf,
+    true_kinematics,
 )
 
 logger = logging.getLogger(__name__)
@@ -503,7 +503,7 @@ def calibrate_station(
     )
     urdf_text = Path(urdf("reference_arm")).read_text()
     nominal_kin = Kinematics(urdf_text)
-    true_kin = Kinematics(true_urdf(urdf_text, rig))
+    true_kin = true_kinematics(rig, urdf_text)
     said: list[str] = []
 
     def out(line: str) -> None:

@@ -199,10 +199,9 @@ TIP_LINK = "syringe_tip"
 def tip_function(rig: RigErrors | None) -> Any:
     """`joints -> true tip (3,) [m]`: FK of the TRUE URDF of the reference arm for `rig`."""
     from colonypick.robots import urdf
-    from colonypick.sim.rig import Kinematics, RigErrors, true_urdf
+    from colonypick.sim.rig import RigErrors, true_kinematics
 
-    text = true_urdf(urdf(URDF_NAME).read_text(), rig or RigErrors())
-    kin = Kinematics(text)
+    kin = true_kinematics(rig or RigErrors(), urdf(URDF_NAME).read_text())
     return lambda joints: kin.point(joints, TIP_LINK)
 
 

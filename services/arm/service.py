@@ -95,11 +95,8 @@ class ArmHandlers:
         self._world_lock = threading.Lock()  # yourdfpy keeps one configuration
         self.touches: list[rigmod.Vec3] = []
         if cfg.rig_file is not None and cfg.backend == "sim":
-            from colonypick.robots import urdf
-
             self.rig = rigmod.load_rig(cfg.rig_file)
-            nominal = urdf("reference_arm").read_text()
-            self._world = rigmod.Kinematics(rigmod.true_urdf(nominal, self.rig))
+            self._world = rigmod.true_kinematics(self.rig)
 
     # ---- life cycle ----
     def start(self) -> None:

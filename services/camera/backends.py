@@ -259,11 +259,7 @@ class SimBackend:
             nominal_cam = scene.camera.camera()
             world: Any = rigs.true_scene(scene, self.rig)
             self.renderer = SceneRenderer(world, rigs.true_camera(nominal_cam, self.rig))
-            if urdf_text is None:
-                from colonypick.robots import urdf
-
-                urdf_text = urdf("reference_arm").read_text(encoding="utf-8")
-            self.kinematics = rigs.Kinematics(rigs.true_urdf(urdf_text, self.rig))
+            self.kinematics = rigs.true_kinematics(self.rig, urdf_text)
             if self.header_intrinsics is None:
                 self.header_intrinsics = nominal_cam.to_intrinsics()
         self._state = bus.Latest(session, keys.arm_state, ArmState)
